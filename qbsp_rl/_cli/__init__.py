@@ -1,0 +1,1 @@
+"""Sub-commands of the ``qbsp-rl`` command (one module each, see :mod:`qbsp_rl.cli`)."""

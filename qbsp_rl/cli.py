@@ -1,0 +1,45 @@
+"""The ``qbsp-rl`` command.
+
+Each sub-command lives in its own module under :mod:`qbsp_rl._cli` and exposes
+``add_parser(subparsers)``, which registers the sub-command and sets ``func`` on its parser.
+Heavy imports (torch, SB3, z3) happen inside the command functions, so ``--help`` is instant.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+# Order shown by --help.
+_COMMANDS = ("demo", "train_teacher", "distill", "evaluate", "export", "importance", "verify")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="qbsp-rl",
+        description="Distill deep Q-networks into readable, verifiable Q-BSP tree policies.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in _COMMANDS:
+        mod_name = f"qbsp_rl._cli.{name}"
+        if importlib.util.find_spec(mod_name) is None:
+            continue
+        importlib.import_module(mod_name).add_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

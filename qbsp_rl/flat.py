@@ -1,0 +1,174 @@
+"""The frozen, flat view of a trained forest: what prediction, export and verification read.
+
+A :class:`FlatForest` is plain arrays with cuts in raw (unscaled) units. It is enough to deploy a
+policy (``act`` / ``predict``) without the training state (hulls, window, priors), and it is the one
+description that :mod:`qbsp_rl.export` and :mod:`qbsp_rl.verify` read, so none of them re-derive cuts.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._kernels import predict as _pk
+
+__all__ = ["FlatForest"]
+
+_INT_FIELDS = ("tree_offset", "left", "f1", "f2")
+_FLOAT_FIELDS = ("w1", "w2", "b", "value", "bias", "n_samples", "sse", "lo", "scale")
+
+
+@dataclass(frozen=True, eq=False)
+class FlatForest:
+    """Concatenated trees with raw-unit pairwise cuts.
+
+    Node ``k`` of the concatenation is internal iff ``left[k] >= 0``; its children are ``left[k]``
+    (taken when ``w1[k] * x[f1[k]] + w2[k] * x[f2[k]] < b[k]``) and ``left[k] + 1`` (otherwise).
+    Tree ``t`` owns rows ``tree_offset[t]:tree_offset[t + 1]``, its root first.
+
+    The Q-estimate is ``bias + sum_t value[leaf_t(x)]``: ``value[k]`` is the contribution of the
+    tree owning ``k`` to each action's Q-value (forest averaging weights already applied), so a
+    per-action tree has one non-zero column, a value tree a constant row, a shared tree a full row.
+    Internal nodes also carry the value they would have as a leaf (useful for reading the rules).
+
+    Attributes
+    ----------
+    n_features, n_actions : int
+    tree_offset : (T + 1,) int32
+    left, f1, f2 : (N,) int32
+    w1, w2, b : (N,) float64
+    value : (N, n_actions) float64
+    bias : (n_actions,) float64
+    n_samples : (N,) float64
+        Number of window points routed to each node at the last fit.
+    sse : (N,) float64
+        Sum over those points and the tree's outputs of squared deviations of the tree's targets from
+        the node mean (the node's "impurity" mass; a cut's gain is ``sse[k] - sse[L] - sse[R]``).
+    lo, scale : (n_features,) float64
+        The fixed affine map the forest learned in: ``x_scaled = (x - lo) / scale``. A cut's
+        coefficients in scaled units are ``w1 * scale[f1]`` and ``w2 * scale[f2]`` (= cos θ, sin θ).
+    tree_kind : tuple of str
+        Per tree: ``"q"``, ``"advantage"``, ``"value"`` or ``"shared"``.
+    tree_action : (T,) int32
+        The action a per-action tree regresses, -1 for value and shared trees.
+    """
+
+    n_features: int
+    n_actions: int
+    tree_offset: np.ndarray
+    left: np.ndarray
+    f1: np.ndarray
+    f2: np.ndarray
+    w1: np.ndarray
+    w2: np.ndarray
+    b: np.ndarray
+    value: np.ndarray
+    bias: np.ndarray
+    n_samples: np.ndarray
+    sse: np.ndarray
+    lo: np.ndarray
+    scale: np.ndarray
+    tree_kind: tuple = field(default_factory=tuple)
+    tree_action: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+
+    def __post_init__(self):
+        for name in _INT_FIELDS:
+            object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.int32))
+        for name in _FLOAT_FIELDS:
+            object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.float64))
+        object.__setattr__(self, "tree_action", np.ascontiguousarray(self.tree_action, dtype=np.int32))
+        object.__setattr__(self, "tree_kind", tuple(str(k) for k in self.tree_kind))
+        n = self.left.shape[0]
+        if self.value.shape != (n, self.n_actions):
+            raise ValueError(
+                f"FlatForest.value must have shape ({n}, {self.n_actions}). Got {self.value.shape} instead."
+            )
+        if self.tree_offset.shape[0] < 2 or self.tree_offset[-1] != n:
+            raise ValueError(
+                f"FlatForest.tree_offset must end at the node count {n}. Got {self.tree_offset.tolist()} instead."
+            )
+        internal = self.left >= 0
+        if np.any(self.left[internal] + 1 >= n):
+            raise ValueError("FlatForest.left points past the last node.")
+        for name in ("f1", "f2"):
+            f = getattr(self, name)[internal]
+            if f.size and (f.min() < 0 or f.max() >= self.n_features):
+                raise ValueError(f"FlatForest.{name} must index features 0..{self.n_features - 1}.")
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def n_trees(self) -> int:
+        return int(self.tree_offset.shape[0] - 1)
+
+    def tree_nodes(self, t: int) -> slice:
+        """Rows of tree ``t`` in the concatenated arrays."""
+        return slice(int(self.tree_offset[t]), int(self.tree_offset[t + 1]))
+
+    def n_leaves_per_tree(self) -> np.ndarray:
+        """Leaf count of every tree, shape (T,)."""
+        is_leaf = (self.left < 0).astype(np.int64)
+        return np.add.reduceat(is_leaf, self.tree_offset[:-1].astype(np.int64))
+
+    def _check(self, X) -> tuple[np.ndarray, bool]:
+        X = np.asarray(X, dtype=np.float64)
+        single = X.ndim == 1
+        if single:
+            X = X[None, :]
+        if X.ndim != 2 or X.shape[1] != self.n_features:
+            raise ValueError(
+                f"Expected states of shape (n, {self.n_features}) or ({self.n_features},). Got {X.shape} instead."
+            )
+        if not np.all(np.isfinite(X)):
+            raise ValueError("States must be finite. Got NaN or inf.")
+        return np.ascontiguousarray(X), single
+
+    def _cuts(self):
+        return (self.tree_offset, self.left, self.f1, self.f2, self.w1, self.w2, self.b)
+
+    def predict(self, X, *, n_jobs: int = 1) -> np.ndarray:
+        """Q-estimates, shape (n, n_actions); a single state (d,) gives (n_actions,)."""
+        X, single = self._check(X)
+        out = np.empty((X.shape[0], self.n_actions))
+        kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
+        kern(X, *self._cuts(), self.value, self.bias, out)
+        return out[0] if single else out
+
+    def act(self, X, *, n_jobs: int = 1):
+        """Greedy actions (ties to the lowest index); a single state gives an int."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1 and X.shape[0] == self.n_features:
+            a = _pk.act_one(np.ascontiguousarray(X), *self._cuts(), self.value, self.bias)
+            if a < 0:
+                raise ValueError("States must be finite. Got NaN or inf.")
+            return int(a)
+        return np.argmax(self.predict(X, n_jobs=n_jobs), axis=1)
+
+    def apply(self, X, *, n_jobs: int = 1) -> np.ndarray:
+        """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""
+        X, _ = self._check(X)
+        out = np.empty((X.shape[0], self.n_trees), dtype=np.int64)
+        kern = _pk.apply_parallel if n_jobs != 1 else _pk.apply_serial
+        kern(X, *self._cuts(), out)
+        return out
+
+    # ------------------------------------------------------------------ (de)serialisation helpers
+    def to_arrays(self) -> tuple[dict, dict]:
+        """(metadata, arrays): JSON-able metadata and a dict of NumPy arrays."""
+        meta = {
+            "n_features": int(self.n_features),
+            "n_actions": int(self.n_actions),
+            "tree_kind": list(self.tree_kind),
+        }
+        arrays = {name: getattr(self, name) for name in _INT_FIELDS + _FLOAT_FIELDS}
+        arrays["tree_action"] = self.tree_action
+        return meta, arrays
+
+    @classmethod
+    def from_arrays(cls, meta: dict, arrays: dict) -> "FlatForest":
+        kw = {name: np.asarray(arrays[name]) for name in _INT_FIELDS + _FLOAT_FIELDS + ("tree_action",)}
+        return cls(
+            n_features=int(meta["n_features"]),
+            n_actions=int(meta["n_actions"]),
+            tree_kind=tuple(meta["tree_kind"]),
+            **kw,
+        )
