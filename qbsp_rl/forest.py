@@ -1,0 +1,664 @@
+"""QBSPForest: the facade over the Q-BSP kernels (parameters, validation, partial_fit / predict / act,
+save / load).
+
+Training per ``partial_fit`` (spec §6): the batch joins a FIFO window; every stored tree is extended
+online with the batch (Alg. 2 as corrected in spec §4.3); then, tree by tree in a fixed Gauss-Seidel
+order and for ``n_sweeps`` sweeps, Ordered SMC (Alg. 3) re-cuts the window with the extended tree as
+its reference, weighing particles by marginal-likelihood ratios mixed with the ranking loss over all
+actions' predictions. See ``docs/algorithm.md``.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from numbers import Integral, Real
+
+import numpy as np
+
+from . import _smc
+from .buffer import TransitionBuffer
+from .flat import FlatForest
+
+__all__ = ["QBSPForest", "NotFittedError"]
+
+FORMAT_NAME = "qbsp-rl-forest"
+FORMAT_VERSION = 1
+
+_TARGETS = ("q", "advantage", "shared")
+_STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
+# Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves: SMC trees end 1.4-2.8x
+# above the prior mean (prototype-findings §3), and max_leaves is also a hard cap.
+_PRIOR_LEAF_FRACTION = 0.5
+_CALIBRATION_REPLICATES = 10
+_BART_K = 2.0            # τ = range / (2k)          (spec §2.4)
+_SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
+_SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
+
+
+class NotFittedError(ValueError, AttributeError):
+    """Raised when a forest is used before its first ``partial_fit``."""
+
+
+def _param_error(name, expected, value):
+    return ValueError(f"The '{name}' parameter of QBSPForest must be {expected}. Got {value!r} instead.")
+
+
+def _is_int(v):
+    return isinstance(v, Integral) and not isinstance(v, bool)
+
+
+def _is_real(v):
+    return isinstance(v, Real) and not isinstance(v, bool)
+
+
+@dataclass
+class _Slot:
+    kind: str            # "q", "advantage", "value", "shared"
+    action: int          # regressed action, -1 for value / shared trees
+    amap: np.ndarray     # (mo, m) map from the tree's outputs to actions
+    weight: float        # forest averaging weight (1 / trees_per_action)
+    tree: _smc.StoredTree
+    sigma2: np.ndarray   # (mo,) current noise variance (Gibbs state)
+
+    @property
+    def mo(self) -> int:
+        return self.amap.shape[0]
+
+    def copy(self) -> "_Slot":
+        return _Slot(self.kind, self.action, self.amap.copy(), self.weight, self.tree.copy(), self.sigma2.copy())
+
+
+class QBSPForest:
+    """A Q-BSP forest regressing a teacher's Q-values, trained online; ``act`` is the argmax.
+
+    Parameters
+    ----------
+    n_actions : int
+        Number of discrete actions m.
+    target : {"advantage", "shared", "q"}, default "advantage"
+        ``"q"`` is the paper: one tree per action regressing Q(s, a). ``"advantage"``: per-action trees
+        on A(s, a) = Q(s, a) - mean_b Q(s, b), plus a value tree on mean_b Q(s, b) so that ``predict``
+        returns Q-values (the value tree adds the same number to every action, so it never changes
+        ``act``). ``"shared"``: one partition for all actions with an m-vector of advantages per leaf
+        (Gaussian likelihood summed over the outputs), plus the value tree.
+    trees_per_action : int, default 1
+        M trees per role; a role's prediction is the average of its M trees, each grown independently
+        on the same targets with full-scale priors (the paper's forest, spec §6 averaging mode).
+    max_leaves : int or None, default 32
+        Leaf control: the budget is re-calibrated on every window so that the *prior* mean leaf count
+        is ``max_leaves / 2``, and no tree grows past ``max_leaves`` leaves. ``None`` needs ``budget``.
+    budget : float or None, default None
+        A fixed budget B (the paper's behaviour). When given, leaf control does not calibrate; a given
+        ``max_leaves`` still caps the leaves.
+    n_particles : int, default 20
+        Free SMC particles R per stage.
+    n_stages : int, default 10
+        SMC stages S over the budget intervals (B_{i-1}, B_i], B_i = i B / S.
+    ranking_weight : float in [0, 1], default 0.5
+        α of the Mode-A mixture W = (1 - α) softmax(log-likelihood ratio) + α softmax(-η N ρ), where ρ
+        is the ranking loss over all actions (spec §3.3). 0 is pure regression.
+    ranking_temperature : float > 0, default 1.0
+        η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight.
+    window : int, default 10000
+        FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
+        batch size reproduces the paper's literal "the buffer is cleared" reading.
+    min_leaf_samples : int, default 6
+        A leaf holding fewer points is never cut (its cut rate is 0).
+    n_sweeps : int, default 2
+        Gauss-Seidel sweeps over the action trees per batch (the value tree is trained once).
+    feature_bounds : tuple (low, high) or None
+        Fixes the affine feature scaling x' = (x - low) / (high - low); non-finite entries (and
+        ``None``) fall back to the 1 % / 99 % quantiles of the first batch. Fixed after the first fit.
+    seed : int or None
+        Seed of every random stream; ``None`` draws fresh entropy at the first fit (kept on save).
+    n_jobs : int, default 1
+        Threads growing particles side by side (and predicting large batches). Results with a fixed
+        seed are identical whatever ``n_jobs`` is.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-1, 1, size=(400, 2))
+    >>> Q = np.stack([X[:, 0] + X[:, 1], -X[:, 0]], axis=1)
+    >>> forest = QBSPForest(2, max_leaves=8, n_particles=4, n_stages=3, window=400, seed=0)
+    >>> forest = forest.partial_fit(X, Q)
+    >>> forest.predict(X[:3]).shape, forest.act(X[0]) in (0, 1)
+    ((3, 2), True)
+    """
+
+    def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves=32, budget=None,
+                 n_particles=20, n_stages=10, ranking_weight=0.5, ranking_temperature=1.0, window=10_000,
+                 min_leaf_samples=6, n_sweeps=2, feature_bounds=None, seed=None, n_jobs=1):
+        self.n_actions = n_actions
+        self.target = target
+        self.trees_per_action = trees_per_action
+        self.max_leaves = max_leaves
+        self.budget = budget
+        self.n_particles = n_particles
+        self.n_stages = n_stages
+        self.ranking_weight = ranking_weight
+        self.ranking_temperature = ranking_temperature
+        self.window = window
+        self.min_leaf_samples = min_leaf_samples
+        self.n_sweeps = n_sweeps
+        self.feature_bounds = feature_bounds
+        self.seed = seed
+        self.n_jobs = n_jobs
+
+    # ------------------------------------------------------------------ parameters
+    def get_params(self) -> dict:
+        """Constructor parameters (a JSON-able copy)."""
+        fb = self.feature_bounds
+        if fb is not None:
+            fb = [np.asarray(fb[0], dtype=float).tolist(), np.asarray(fb[1], dtype=float).tolist()]
+        return {
+            "n_actions": self.n_actions, "target": self.target, "trees_per_action": self.trees_per_action,
+            "max_leaves": self.max_leaves, "budget": self.budget, "n_particles": self.n_particles,
+            "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
+            "ranking_temperature": self.ranking_temperature, "window": self.window,
+            "min_leaf_samples": self.min_leaf_samples, "n_sweeps": self.n_sweeps, "feature_bounds": fb,
+            "seed": self.seed, "n_jobs": self.n_jobs,
+        }
+
+    def _validate_params(self) -> None:
+        if not _is_int(self.n_actions) or self.n_actions < 1:
+            raise _param_error("n_actions", "an int >= 1", self.n_actions)
+        if self.target not in _TARGETS:
+            raise _param_error("target", f"one of {_TARGETS}", self.target)
+        for name in ("trees_per_action", "n_particles", "n_stages", "window", "min_leaf_samples", "n_sweeps"):
+            v = getattr(self, name)
+            if not _is_int(v) or v < 1:
+                raise _param_error(name, "an int >= 1", v)
+        if self.max_leaves is not None and (not _is_int(self.max_leaves) or self.max_leaves < 1):
+            raise _param_error("max_leaves", "an int >= 1 or None", self.max_leaves)
+        if self.budget is not None and (not _is_real(self.budget) or not np.isfinite(self.budget)
+                                        or self.budget <= 0):
+            raise _param_error("budget", "a finite float > 0 or None", self.budget)
+        if self.max_leaves is None and self.budget is None:
+            raise _param_error("max_leaves", "an int >= 1 when 'budget' is None", self.max_leaves)
+        if not _is_real(self.ranking_weight) or not 0.0 <= self.ranking_weight <= 1.0:
+            raise _param_error("ranking_weight", "a float in [0, 1]", self.ranking_weight)
+        if not _is_real(self.ranking_temperature) or not self.ranking_temperature > 0:
+            raise _param_error("ranking_temperature", "a float > 0", self.ranking_temperature)
+        if self.seed is not None and (not _is_int(self.seed) or self.seed < 0):
+            raise _param_error("seed", "an int >= 0 or None", self.seed)
+        if not _is_int(self.n_jobs) or (self.n_jobs < 1 and self.n_jobs != -1):
+            raise _param_error("n_jobs", "an int >= 1 or -1", self.n_jobs)
+        if self.feature_bounds is not None:
+            fb = self.feature_bounds
+            if not (isinstance(fb, (tuple, list)) and len(fb) == 2):
+                raise _param_error("feature_bounds", "a (low, high) pair or None", fb)
+
+    def _check_structure(self) -> None:
+        fixed = getattr(self, "_structure", None)
+        if fixed is None:
+            return
+        for name in _STRUCTURAL:
+            if getattr(self, name) != fixed[name]:
+                raise ValueError(
+                    f"The '{name}' parameter of QBSPForest cannot change after the first partial_fit "
+                    f"(fitted with {fixed[name]!r}, now {getattr(self, name)!r})."
+                )
+
+    # ------------------------------------------------------------------ input checks
+    def _as_states(self, X, what="states"):
+        arr = np.asarray(X)
+        if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+            raise TypeError(f"{what} must be a numeric (int or float) array. Got dtype {arr.dtype} instead.")
+        return arr.astype(np.float64, copy=False)
+
+    def _validate_batch(self, X, Q):
+        X = self._as_states(X)
+        Q = self._as_states(Q, "q_values")
+        if X.ndim != 2:
+            raise ValueError(f"states must be a 2-D array (n, n_features). Got shape {X.shape} instead.")
+        if Q.ndim != 2:
+            raise ValueError(f"q_values must be a 2-D array (n, n_actions). Got shape {Q.shape} instead.")
+        if X.shape[0] != Q.shape[0]:
+            raise ValueError(
+                f"states and q_values must have the same number of rows. Got {X.shape[0]} and {Q.shape[0]} instead."
+            )
+        if Q.shape[1] != self.n_actions:
+            raise ValueError(
+                f"q_values must have n_actions={self.n_actions} columns. Got {Q.shape[1]} instead."
+            )
+        d = getattr(self, "n_features_in_", None)
+        if d is not None and X.shape[1] != d:
+            raise ValueError(f"states must have {d} features, as in the first batch. Got {X.shape[1]} instead.")
+        if X.shape[1] < 1:
+            raise ValueError("states must have at least 1 feature. Got 0 instead.")
+        if not np.all(np.isfinite(X)):
+            raise ValueError("states must be finite. Got NaN or inf.")
+        if not np.all(np.isfinite(Q)):
+            raise ValueError("q_values must be finite. Got NaN or inf.")
+        return np.ascontiguousarray(X), np.ascontiguousarray(Q)
+
+    def _check_fitted(self):
+        if getattr(self, "flat_", None) is None:
+            raise NotFittedError("This QBSPForest is not fitted yet: call partial_fit with some data first.")
+
+    # ------------------------------------------------------------------ learning
+    def _init_scaling(self, X):
+        d = X.shape[1]
+        q_lo = np.quantile(X, 0.01, axis=0)
+        q_hi = np.quantile(X, 0.99, axis=0)
+        lo = q_lo.copy()
+        hi = q_hi.copy()
+        if self.feature_bounds is not None:
+            b_lo = np.broadcast_to(np.asarray(self.feature_bounds[0], dtype=np.float64), (d,))
+            b_hi = np.broadcast_to(np.asarray(self.feature_bounds[1], dtype=np.float64), (d,))
+            ok = np.isfinite(b_lo) & np.isfinite(b_hi) & (b_hi > b_lo)
+            lo[ok] = b_lo[ok]
+            hi[ok] = b_hi[ok]
+        span = hi - lo
+        narrow = ~(span > 1e-12)
+        if np.any(narrow):
+            full = X.max(axis=0) - X.min(axis=0)
+            span[narrow] = np.where(full[narrow] > 1e-12, full[narrow], 1.0)
+        return lo, span
+
+    def _make_slots(self):
+        m = self.n_actions
+        M = self.trees_per_action
+        slots = []
+        w = 1.0 / M
+        P = self._pairs.shape[0]
+
+        def slot(kind, action, amap):
+            mo = amap.shape[0]
+            return _Slot(kind, action, amap, w, _smc.StoredTree(8, P, mo), np.ones(mo))
+
+        if self.target in ("advantage", "shared"):
+            for _ in range(M):
+                slots.append(slot("value", -1, np.ones((1, m))))
+        for _ in range(M):
+            if self.target == "shared":
+                slots.append(slot("shared", -1, np.eye(m)))
+            else:
+                for a in range(m):
+                    amap = np.zeros((1, m))
+                    amap[0, a] = 1.0
+                    slots.append(slot(self.target, a, amap))
+        return slots
+
+    @staticmethod
+    def _targets(kind, action, Q):
+        if kind == "q":
+            return Q[:, [action]]
+        mean = Q.mean(axis=1, keepdims=True)
+        if kind == "value":
+            return mean
+        A = Q - mean
+        if kind == "advantage":
+            return A[:, [action]]
+        return A  # shared
+
+    def partial_fit(self, states, q_values):
+        """Learn from a batch: extend every tree online, then re-cut the window with Ordered SMC.
+
+        Parameters
+        ----------
+        states : array-like (n, n_features)
+        q_values : array-like (n, n_actions)
+            The teacher's full Q-vector for every state.
+
+        Returns
+        -------
+        self
+
+        Bad input raises before anything changes; an empty batch is a no-op. The update is
+        transactional: if it is interrupted (e.g. Ctrl-C), the forest is as it was before the call.
+        """
+        self._validate_params()
+        self._check_structure()
+        X, Q = self._validate_batch(states, q_values)
+        if X.shape[0] == 0:
+            return self
+        fitted = getattr(self, "flat_", None) is not None
+        if not fitted:
+            entropy = self.seed if self.seed is not None else int(np.random.SeedSequence().entropy)
+            self._entropy = entropy
+            self._lo, self._scale = self._init_scaling(X)
+            d = X.shape[1]
+            self._pairs = (np.array([(i, j) for i in range(d) for j in range(i + 1, d)], dtype=np.int64)
+                           if d >= 2 else np.zeros((1, 2), np.int64))
+            self._slots = self._make_slots()
+            self._window = TransitionBuffer(self.window, d, self.n_actions)
+            self._n_batches = 0
+            slots, window = self._slots, self._window
+        else:
+            slots = [s.copy() for s in self._slots]
+            window = self._window.copy()
+        try:
+            state = self._fit_batch(X, Q, slots, window, first=not fitted)
+        except BaseException:
+            if not fitted:
+                for name in ("_entropy", "_lo", "_scale", "_pairs", "_slots", "_window", "_n_batches"):
+                    self.__dict__.pop(name, None)
+            raise
+        # commit
+        self._slots = slots
+        self._window = window
+        self._n_batches += 1
+        self.budget_ = state["budget"]
+        self.n_features_in_ = X.shape[1]
+        self.n_inserted_ = state["n_inserted"]
+        self._structure = {name: getattr(self, name) for name in _STRUCTURAL}
+        self.flat_ = self._build_flat()
+        return self
+
+    def _seed_key(self, *key):
+        return (self._n_batches,) + tuple(int(k) for k in key)
+
+    def _scale_x(self, X):
+        return np.ascontiguousarray((X - self._lo) / self._scale)
+
+    def _fit_batch(self, X, Q, slots, window, first):
+        from ._kernels.rng import make_state
+
+        entropy = self._entropy
+        window.add(X, Q)
+        Xn = self._scale_x(X)
+        DX = self._scale_x(window.states)
+        DQ = window.q_values
+        N = DX.shape[0]
+        m = self.n_actions
+        pairs = self._pairs
+
+        # contributions of every tree to Q̂ on the window, from the trees as they were (spec §6)
+        contrib = []
+        for s in slots:
+            y = self._targets(s.kind, s.action, DQ)
+            if first:
+                vals = np.broadcast_to(y.mean(axis=0), y.shape)
+            else:
+                vals = s.tree.mu[s.tree.leaves_of(DX, pairs)]
+            contrib.append(s.weight * (vals @ s.amap))
+        total = np.sum(contrib, axis=0)
+
+        max_leaves = self.max_leaves if self.max_leaves is not None else 2 * N + 1
+        if self.budget is not None:
+            budget = float(self.budget)
+        else:
+            budget = _smc.calibrate_budget(
+                DX, pairs, target_leaves=max(1.0, _PRIOR_LEAF_FRACTION * self.max_leaves),
+                max_leaves=self.max_leaves, min_leaf=self.min_leaf_samples,
+                n_replicates=_CALIBRATION_REPLICATES,
+                rng_state=make_state(np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))))
+
+        # online expansion of every stored tree (Alg. 2): the references of this batch's SMC
+        n_inserted = 0
+        for t, s in enumerate(slots):
+            ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, 1 << 22))
+            order = np.random.default_rng(ss).permutation(X.shape[0]).astype(np.int64)
+            n_inserted += s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
+
+        # teacher ranks (average ranks on ties, 1 = best)
+        gt = (DQ[:, None, :] > DQ[:, :, None]).sum(axis=2)
+        eq = (DQ[:, None, :] == DQ[:, :, None]).sum(axis=2) - 1
+        trank = np.ascontiguousarray(1.0 + gt + 0.5 * eq, dtype=np.float64)
+
+        n_jobs = os.cpu_count() if self.n_jobs == -1 else self.n_jobs
+        pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
+        try:
+            for sweep in range(self.n_sweeps):
+                for t, s in enumerate(slots):
+                    if s.kind == "value" and sweep > 0:
+                        continue
+                    y = self._targets(s.kind, s.action, DQ)
+                    y_lo, y_hi = y.min(axis=0), y.max(axis=0)
+                    m0 = 0.5 * (y_lo + y_hi)
+                    tau = (y_hi - y_lo) / (2.0 * _BART_K)
+                    tau2 = np.maximum(tau * tau, 1e-12 * (1.0 + m0 * m0))
+                    sig_hat = self._ols_residual_variance(DX, y)
+                    if first and sweep == 0:
+                        s.sigma2 = sig_hat.copy()
+                    sigma2 = np.maximum(s.sigma2, 1e-12 * (1.0 + tau2))
+                    use_rank = s.kind != "value" and self.ranking_weight > 0 and m > 1
+                    base = np.ascontiguousarray(total - contrib[t])
+                    data = _smc.TreeData(
+                        X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
+                        min_leaf=int(self.min_leaf_samples), max_leaves=int(max_leaves), use_rank=use_rank,
+                        base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank)
+                    winner = _smc.ordered_smc(
+                        data, s.tree, budget=budget, n_particles=self.n_particles, n_stages=self.n_stages,
+                        ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
+                        seed_key=self._seed_key(t, sweep), entropy=entropy, pool=pool)
+                    s.tree = _smc.StoredTree.from_particle(winner, data)
+                    fit = winner.pred + m0
+                    contrib[t] = s.weight * (fit @ s.amap)
+                    total = np.sum(contrib, axis=0)
+                    # σ² Gibbs step (spec §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
+                    ssr = np.sum((y - fit) ** 2, axis=0)
+                    g = np.random.default_rng(np.random.SeedSequence(
+                        entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
+                    shape = _SIGMA_SHAPE + 0.5 * N
+                    rate = _SIGMA_B0_FACTOR * sig_hat + 0.5 * ssr
+                    s.sigma2 = rate / g.gamma(shape, 1.0, size=rate.shape)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+        return {"budget": budget, "n_inserted": n_inserted}
+
+    @staticmethod
+    def _ols_residual_variance(X, y):
+        """σ̂²: residual variance of an OLS fit of y on [1, x] (BART / BSP-forest default)."""
+        N = X.shape[0]
+        A = np.hstack([np.ones((N, 1)), X])
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        res = y - A @ coef
+        dof = max(N - A.shape[1], 1)
+        var = np.sum(res * res, axis=0) / dof
+        floor = 1e-6 * np.var(y, axis=0) + 1e-12
+        return np.maximum(var, floor)
+
+    # ------------------------------------------------------------------ the frozen view
+    def _build_flat(self) -> FlatForest:
+        m = self.n_actions
+        lo, scale = self._lo, self._scale
+        pairs = self._pairs
+        offsets = [0]
+        cols = {k: [] for k in ("left", "f1", "f2", "w1", "w2", "b", "value", "n_samples", "sse")}
+        kinds, actions = [], []
+        for s in self._slots:
+            t = s.tree
+            # breadth-first relabelling so that every node's children sit side by side (right = left + 1)
+            order = [0]
+            new_id = {0: 0}
+            i = 0
+            while i < len(order):
+                k = order[i]
+                if t.left[k] >= 0:
+                    for c in (int(t.left[k]), int(t.right[k])):
+                        new_id[c] = len(order)
+                        order.append(c)
+                i += 1
+            order = np.array(order, dtype=np.int64)
+            left = np.array([new_id[int(t.left[k])] if t.left[k] >= 0 else -1 for k in order], dtype=np.int32)
+            pr = np.where(t.pair[order] >= 0, t.pair[order], 0)
+            f1 = pairs[pr, 0]
+            f2 = pairs[pr, 1]
+            internal = left >= 0
+            c = np.where(internal, t.cc[order], 0.0)
+            sn = np.where(internal, t.ss[order], 0.0)
+            u = np.where(internal, t.uu[order], 0.0)
+            # raw-unit form of c x'_1 + s x'_2 < u with x' = (x - lo) / scale   (spec §1.5)
+            w1 = c / scale[f1]
+            w2 = sn / scale[f2]
+            b = u + c * lo[f1] / scale[f1] + sn * lo[f2] / scale[f2]
+            if pairs[0, 0] == pairs[0, 1]:  # d = 1: both coefficients act on the same feature
+                w1, w2 = w1 + w2, np.zeros_like(w2)
+            cols["left"].append(left + offsets[-1] * internal)
+            cols["f1"].append(f1)
+            cols["f2"].append(f2)
+            cols["w1"].append(w1)
+            cols["w2"].append(w2)
+            cols["b"].append(b)
+            cols["value"].append(s.weight * (t.mu[order] @ s.amap))
+            cols["n_samples"].append(t.cnt[order])
+            cols["sse"].append(t.sse[order])
+            offsets.append(offsets[-1] + len(order))
+            kinds.append(s.kind)
+            actions.append(s.action)
+        cat = {k: np.concatenate(v) for k, v in cols.items()}
+        cat["left"] = np.where(cat["left"] >= 0, cat["left"], -1)
+        return FlatForest(
+            n_features=int(self.n_features_in_ if hasattr(self, "n_features_in_") else lo.shape[0]),
+            n_actions=m, tree_offset=np.array(offsets), left=cat["left"], f1=cat["f1"], f2=cat["f2"],
+            w1=cat["w1"], w2=cat["w2"], b=cat["b"], value=cat["value"], bias=np.zeros(m),
+            n_samples=cat["n_samples"], sse=cat["sse"], lo=lo, scale=scale, tree_kind=tuple(kinds),
+            tree_action=np.array(actions))
+
+    def flat(self) -> FlatForest:
+        """The frozen, raw-unit view of the forest (what export, verification and deployment read)."""
+        self._check_fitted()
+        return self.flat_
+
+    # ------------------------------------------------------------------ prediction
+    def predict(self, states):
+        """Q-value estimates, shape (n, n_actions); a single state (n_features,) gives (n_actions,)."""
+        self._check_fitted()
+        return self.flat_.predict(self._as_states(states), n_jobs=1 if self.n_jobs == 1 else -1)
+
+    def act(self, states):
+        """Greedy actions (argmax of ``predict``, ties to the lowest index); a single state gives an int."""
+        self._check_fitted()
+        return self.flat_.act(self._as_states(states), n_jobs=1 if self.n_jobs == 1 else -1)
+
+    @property
+    def n_leaves(self) -> np.ndarray:
+        """Leaves of the tree(s) regressing each action, shape (n_actions,) (mean over trees_per_action).
+
+        For ``target="shared"`` every action reports the shared trees' count. The value trees of the
+        advantage / shared targets are not included (they never change ``act``); see ``n_leaves_total``.
+        """
+        self._check_fitted()
+        m = self.n_actions
+        per_action = np.zeros(m)
+        count = np.zeros(m)
+        for s in self._slots:
+            if s.kind == "value":
+                continue
+            acts = range(m) if s.kind == "shared" else [s.action]
+            for a in acts:
+                per_action[a] += s.tree.n_leaves
+                count[a] += 1
+        return per_action / np.maximum(count, 1)
+
+    @property
+    def n_leaves_total(self) -> int:
+        """Leaves summed over every tree of the forest (value trees included)."""
+        self._check_fitted()
+        return int(sum(s.tree.n_leaves for s in self._slots))
+
+    @property
+    def n_batches_(self) -> int:
+        self._check_fitted()
+        return self._n_batches
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path) -> None:
+        """Write the forest (parameters, window, trees) to ``path``: a zip of NumPy arrays plus JSON
+        metadata, no pickle, written atomically (a temporary file renamed into place)."""
+        self._check_fitted()
+        meta = {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "params": self.get_params(),
+            "entropy": str(self._entropy),
+            "n_batches": self._n_batches,
+            "n_features": int(self.n_features_in_),
+            "budget": float(self.budget_),
+            "n_inserted": int(self.n_inserted_),
+            "slots": [{"kind": s.kind, "action": int(s.action), "weight": float(s.weight)} for s in self._slots],
+        }
+        arrays = {
+            "lo": self._lo, "scale": self._scale, "pairs": self._pairs,
+            "window_states": self._window.states, "window_q": self._window.q_values,
+            "window_seen": np.array([self._window.n_seen], np.int64),
+        }
+        for i, s in enumerate(self._slots):
+            arrays[f"slot{i}/amap"] = s.amap
+            arrays[f"slot{i}/sigma2"] = s.sigma2
+            arrays.update(s.tree.to_arrays(f"slot{i}/"))
+        path = os.fspath(path)
+        directory = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(prefix=".qbsp-", suffix=".tmp", dir=directory)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, __meta__=np.array(json.dumps(meta)), **arrays)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path) -> "QBSPForest":
+        """Read a forest written by :meth:`save`. Corrupted, truncated or newer files raise ValueError."""
+        path = os.fspath(path)
+        try:
+            with open(path, "rb") as fh:
+                raw = fh.read()
+            with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
+            if isinstance(exc, FileNotFoundError):
+                raise
+            raise ValueError(f"{path} is not a readable qbsp-rl forest file ({type(exc).__name__}: {exc}).") from exc
+        try:
+            meta = json.loads(str(arrays.pop("__meta__")))
+        except (KeyError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path} is not a qbsp-rl forest file: its metadata is missing or unreadable.") from exc
+        if meta.get("format") != FORMAT_NAME:
+            raise ValueError(f"{path} is not a qbsp-rl forest file (format {meta.get('format')!r}).")
+        version = meta.get("version")
+        if not isinstance(version, int) or version > FORMAT_VERSION:
+            raise ValueError(
+                f"{path} was written by a newer qbsp-rl (format version {version}); this version reads "
+                f"format versions <= {FORMAT_VERSION}. Upgrade qbsp-rl to load it."
+            )
+        try:
+            params = dict(meta["params"])
+            fb = params.get("feature_bounds")
+            if fb is not None:
+                params["feature_bounds"] = (np.asarray(fb[0]), np.asarray(fb[1]))
+            n_actions = params.pop("n_actions")
+            forest = cls(n_actions, **params)
+            forest._entropy = int(meta["entropy"])
+            forest._n_batches = int(meta["n_batches"])
+            forest._lo = np.asarray(arrays["lo"], np.float64)
+            forest._scale = np.asarray(arrays["scale"], np.float64)
+            forest._pairs = np.asarray(arrays["pairs"], np.int64)
+            d = int(meta["n_features"])
+            win = TransitionBuffer(int(params["window"]), d, int(n_actions))
+            win.add(arrays["window_states"], arrays["window_q"])
+            win.n_seen = int(arrays["window_seen"][0])
+            forest._window = win
+            slots = []
+            for i, sm in enumerate(meta["slots"]):
+                slots.append(_Slot(sm["kind"], int(sm["action"]), np.asarray(arrays[f"slot{i}/amap"], np.float64),
+                                   float(sm["weight"]), _smc.StoredTree.from_arrays(arrays, f"slot{i}/"),
+                                   np.asarray(arrays[f"slot{i}/sigma2"], np.float64)))
+            forest._slots = slots
+            forest.budget_ = float(meta["budget"])
+            forest.n_inserted_ = int(meta.get("n_inserted", 0))
+            forest.n_features_in_ = d
+            forest._structure = {name: getattr(forest, name) for name in _STRUCTURAL}
+            forest.flat_ = forest._build_flat()
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise ValueError(f"{path} is not a valid qbsp-rl forest file: {type(exc).__name__}: {exc}.") from exc
+        return forest
+
+    def __repr__(self) -> str:
+        fitted = getattr(self, "flat_", None) is not None
+        extra = f", fitted on {self._window.n_seen} rows" if fitted else ""
+        return f"QBSPForest(n_actions={self.n_actions}, target={self.target!r}, max_leaves={self.max_leaves}{extra})"
