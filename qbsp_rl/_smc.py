@@ -34,7 +34,7 @@ class TreeData:
     min_leaf: int
     max_leaves: int
     use_rank: bool
-    base: np.ndarray     # (N, m) other trees' contribution to Q̂ on the window
+    base: np.ndarray     # (N, m) other trees' contribution to Q̂ on the window, plus this tree's m0 mapped
     amapw: np.ndarray    # (mo, m) weighted map from this tree's outputs to actions
     trank: np.ndarray    # (N, m) teacher ranks
 

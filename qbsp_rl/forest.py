@@ -421,7 +421,8 @@ class QBSPForest:
                         s.sigma2 = sig_hat.copy()
                     sigma2 = np.maximum(s.sigma2, 1e-12 * (1.0 + tau2))
                     use_rank = s.kind != "value" and self.ranking_weight > 0 and m > 1
-                    base = np.ascontiguousarray(total - contrib[t])
+                    # particles predict y - m0 (shifted units): their m0 goes into the base
+                    base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
                     data = _smc.TreeData(
                         X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
                         min_leaf=int(self.min_leaf_samples), max_leaves=int(max_leaves), use_rank=use_rank,

@@ -310,3 +310,12 @@ def sample_exterior_cut(vx, vy, h, x, y, rng):
     if phi > 0.0 and phi <= _PI:
         return phi, c, s, u, total
     return phi - _PI, -c, -s, -u, total
+
+
+@njit(cache=True, nogil=True)
+def sample_theta_many(vx, vy, h, rng, n):
+    """n independent draws of :func:`sample_theta` (for studying the sampler)."""
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = sample_theta(vx, vy, h, rng)
+    return out

@@ -1,0 +1,244 @@
+"""QBSPForest: learning, invariants, validation, persistence and determinism."""
+import os
+
+import numpy as np
+import pytest
+
+from qbsp_rl import NotFittedError, QBSPForest
+from qbsp_rl import _smc
+from qbsp_rl._kernels.rng import make_state
+
+SMALL = dict(max_leaves=12, n_particles=4, n_stages=3, window=600)
+
+
+def toy(n, seed=0, d=3):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, size=(n, d))
+    V = 2.0 + X[:, 0] - X[:, 1] ** 2
+    A = 0.3 * np.sign(X[:, 0] + 0.5 * X[:, 1])
+    Q = np.stack([V + A, V - A], axis=1)
+    return X, Q
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    X, Q = toy(1200)
+    f = QBSPForest(2, seed=1, **SMALL)
+    f.partial_fit(X[:600], Q[:600]).partial_fit(X[600:], Q[600:])
+    return f, X, Q
+
+
+def _state(f):
+    fl = f.flat()
+    return (fl.left.copy(), fl.w1.copy(), fl.b.copy(), fl.value.copy(), f._window.states.copy(),
+            f._n_batches, f.budget_)
+
+
+def _same(a, b):
+    return all(np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("target", ["advantage", "q", "shared"])
+def test_learns_and_plays_the_teacher(target):
+    X, Q = toy(1200, seed=2)
+    f = QBSPForest(2, target=target, seed=0, **SMALL)
+    f.partial_fit(X[:600], Q[:600]).partial_fit(X[600:], Q[600:])
+    Xt, Qt = toy(1000, seed=3)
+    P = f.predict(Xt)
+    rmse = np.sqrt(np.mean((P - Qt) ** 2))
+    assert rmse < 0.75 * Qt.std()  # a constant predictor scores 1.0 * std
+    assert np.mean(P.argmax(1) == Qt.argmax(1)) > 0.8
+    assert np.all(f.n_leaves <= SMALL["max_leaves"])
+    # predictions stay inside the range of the targets seen (posterior means shrink to mid-range)
+    assert P.min() >= Q.min() - 1e-9 and P.max() <= Q.max() + 1e-9
+
+
+def test_shapes_single_state_and_ties(fitted):
+    f, X, _ = fitted
+    assert f.predict(X[0]).shape == (2,)
+    assert isinstance(f.act(X[0]), int)
+    assert f.act(X[:7]).shape == (7,)
+    assert np.array_equal(f.act(X), np.argmax(f.predict(X), axis=1))
+    assert f.n_leaves.shape == (2,) and f.n_leaves_total >= f.n_leaves.sum()
+
+
+def test_flat_view_matches_stored_trees(fitted):
+    """Prediction through the raw-unit flat view equals routing the scaled states through the trees."""
+    f, X, _ = fitted
+    Xs = (X - f._lo) / f._scale
+    manual = np.zeros((len(X), 2))
+    for s in f._slots:
+        leaves = s.tree.leaves_of(np.ascontiguousarray(Xs), f._pairs)
+        manual += s.weight * (s.tree.mu[leaves] @ s.amap)
+    np.testing.assert_allclose(f.predict(X), manual, rtol=0, atol=1e-9)
+
+
+def test_window_is_bounded_and_batch_window_reproduces_clearing():
+    X, Q = toy(900)
+    f = QBSPForest(2, seed=0, **{**SMALL, "window": 300})
+    for i in range(3):
+        f.partial_fit(X[300 * i:300 * (i + 1)], Q[300 * i:300 * (i + 1)])
+        assert len(f._window) == 300
+        np.testing.assert_array_equal(f._window.states, X[300 * i:300 * (i + 1)])
+
+
+@pytest.mark.parametrize("bad,exc,match", [
+    (lambda X, Q: (X.copy().__setitem__((0, 0), np.nan) or X, Q), ValueError, "states must be finite"),
+    (lambda X, Q: (X, np.where(np.arange(Q.size).reshape(Q.shape) == 3, np.inf, Q)), ValueError,
+     "q_values must be finite"),
+    (lambda X, Q: (X[:, :2], Q), ValueError, "must have 3 features"),
+    (lambda X, Q: (X[None], Q), ValueError, "2-D array"),
+    (lambda X, Q: (X, Q[:, :1]), ValueError, "n_actions=2 columns"),
+    (lambda X, Q: (X[:-1], Q), ValueError, "same number of rows"),
+    (lambda X, Q: (X.astype(str), Q), TypeError, "numeric"),
+])
+def test_bad_batches_raise_and_change_nothing(fitted, bad, exc, match):
+    f, X, Q = fitted
+    before = _state(f)
+    Xb, Qb = X[:50].copy(), Q[:50].copy()
+    if "finite" in match and "states" in match:
+        Xb[0, 0] = np.nan
+        args = (Xb, Qb)
+    else:
+        args = bad(Xb, Qb)
+    with pytest.raises(exc, match=match):
+        f.partial_fit(*args)
+    assert _same(before, _state(f))
+
+
+def test_empty_batch_is_a_noop(fitted):
+    f, _, _ = fitted
+    before = _state(f)
+    f.partial_fit(np.empty((0, 3)), np.empty((0, 2)))
+    assert _same(before, _state(f))
+
+
+@pytest.mark.parametrize("kw,match", [
+    ({"n_particles": 0}, r"The 'n_particles' parameter of QBSPForest must be an int >= 1. Got 0 instead."),
+    ({"target": "value"}, r"The 'target' parameter of QBSPForest must be one of"),
+    ({"ranking_weight": 1.5}, r"The 'ranking_weight' parameter of QBSPForest must be a float in \[0, 1\]"),
+    ({"max_leaves": None}, r"The 'max_leaves' parameter of QBSPForest must be an int >= 1 when 'budget' is None"),
+    ({"budget": -1.0}, r"The 'budget' parameter of QBSPForest must be a finite float > 0"),
+    ({"window": 2.5}, r"The 'window' parameter of QBSPForest must be an int >= 1"),
+])
+def test_invalid_parameters_one_message_form(kw, match):
+    X, Q = toy(50)
+    with pytest.raises(ValueError, match=match):
+        QBSPForest(2, **{**SMALL, **kw}).partial_fit(X, Q)
+
+
+def test_structural_parameters_are_frozen_after_fit():
+    X, Q = toy(200)
+    f = QBSPForest(2, seed=0, **SMALL).partial_fit(X, Q)
+    f.target = "q"
+    with pytest.raises(ValueError, match="'target' parameter of QBSPForest cannot change"):
+        f.partial_fit(X, Q)
+
+
+def test_not_fitted():
+    f = QBSPForest(2)
+    with pytest.raises(NotFittedError, match="not fitted"):
+        f.predict(np.zeros(3))
+    with pytest.raises(NotFittedError):
+        f.flat()
+
+
+def test_same_seed_same_forest_whatever_n_jobs():
+    X, Q = toy(800, seed=5)
+    runs = []
+    for n_jobs in (1, 2, 1):
+        f = QBSPForest(2, seed=11, n_jobs=n_jobs, **SMALL)
+        f.partial_fit(X[:400], Q[:400]).partial_fit(X[400:], Q[400:])
+        runs.append(f.predict(X))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])
+    other = QBSPForest(2, seed=12, **SMALL).partial_fit(X[:400], Q[:400]).partial_fit(X[400:], Q[400:])
+    assert not np.array_equal(other.predict(X), runs[0])
+
+
+def test_save_load_roundtrip_and_identical_continuation(tmp_path, fitted):
+    f, X, Q = fitted
+    path = tmp_path / "forest.qbsp"
+    f.save(path)
+    g = QBSPForest.load(path)
+    np.testing.assert_array_equal(f.predict(X), g.predict(X))
+    assert g.get_params() == f.get_params()
+    X2, Q2 = toy(300, seed=9)
+    f2 = QBSPForest.load(path)  # a fresh copy of f, so the fixture stays untouched
+    f2.partial_fit(X2, Q2)
+    g.partial_fit(X2, Q2)
+    np.testing.assert_array_equal(f2.predict(X), g.predict(X))
+    assert not any(p.name.startswith(".qbsp-") for p in tmp_path.iterdir())  # no temp file left
+
+
+def test_load_rejects_corrupted_truncated_newer(tmp_path, fitted):
+    import json
+    import zipfile
+
+    f, _, _ = fitted
+    good = tmp_path / "f.qbsp"
+    f.save(good)
+    raw = good.read_bytes()
+    (tmp_path / "trunc.qbsp").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="not a readable qbsp-rl forest file"):
+        QBSPForest.load(tmp_path / "trunc.qbsp")
+    (tmp_path / "junk.qbsp").write_bytes(b"not a zip at all")
+    with pytest.raises(ValueError, match="not a readable qbsp-rl forest file"):
+        QBSPForest.load(tmp_path / "junk.qbsp")
+    # a file from a newer format version
+    with np.load(good, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["__meta__"]))
+    meta["version"] = 99
+    arrays["__meta__"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "newer.npz", **arrays)
+    with pytest.raises(ValueError, match="newer qbsp-rl"):
+        QBSPForest.load(tmp_path / "newer.npz")
+    # a zip without our metadata
+    with zipfile.ZipFile(tmp_path / "other.zip", "w") as z:
+        z.writestr("x.txt", "hello")
+    with pytest.raises(ValueError, match="qbsp-rl forest file"):
+        QBSPForest.load(tmp_path / "other.zip")
+
+
+def _tree_data(X, y, ranking, base=None, trank=None):
+    N = X.shape[0]
+    m = 2
+    return _smc.TreeData(
+        X=X, Y=np.ascontiguousarray(y[:, None] - y.mean()), pairs=np.array([(0, 1), (0, 2), (1, 2)], np.int64),
+        m0=np.array([y.mean()]), tau2=np.array([np.var(y)]), sigma2=np.array([0.05]), min_leaf=6, max_leaves=40,
+        use_rank=ranking, base=np.zeros((N, m)) if base is None else base,
+        amapw=np.array([[1.0, 0.0]]), trank=np.ones((N, m)) if trank is None else trank)
+
+
+def test_smc_without_ranking_beats_prior_trees_in_marginal_likelihood():
+    X, Q = toy(600, seed=4)
+    Xs = np.ascontiguousarray((X + 1) / 2)
+    data = _tree_data(Xs, Q[:, 0], ranking=False)
+    budget = 1.0
+    prior = []
+    for s in range(20):
+        p = _smc.Particle.root(data, 16)
+        p.grow(data, budget, make_state(np.random.SeedSequence(s)))
+        prior.append(p.loglik)
+    smc = [_smc.ordered_smc(data, None, budget=budget, n_particles=10, n_stages=5, ranking_weight=0.0,
+                            eta=1.0, seed_key=(s,), entropy=7).loglik for s in range(5)]
+    assert np.mean(smc) > np.percentile(prior, 90)
+
+
+def test_two_action_ranking_loss_is_the_disagreement_rate():
+    X, Q = toy(500, seed=6)
+    Xs = np.ascontiguousarray((X + 1) / 2)
+    base = np.zeros((500, 2))
+    base[:, 1] = Q[:, 1] + np.random.default_rng(0).normal(scale=0.4, size=500)
+    gt = (Q[:, None, :] > Q[:, :, None]).sum(2)
+    trank = 1.0 + gt
+    base[:, 0] = Q[:, 0].mean()  # the tree predicts targets shifted by m0; its m0 sits in the base
+    data = _tree_data(Xs, Q[:, 0], ranking=True, base=base, trank=trank)
+    p = _smc.Particle.root(data, 16)
+    p.grow(data, 1.0, make_state(np.random.SeedSequence(0)))
+    qhat = base.copy()
+    qhat[:, 0] = p.pred[:, 0] + data.m0[0]
+    disagree = np.mean(np.argmax(qhat, 1) != np.argmax(Q, 1))
+    assert p.rank_sum / (500 * 2) == pytest.approx(disagree, abs=1e-12)
+    assert 0.0 < disagree < 1.0

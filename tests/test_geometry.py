@@ -1,0 +1,110 @@
+"""Geometry kernels against plain NumPy / SciPy oracles, and the exact samplers in law."""
+import numpy as np
+import pytest
+from scipy import stats
+from scipy.spatial import ConvexHull
+
+from qbsp_rl import process
+from qbsp_rl._kernels import geometry as geo
+from qbsp_rl._kernels.rng import make_state
+
+
+def _random_points(seed, n):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(n, 2)) * rng.uniform(0.1, 3.0, size=2)
+
+
+@pytest.mark.parametrize("seed,n", [(0, 3), (1, 10), (2, 17), (3, 200), (4, 3000)])
+def test_hull_matches_scipy(seed, n):
+    pts = _random_points(seed, n)
+    hull = process.convex_hull(pts)
+    ref = ConvexHull(pts)
+    assert len(hull) == len(ref.vertices)
+    assert {tuple(v) for v in hull} == {tuple(pts[i]) for i in ref.vertices}
+    # counter-clockwise: positive signed area
+    x, y = hull[:, 0], hull[:, 1]
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0
+    assert process.perimeter(hull) == pytest.approx(ref.area, rel=1e-12)  # 2-D "area" is the perimeter
+
+
+def test_hull_degenerate_cases():
+    assert process.convex_hull(np.array([[1.0, 2.0]] * 5)).shape == (1, 2)
+    seg = process.convex_hull(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.5, 0.5], [2.0, 2.0]]))
+    assert {tuple(v) for v in seg} == {(0.0, 0.0), (2.0, 2.0)}
+    assert process.perimeter(seg) == pytest.approx(2 * np.hypot(2, 2))
+    assert process.perimeter(process.convex_hull(np.array([[3.0, 3.0]]))) == 0.0
+    # collinear points on the boundary of a square are dropped
+    sq = np.array([[0, 0], [0.5, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], dtype=float)
+    assert len(process.convex_hull(sq)) == 4
+
+
+def test_width_matches_bruteforce_and_cauchy():
+    pts = _random_points(5, 40)
+    hull = process.convex_hull(pts)
+    for theta in np.linspace(0.01, np.pi, 13):
+        e = np.array([np.cos(theta), np.sin(theta)])
+        proj = pts @ e
+        assert process.width(hull, theta) == pytest.approx(proj.max() - proj.min(), rel=1e-12)
+    # Cauchy-Crofton: the integral of l(θ) over (0, π] is the perimeter
+    grid = np.linspace(0.0, np.pi, 20001)
+    widths = np.array([process.width(hull, t) for t in grid])
+    assert np.trapezoid(widths, grid) == pytest.approx(process.perimeter(hull), rel=1e-6)
+
+
+def test_theta_sampler_goodness_of_fit():
+    hull = process.convex_hull(_random_points(6, 30))
+    draws = process.sample_theta(hull, 123, size=60000)
+    assert draws.min() > 0.0 and draws.max() <= np.pi
+    edges = np.linspace(0.0, np.pi, 41)
+    counts, _ = np.histogram(draws, edges)
+    fine = np.linspace(0.0, np.pi, 40 * 200 + 1)
+    dens = np.array([process.width(hull, t) for t in fine])
+    mass = np.array([np.trapezoid(dens[i * 200:(i + 1) * 200 + 1], fine[i * 200:(i + 1) * 200 + 1])
+                     for i in range(40)])
+    expected = mass / mass.sum() * draws.size
+    assert stats.chisquare(counts, expected).pvalue > 1e-3
+    # and a uniform θ would be rejected by the same test (the test has power)
+    uniform = np.full(40, draws.size / 40)
+    assert stats.chisquare(counts, uniform).pvalue < 1e-6
+
+
+def test_cut_offset_uniform_on_projection():
+    hull = process.convex_hull(_random_points(7, 25))
+    rng = np.random.default_rng(0)
+    rel = []
+    for _ in range(3000):
+        theta, u = process.sample_cut(hull, rng)
+        proj = hull @ np.array([np.cos(theta), np.sin(theta)])
+        assert proj.min() < u <= proj.max()
+        rel.append((u - proj.min()) / (proj.max() - proj.min()))
+    assert stats.kstest(rel, "uniform").pvalue > 1e-3
+
+
+def test_sample_cut_rejects_bad_input():
+    with pytest.raises(ValueError, match="positive perimeter"):
+        process.sample_cut(np.array([[1.0, 1.0]]), 0)
+    with pytest.raises(ValueError, match=r"\(h, 2\)"):
+        process.sample_cut(np.zeros((3, 3)), 0)
+    with pytest.raises(TypeError, match="Generator or an int seed"):
+        process.sample_cut(np.eye(2), "seed")
+
+
+@pytest.mark.parametrize("h_points", [1, 2, 30])
+def test_exterior_cut_weights_equal_perimeter_increase(h_points):
+    pts = _random_points(8, h_points) if h_points > 2 else np.array([[0.0, 0.0], [1.0, 0.3]])[:h_points]
+    hull = process.convex_hull(pts)
+    vx, vy, h = np.ascontiguousarray(hull[:, 0]), np.ascontiguousarray(hull[:, 1]), len(hull)
+    x, y = 4.0, -2.5
+    grown = process.convex_hull(np.vstack([hull, [[x, y]]]))
+    dpe = process.perimeter(grown) - (process.perimeter(hull) if h > 1 else 0.0)
+    cap = 2 * h + 2
+    n = geo.exterior_pieces(vx, vy, h, x, y, np.empty(cap, np.int64), np.empty(cap), np.empty(cap), w := np.empty(cap))
+    assert w[:n].sum() == pytest.approx(dpe, rel=1e-9)
+    # every sampled line separates the new point from the old hull
+    st = make_state(np.random.SeedSequence(3))
+    for _ in range(500):
+        theta, c, s, u, total = geo.sample_exterior_cut(vx, vy, h, x, y, st)
+        assert 0 < theta <= np.pi
+        side_pt = c * x + s * y < u
+        side_hull = c * vx + s * vy < u
+        assert np.all(side_hull != side_pt)

@@ -1,0 +1,97 @@
+"""The BSP process in law (spec §1.8, Appendix A) and the online expansion's equality in law."""
+import numpy as np
+import pytest
+
+from qbsp_rl import process
+
+
+@pytest.fixture(scope="module")
+def dense_square():
+    return np.random.default_rng(0).uniform(size=(3000, 2))
+
+
+@pytest.mark.parametrize("budget", [0.5, 1.0])
+def test_mean_leaf_count_matches_stit_identity(dense_square, budget):
+    """E[#leaves(B)] = 1 + B·PE + πB²·Area on the unit square (PE = 4, Area = 1)."""
+    expected = 1 + 4 * budget + np.pi * budget**2
+    counts = np.array([process.sample_partition(dense_square, budget, seed=s).max() + 1 for s in range(300)])
+    se = counts.std(ddof=1) / np.sqrt(counts.size)
+    # hulls of 3000 uniform points lose O(n^{-1/2}) of the square; allow that plus 4 standard errors
+    assert abs(counts.mean() - expected) < 4 * se + 0.02 * expected, (counts.mean(), expected, se)
+
+
+def test_leaf_count_grows_with_budget(dense_square):
+    small = np.mean([process.sample_partition(dense_square, 0.3, seed=s).max() + 1 for s in range(100)])
+    large = np.mean([process.sample_partition(dense_square, 1.5, seed=s).max() + 1 for s in range(100)])
+    assert large > small + 3
+
+
+def test_min_leaf_samples_stops_small_leaves():
+    X = np.random.default_rng(1).uniform(size=(60, 3))
+    for s in range(30):
+        labels = process.sample_partition(X, 50.0, seed=s, min_leaf_samples=10)
+        sizes = np.bincount(labels)
+        # every cut was of a leaf with >= 10 points; with a huge budget every leaf ends below 10
+        assert sizes.max() < 10 and len(sizes) >= 6
+
+
+def _co_membership(labels_list):
+    L = np.array(labels_list)
+    n = L.shape[1]
+    return np.array([[np.mean(L[:, i] == L[:, j]) for j in range(n)] for i in range(n)])
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_online_expansion_equals_batch_in_law(d):
+    """Batch growth on n points vs growth on n-1 then ExtendBSP of the last (spec App. A)."""
+    rng = np.random.default_rng(2)
+    n = 8
+    X = rng.uniform(size=(n, d))
+    X[-1] = 1.4  # outside the hull of the others, so the expansion must insert cuts above nodes
+    budget = 1.5 if d == 2 else 1.0
+    reps = 3000
+    batch, online = [], []
+    for s in range(reps):
+        batch.append(process.sample_tree(X, budget, seed=s).apply(X))
+        tree = process.sample_tree(X[:-1], budget, seed=reps + s)
+        online.append(tree.extend(X[-1:], seed=2 * reps + s).apply(X))
+    groups_b = np.array([len(np.unique(r)) for r in batch])
+    groups_o = np.array([len(np.unique(r)) for r in online])
+    se = np.sqrt(groups_b.var() / reps + groups_o.var() / reps)
+    assert abs(groups_b.mean() - groups_o.mean()) < 4 * se
+    cb, co = _co_membership(batch), _co_membership(online)
+    # each co-membership probability agrees within ~4 standard errors of a difference of proportions
+    assert np.max(np.abs(cb - co)) < 4 * np.sqrt(0.5 / reps) + 1e-9
+    # and the test has power: ignoring the new point (no insertion ever) is detectably different
+    frozen = [process.sample_tree(X[:-1], budget, seed=s).apply(X) for s in range(reps)]
+    cf = _co_membership(frozen)
+    assert np.max(np.abs(cb[-1] - cf[-1])) > 4 * np.sqrt(0.5 / reps)
+
+
+def test_partition_invariants():
+    X = np.random.default_rng(3).normal(size=(500, 4))
+    tree = process.sample_tree(X, 0.6, seed=4)
+    leaves = tree.apply(X)
+    t = tree._tree
+    nn = t.n_nodes
+    assert set(np.unique(leaves)) <= set(np.flatnonzero(t.left[:nn] < 0))
+    for k in range(nn):
+        if t.left[k] >= 0:
+            # counts add up, and the cut passes through the node's hull of its pair
+            assert t.cnt[k] == t.cnt[t.left[k]] + t.cnt[t.right[k]]
+            assert t.cnt[t.left[k]] > 0 and t.cnt[t.right[k]] > 0
+            p = t.pair[k]
+            off, h = t.hoff[k, p], t.hlen[k, p]
+            proj = t.cc[k] * t.poolx[off:off + h] + t.ss[k] * t.pooly[off:off + h]
+            assert proj.min() < t.uu[k] <= proj.max()
+            assert t.tsplit[k] < t.tsplit[t.left[k]] or t.left[t.left[k]] < 0
+    assert sum(t.cnt[k] for k in range(nn) if t.left[k] < 0) == len(X)
+
+
+def test_sample_partition_rejects_bad_input():
+    with pytest.raises(ValueError, match="budget must be a finite float > 0"):
+        process.sample_partition(np.zeros((3, 2)), 0.0, seed=0)
+    with pytest.raises(ValueError, match="2-D array"):
+        process.sample_partition(np.zeros(3), 1.0, seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        process.sample_partition(np.array([[np.nan, 0.0]]), 1.0, seed=0)
