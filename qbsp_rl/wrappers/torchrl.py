@@ -628,8 +628,8 @@ class QBSPRecorder(Transform):
 
     def _check_batched_worker_compat(self) -> None:
         raise RuntimeError(
-            "QBSPRecorder cannot live inside a SerialEnv/ParallelEnv worker: workers do not see the policy's "
-            "action_value and their copy of the forest stays in the worker. Put it on the outer env: "
+            "QBSPRecorder cannot live inside a SerialEnv/ParallelEnv worker: ParallelEnv workers do not see the "
+            "policy's action_value, and each worker's recorder would train its own forest. Put it on the outer env: "
             "TransformedEnv(ParallelEnv(n, make_env), QBSPRecorder(...))."
         )
 
