@@ -1,0 +1,380 @@
+"""Teachers: anything that maps a batch of states to a full Q-vector per state.
+
+The distillation loop only ever asks a teacher one question, ``q_values(states) -> (n, m)``.
+:class:`Teacher` is that protocol; the adapters below answer it for the usual sources of Q-values:
+
+* :class:`SB3Teacher` -- a Stable-Baselines3 ``DQN`` (and anything exposing SB3's ``q_net``, or the
+  ``quantile_net`` of sb3-contrib's ``QRDQN``, whose Q-value is the mean over quantiles);
+* :class:`TorchTeacher` -- a plain ``torch.nn.Module`` that returns ``(n, m)`` Q-values;
+* :class:`CallableTeacher` -- any Python function of a ``(n, d)`` NumPy array;
+* ``TorchRLTeacher`` -- a TorchRL Q-value actor (lives in :mod:`qbsp_rl.wrappers.torchrl`, re-exported
+  here lazily).
+
+:func:`as_teacher` wraps whatever it is given in the right adapter; every public entry point of qbsp-rl
+(``distill``, ``evaluate``, ``RecordTeacher``) calls it, so users can pass an SB3 model directly.
+
+Convention on observations. States given to a teacher, stored in buffers and learned by the forest are
+the *raw* observations the environment emits, flattened to ``(n, d)``. If an SB3 model was trained
+behind ``VecNormalize``, :class:`SB3Teacher` normalises the raw states itself with the (current)
+running statistics before calling the network. The forest therefore learns thresholds in the
+environment's own units, and is evaluated on an un-normalised environment.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any, Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+# TorchRLTeacher is also importable from here (lazily, see __getattr__) but stays out of __all__ so that
+# ``from qbsp_rl.teachers import *`` never needs TorchRL.
+__all__ = ["Teacher", "SB3Teacher", "TorchTeacher", "CallableTeacher", "as_teacher"]
+
+
+@runtime_checkable
+class Teacher(Protocol):
+    """What a teacher must provide.
+
+    Attributes
+    ----------
+    n_actions : int
+        Number of discrete actions ``m``.
+    observation_space : gymnasium.spaces.Space or None
+        The space of the raw observations the teacher expects, when known.
+
+    Methods
+    -------
+    q_values(states) -> numpy.ndarray
+        Q-vectors of shape ``(n, m)`` (float64) for states of shape ``(n, d)``.
+    """
+
+    n_actions: int
+    observation_space: Any
+
+    def q_values(self, states) -> np.ndarray:  # pragma: no cover - protocol
+        ...
+
+
+class _TeacherBase:
+    """Shared checks and the greedy action for the adapters."""
+
+    n_actions: int
+    observation_space: Any = None
+    n_features: int | None = None
+
+    def _states(self, states) -> np.ndarray:
+        X = np.asarray(states)
+        if X.dtype == object:
+            raise TypeError(f"{type(self).__name__}.q_values expects a numeric array of states. Got dtype object.")
+        if X.ndim == 1:
+            X = X[None, :]
+        if X.ndim != 2:
+            raise ValueError(
+                f"{type(self).__name__}.q_values expects states of shape (n, d). Got shape {np.shape(states)} instead."
+            )
+        if self.n_features is not None and X.shape[1] != self.n_features:
+            raise ValueError(
+                f"{type(self).__name__} expects states with {self.n_features} features. Got {X.shape[1]} instead."
+            )
+        return X
+
+    def _check_q(self, q, n: int) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (n, self.n_actions):
+            raise ValueError(
+                f"{type(self).__name__}: the teacher must return Q-values of shape ({n}, {self.n_actions}). "
+                f"Got {q.shape} instead."
+            )
+        return q
+
+    def act(self, states) -> np.ndarray:
+        """Greedy actions ``argmax_a Q(s, a)`` (ties to the lowest index), shape (n,)."""
+        return np.argmax(self.q_values(states), axis=1)
+
+
+def _check_n_actions(n_actions, owner: str) -> int:
+    if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)) or n_actions < 1:
+        raise ValueError(f"The 'n_actions' parameter of {owner} must be an int >= 1. Got {n_actions!r} instead.")
+    return int(n_actions)
+
+
+def _space_n_features(space) -> int | None:
+    """Width of the flattened raw observation for Box / Discrete spaces, None if unknown."""
+    if space is None:
+        return None
+    shape = getattr(space, "shape", None)
+    if type(space).__name__ == "Discrete":
+        return 1
+    if shape is None:
+        return None
+    return int(np.prod(shape)) if len(shape) else 1
+
+
+class SB3Teacher(_TeacherBase):
+    """A Stable-Baselines3 Q-learning model as a teacher.
+
+    The network is called exactly as SB3 calls it: ``policy.obs_to_tensor`` (dtype, device, image
+    transposition) then ``q_net(obs)`` (SB3's own ``preprocess_obs`` and features extractor). Each call
+    reads the model's *current* weights, so a teacher built on a model that is still training follows it.
+
+    Parameters
+    ----------
+    model : stable_baselines3.DQN, sb3_contrib.QRDQN, or their policy
+        Anything with ``policy.q_net`` (DQN) or ``policy.quantile_net`` (QR-DQN; the Q-value is the
+        mean over quantiles), or such a policy itself.
+    vec_normalize : "auto", VecNormalize or None, default="auto"
+        Observation normalisation applied to raw states before the network. ``"auto"`` uses
+        ``model.get_vec_normalize_env()`` at every call (so it follows the running statistics of a model
+        being trained; ``normalize_obs`` never updates them). ``None`` feeds states unchanged: use it when
+        the states you pass are already what the network was trained on.
+
+    Attributes
+    ----------
+    n_actions : int
+    observation_space : gymnasium.spaces.Space
+    n_features : int
+        Width of a flattened raw observation.
+
+    Examples
+    --------
+    >>> from stable_baselines3 import DQN                          # doctest: +SKIP
+    >>> teacher = SB3Teacher(DQN("MlpPolicy", "CartPole-v1"))      # doctest: +SKIP
+    >>> teacher.q_values([[0.0, 0.0, 0.0, 0.0]]).shape             # doctest: +SKIP
+    (1, 2)
+    """
+
+    def __init__(self, model, *, vec_normalize="auto"):
+        policy = getattr(model, "policy", model)
+        if hasattr(policy, "q_net"):
+            self._net_name, self._quantiles = "q_net", False
+        elif hasattr(policy, "quantile_net"):
+            self._net_name, self._quantiles = "quantile_net", True
+        else:
+            raise TypeError(
+                "SB3Teacher expects an SB3 Q-learning model (DQN, QR-DQN) or its policy, with a 'q_net' or "
+                f"'quantile_net'. Got {type(model).__name__} instead."
+            )
+        if not hasattr(policy, "obs_to_tensor"):
+            raise TypeError(f"SB3Teacher expects an SB3 policy with obs_to_tensor. Got {type(policy).__name__}.")
+        action_space = policy.action_space
+        if type(action_space).__name__ != "Discrete":
+            raise TypeError(f"SB3Teacher needs a Discrete action space. Got {action_space} instead.")
+        if not (vec_normalize is None or isinstance(vec_normalize, str) and vec_normalize == "auto"
+                or hasattr(vec_normalize, "normalize_obs")):
+            raise TypeError(
+                "The 'vec_normalize' parameter of SB3Teacher must be 'auto', None or a VecNormalize. "
+                f"Got {vec_normalize!r} instead."
+            )
+        obs_space = policy.observation_space
+        if type(obs_space).__name__ not in ("Box", "Discrete"):
+            raise TypeError(
+                f"SB3Teacher supports Box and Discrete observation spaces (a forest reads flat vectors). Got {obs_space}."
+            )
+        self.model = model
+        self.policy = policy
+        self.vec_normalize = vec_normalize
+        self.n_actions = int(action_space.n)
+        self.observation_space = obs_space
+        self.n_features = _space_n_features(obs_space)
+
+    def _vec_normalize(self):
+        if isinstance(self.vec_normalize, str):
+            getter = getattr(self.model, "get_vec_normalize_env", None)
+            return getter() if getter is not None else None
+        return self.vec_normalize
+
+    def q_values(self, states) -> np.ndarray:
+        """Teacher Q-vectors for raw states of shape (n, d) (or one state (d,)); returns (n, m) float64."""
+        import torch
+
+        X = self._states(states)
+        n = X.shape[0]
+        obs = X.reshape((n,) + tuple(self.observation_space.shape)).astype(self.observation_space.dtype, copy=False)
+        vn = self._vec_normalize()
+        if vn is not None and type(self.observation_space).__name__ == "Box":
+            obs = vn.normalize_obs(obs)
+        net = getattr(self.policy, self._net_name)
+        was_training = net.training
+        net.train(False)  # dropout / batch-norm teachers must label in eval mode
+        try:
+            with torch.no_grad():
+                obs_t, _ = self.policy.obs_to_tensor(obs)
+                out = net(obs_t)
+                if self._quantiles:
+                    out = out.mean(dim=1)  # (n, n_quantiles, m) -> (n, m)
+                q = out.detach().cpu().numpy()
+        finally:
+            net.train(was_training)
+        return self._check_q(q, n)
+
+    def __repr__(self):
+        return f"SB3Teacher({type(self.model).__name__}, n_actions={self.n_actions})"
+
+
+class TorchTeacher(_TeacherBase):
+    """A ``torch.nn.Module`` mapping a float tensor ``(n, d)`` to Q-values ``(n, m)``.
+
+    Parameters
+    ----------
+    module : torch.nn.Module or callable on tensors
+    n_actions : int
+    observation_space : gymnasium.spaces.Space, optional
+    device : str or torch.device, optional
+        Where inputs are placed; defaults to the device of the module's first parameter (CPU if none).
+    dtype : torch.dtype, optional
+        Input dtype; defaults to ``torch.float32``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> net = torch.nn.Linear(3, 2)
+    >>> _ = torch.nn.init.zeros_(net.weight); _ = torch.nn.init.constant_(net.bias, 1.5)
+    >>> TorchTeacher(net, n_actions=2).q_values([[0.1, 0.2, 0.3]])
+    array([[1.5, 1.5]])
+    """
+
+    def __init__(self, module, n_actions: int, *, observation_space=None, device=None, dtype=None):
+        if not callable(module):
+            raise TypeError(f"TorchTeacher expects a torch module (callable). Got {type(module).__name__} instead.")
+        self.module = module
+        self.n_actions = _check_n_actions(n_actions, "TorchTeacher")
+        self.observation_space = observation_space
+        self.n_features = _space_n_features(observation_space)
+        self.device = device
+        self.dtype = dtype
+
+    def _device(self):
+        import torch
+
+        if self.device is not None:
+            return torch.device(self.device)
+        params = getattr(self.module, "parameters", None)
+        if params is not None:
+            for p in params():
+                return p.device
+        return torch.device("cpu")
+
+    def q_values(self, states) -> np.ndarray:
+        """Q-vectors for states (n, d) (or one state (d,)); returns (n, m) float64."""
+        import torch
+
+        X = self._states(states)
+        x = torch.as_tensor(np.asarray(X, dtype=np.float64), dtype=self.dtype or torch.float32, device=self._device())
+        train = getattr(self.module, "train", None)
+        was_training = getattr(self.module, "training", None)
+        if train is not None and was_training:
+            self.module.train(False)
+        try:
+            with torch.no_grad():
+                out = self.module(x)
+        finally:
+            if train is not None and was_training:
+                self.module.train(True)
+        if not isinstance(out, torch.Tensor):
+            raise TypeError(f"TorchTeacher: the module must return a tensor. Got {type(out).__name__} instead.")
+        return self._check_q(out.detach().cpu().numpy(), X.shape[0])
+
+    def __repr__(self):
+        return f"TorchTeacher({type(self.module).__name__}, n_actions={self.n_actions})"
+
+
+class CallableTeacher(_TeacherBase):
+    """Any function ``fn(states: ndarray (n, d)) -> array-like (n, m)`` as a teacher.
+
+    Parameters
+    ----------
+    fn : callable
+    n_actions : int
+    observation_space : gymnasium.spaces.Space, optional
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = CallableTeacher(lambda s: np.stack([s[:, 0], -s[:, 0]], axis=1), n_actions=2)
+    >>> t.q_values([[1.0, 5.0], [-2.0, 0.0]])
+    array([[ 1., -1.],
+           [-2.,  2.]])
+    >>> t.act([[1.0, 5.0], [-2.0, 0.0]])
+    array([0, 1])
+    """
+
+    def __init__(self, fn: Callable, n_actions: int, *, observation_space=None):
+        if not callable(fn):
+            raise TypeError(f"CallableTeacher expects a callable. Got {type(fn).__name__} instead.")
+        self.fn = fn
+        self.n_actions = _check_n_actions(n_actions, "CallableTeacher")
+        self.observation_space = observation_space
+        self.n_features = _space_n_features(observation_space)
+
+    def q_values(self, states) -> np.ndarray:
+        """Q-vectors for states (n, d) (or one state (d,)); returns (n, m) float64."""
+        X = self._states(states)
+        return self._check_q(self.fn(np.asarray(X, dtype=np.float64)), X.shape[0])
+
+    def __repr__(self):
+        return f"CallableTeacher({getattr(self.fn, '__name__', type(self.fn).__name__)}, n_actions={self.n_actions})"
+
+
+def _is_sb3_q_model(obj) -> bool:
+    policy = getattr(obj, "policy", obj)
+    return hasattr(policy, "obs_to_tensor") and (hasattr(policy, "q_net") or hasattr(policy, "quantile_net"))
+
+
+def _is_torchrl_module(obj) -> bool:
+    mod = type(obj).__module__ or ""
+    return mod.startswith(("torchrl.", "tensordict.")) or hasattr(obj, "in_keys") and hasattr(obj, "out_keys")
+
+
+def as_teacher(obj, n_actions: int | None = None, *, observation_space=None):
+    """Wrap ``obj`` in the matching teacher adapter (a :class:`Teacher` is returned unchanged).
+
+    Parameters
+    ----------
+    obj : Teacher, SB3 model or policy, TorchRL module, torch.nn.Module, or callable
+    n_actions : int, optional
+        Required for plain torch modules and callables (they carry no action space).
+    observation_space : gymnasium.spaces.Space, optional
+        Passed to :class:`TorchTeacher` / :class:`CallableTeacher`.
+
+    Returns
+    -------
+    Teacher
+
+    Examples
+    --------
+    >>> t = as_teacher(lambda s: s[:, :2], n_actions=2)
+    >>> type(t).__name__, as_teacher(t) is t
+    ('CallableTeacher', True)
+    """
+    if isinstance(obj, Teacher) and not _is_sb3_q_model(obj):
+        return obj
+    if _is_sb3_q_model(obj):
+        return SB3Teacher(obj)
+    if _is_torchrl_module(obj):
+        cls = importlib.import_module("qbsp_rl.wrappers.torchrl").TorchRLTeacher
+        return cls(obj) if n_actions is None else cls(obj, n_actions=n_actions)
+    try:
+        import torch
+
+        is_module = isinstance(obj, torch.nn.Module)
+    except ImportError:  # torch is optional
+        is_module = False
+    if is_module or callable(obj):
+        if n_actions is None:
+            raise TypeError(
+                f"as_teacher needs n_actions for a {type(obj).__name__} (it has no action space). "
+                "Pass n_actions=..."
+            )
+        cls = TorchTeacher if is_module else CallableTeacher
+        return cls(obj, n_actions, observation_space=observation_space)
+    raise TypeError(
+        "Expected a teacher: an object with q_values(states), an SB3 DQN/QR-DQN, a TorchRL Q-value module, "
+        f"a torch module or a callable. Got {type(obj).__name__} instead."
+    )
+
+
+def __getattr__(name):
+    # TorchRL is optional: resolve its adapter only when asked for.
+    if name == "TorchRLTeacher":
+        return getattr(importlib.import_module("qbsp_rl.wrappers.torchrl"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
