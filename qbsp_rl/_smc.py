@@ -120,9 +120,10 @@ class Particle:
                 return
             self.enlarge()
 
-    def finish_rates(self, data: TreeData) -> None:
+    def finish_rates(self, data: TreeData, all_leaves: bool = False) -> None:
+        """Exact rates for the leaves that only carry a bound (or for every leaf)."""
         _gk.finish_rates(data.X, data.pairs, data.min_leaf, self.left, self.start, self.end, self.pe,
-                         self.rate, self.perm, self.ist)
+                         self.rate, self.perm, self.ist, all_leaves)
 
 
 class StoredTree:
@@ -306,8 +307,8 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
         w = int(pick_rng.choice(len(cands), p=W))
         ref_prev_ll = ref.loglik
         winner = cands[w]
-        if w == n_particles:  # the reference won: its leaves need rates before they are cloned
-            winner.finish_rates(data)
+        # the winner's leaves get exact rates once here rather than in each of the next R clones
+        winner.finish_rates(data, all_leaves=(w == n_particles and full_ref is not None))
         b_prev = float(b_i)
     return winner
 

@@ -7,7 +7,8 @@ of arrays (see :mod:`qbsp_rl._smc` for the Python-side bundle):
   left, right (int32, -1 = leaf), pair (int32), cc, ss, uu (cut: left iff cc*x[d1] + ss*x[d2] < uu),
   tsplit (split time, +inf for leaves), start, end (int64 range in perm), S, Q2 (C, mo) sums of the
   shifted targets and their squares, logm (C,) log marginal likelihood, pe (C, P) projection perimeters,
-  rate (C,) cut rate (0 for internal or ineligible leaves), perm (N,), pred (N, mo) the posterior
+  rate (C,) cut rate (0 for internal or ineligible leaves; a negative value -r means "not computed
+  yet, at most r": see the thinning note in :func:`grow_stage`), perm (N,), pred (N, mo) the posterior
   mean of each point's leaf, rterm (N,) each point's squared rank difference,
   st = [clock, sum of leaf logm, sum of rterm], ist = [n_nodes, n_leaves].
 
@@ -17,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from .geometry import convex_hull, perimeter, sample_cut
-from .rng import categorical, exponential
+from .rng import categorical, exponential, uniform
 
 _LOG2PI = np.log(2.0 * np.pi)
 
@@ -183,15 +184,21 @@ def grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, use_rank, base, 
     qbuf = np.empty(m)
     rbuf = np.empty(m)
     pair_w = np.empty(pairs.shape[0])
+    absr = np.empty(cap)
     while True:
         if ist[1] >= max_leaves:
             return 2
         if ist[0] + 2 > cap:
             return 1
         nn = ist[0]
+        # Thinning (exact for a Poisson clock with piecewise-constant rates): a new leaf's rate is not
+        # computed at its birth; its parent's rate bounds it (a child's hulls lie inside the parent's,
+        # so every projection perimeter is smaller). Events are drawn with the bounds; a bounded leaf
+        # that is hit gets its exact rate r and is cut with probability r / bound. Only leaves that are
+        # hit (or that survive into the next stage's winner) pay for their P hulls.
         lam = 0.0
         for k in range(nn):
-            lam += rate[k]
+            lam += abs(rate[k])
         if lam <= 0.0:
             st[0] = t_end
             return 2
@@ -200,7 +207,15 @@ def grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, use_rank, base, 
             st[0] = t_end
             return 0
         st[0] = t
-        k = categorical(rng, rate, nn)                       # leaf ∝ Σ_p PE (Alg. 1 l. 7)
+        for kk in range(nn):
+            absr[kk] = abs(rate[kk])
+        k = categorical(rng, absr, nn)                       # leaf ∝ Σ_p PE (Alg. 1 l. 7)
+        if rate[k] < 0.0:
+            bound = -rate[k]
+            exact = node_perimeters(X, perm, start[k], end[k], pairs, pe[k], bufx, bufy, hx, hy, work)
+            rate[k] = exact
+            if uniform(rng) * bound >= exact:
+                continue                                     # a thinned (rejected) event
         for p in range(pairs.shape[0]):
             pair_w[p] = pe[k, p]
         p = categorical(rng, pair_w, pairs.shape[0])          # pair ∝ PE (l. 8)
@@ -235,6 +250,7 @@ def grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, use_rank, base, 
         ss[k] = s
         uu[k] = u
         tsplit[k] = t
+        parent_rate = rate[k]
         rate[k] = 0.0
         st[1] -= logm[k]
         for child, ca, cb in ((L, a, mid), (R, mid, b)):
@@ -246,8 +262,7 @@ def grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, use_rank, base, 
             end[child] = cb
             set_leaf_stats(child, X, Y, perm, start, end, S, Q2, logm, pred, tau2, sigma2, 0.0)
             st[1] += logm[child]
-            tot = node_perimeters(X, perm, ca, cb, pairs, pe[child], bufx, bufy, hx, hy, work)
-            rate[child] = tot if (cb - ca) >= min_leaf else 0.0
+            rate[child] = -parent_rate if (cb - ca) >= min_leaf else 0.0
         if use_rank:
             for ii in range(a, b):
                 q = perm[ii]
@@ -414,8 +429,9 @@ def truncate(b_time, use_rank, base, amapw, trank, tau2, sigma2,
 
 
 @njit(cache=True, nogil=True)
-def finish_rates(X, pairs, min_leaf, left, start, end, pe, rate, perm, ist):
-    """Perimeters and cut rates of every leaf (for a truncated reference that won a stage)."""
+def finish_rates(X, pairs, min_leaf, left, start, end, pe, rate, perm, ist, all_leaves):
+    """Exact perimeters and cut rates of the leaves whose rate is only bounded (rate < 0), or of every
+    leaf when ``all_leaves`` (a truncated reference that won a stage has none computed)."""
     N = X.shape[0]
     bufx = np.empty(N)
     bufy = np.empty(N)
@@ -425,6 +441,8 @@ def finish_rates(X, pairs, min_leaf, left, start, end, pe, rate, perm, ist):
     for k in range(ist[0]):
         if left[k] >= 0:
             rate[k] = 0.0
+            continue
+        if not all_leaves and rate[k] >= 0.0:
             continue
         a = start[k]
         b = end[k]
