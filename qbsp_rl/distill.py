@@ -181,11 +181,16 @@ def collect_states(teacher, env, n_states: int, *, seed=0, epsilon: float = 0.0,
             n += take
             if n >= n_states:
                 break
-            actions = _epsilon(teacher.act(x), epsilon, teacher.n_actions, rng)
+            actions = _epsilon(_greedy(teacher, x), epsilon, teacher.n_actions, rng)
             obs = runner.step(actions)
     X = np.concatenate(xs)
     buf.add(X, teacher.q_values(X))
     return buf.states, buf.q_values
+
+
+def _greedy(teacher, X) -> np.ndarray:
+    # Only q_values is part of the Teacher protocol; act() is a convenience of our own adapters.
+    return np.argmax(teacher.q_values(X), axis=1)
 
 
 def _epsilon(actions, epsilon, n_actions, rng):
@@ -539,7 +544,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = 30_000, batch_siz
                 if use_forest.any():
                     actions[use_forest] = state["student"].act(x[use_forest])
                 if not use_forest.all():
-                    actions[~use_forest] = teacher.act(x[~use_forest])
+                    actions[~use_forest] = _greedy(teacher, x[~use_forest])
                 obs = runner.step(_epsilon(actions, epsilon, teacher.n_actions, rng))
     except KeyboardInterrupt:
         interrupted = True

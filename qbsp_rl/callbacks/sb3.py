@@ -49,6 +49,16 @@ class QBSPDistillCallback(BaseCallback):
         Exploration while ``freeze_teacher``; defaults to the model's ``exploration_final_eps``.
     verbose : int, default=0
 
+    Attributes
+    ----------
+    forest : QBSPForest
+    teacher : SB3Teacher
+        Built on ``self.model`` in ``_init_callback``; it always reads the current weights.
+    n_fits, n_distilled : int
+        ``partial_fit`` calls and states learned so far.
+    history : list of (int, dict)
+        ``(num_timesteps, metrics)`` after every fit, the same values that were logged.
+
     Notes
     -----
     Logged through ``self.logger`` (so they land in the model's TensorBoard run) at every fit, with
@@ -107,6 +117,7 @@ class QBSPDistillCallback(BaseCallback):
         self.n_fits = 0
         self.n_distilled = 0
         self.last_metrics: dict = {}
+        self.history: list = []
         self._pending: list[np.ndarray] = []
         self._n_pending = 0
         self._last_eval = 0
@@ -209,6 +220,7 @@ class QBSPDistillCallback(BaseCallback):
             self.logger.record(k, float(v))  # Python floats: tensors and arrays would become histograms
         self.logger.dump(self.num_timesteps)
         self.last_metrics = metrics
+        self.history.append((int(self.num_timesteps), dict(metrics)))
         if self.verbose:
             shown = ", ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in metrics.items())
             print(f"[QBSPDistillCallback] t={self.num_timesteps} {shown}")

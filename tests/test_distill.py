@@ -1,0 +1,243 @@
+"""The distillation loop: who acts, what is labelled, logging, selection, interruption, env kinds."""
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from qbsp_rl.distill import collect_states, distill
+from qbsp_rl.forest import QBSPForest
+from qbsp_rl.metrics import evaluate
+from qbsp_rl.teachers import CallableTeacher
+
+TINY = dict(max_leaves=8, n_particles=4, n_stages=3, window=1000)
+
+
+def _pd(s):
+    # a decent CartPole controller (~490 reward): push towards where the pole falls
+    g = s[:, 2] + s[:, 3]
+    return np.stack([-g, g], axis=1)
+
+
+class CountingTeacher(CallableTeacher):
+    """Counts single-state queries (the acting calls; labelling asks for a whole batch at once)."""
+
+    def __init__(self):
+        super().__init__(_pd, n_actions=2)
+        self.acting_calls = 0
+
+    def q_values(self, states):
+        if np.asarray(states).ndim == 2 and len(states) == 1:
+            self.acting_calls += 1
+        return super().q_values(states)
+
+
+class SpyForest(QBSPForest):
+    """The real forest, remembering every batch it was given."""
+
+    def partial_fit(self, states, q_values):
+        self.__dict__.setdefault("batches", []).append((np.array(states), np.array(q_values)))
+        return super().partial_fit(states, q_values)
+
+
+def test_teacher_mode_the_teacher_plays_and_every_state_is_labelled():
+    t = CountingTeacher()
+    f = distill(t, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=1300, batch_size=500,
+                mode="teacher", seed=0, progress=False)
+    assert [len(x) for x, _ in f.batches] == [500, 500, 300]  # the last, partial batch is learned too
+    assert t.acting_calls == 1299  # every step but the last is a teacher decision
+    for x, q in f.batches:
+        np.testing.assert_array_equal(q, _pd(x))
+    assert f.n_batches_ == 3
+
+
+def test_dagger_beta_one_hands_over_after_the_first_batch():
+    t = CountingTeacher()
+    f = distill(t, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=1500, batch_size=500,
+                mode="dagger", seed=0, progress=False)
+    assert t.acting_calls == 499  # only the first batch is teacher-played
+    for x, q in f.batches:  # the forest's own states are still labelled by the teacher
+        np.testing.assert_array_equal(q, _pd(x))
+
+
+def test_dagger_beta_mixes_per_step():
+    t = CountingTeacher()
+    distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=1500, batch_size=500, mode="dagger",
+            beta=0.5, seed=0, progress=False)
+    assert 499 + 400 < t.acting_calls < 499 + 600  # about half of the 1000 later steps
+    t = CountingTeacher()
+    distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=1500, batch_size=500, mode="dagger",
+            beta=lambda i: 0.0 if i < 2 else 1.0, seed=0, progress=False)
+    assert t.acting_calls == 999  # teacher through batch 1, forest from batch 2
+
+
+def test_same_seed_same_forest():
+    kw = dict(n_transitions=1000, batch_size=500, mode="dagger", progress=False)
+    a = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=1, **TINY), seed=3, **kw)
+    b = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=1, **TINY), seed=3, **kw)
+    X = np.random.default_rng(0).normal(size=(200, 4)) * [1, 1, 0.1, 0.5]
+    np.testing.assert_array_equal(a.predict(X), b.predict(X))
+
+
+def test_dagger_plays_better_than_teacher_mode_on_this_seed():
+    kw = dict(n_transitions=2000, batch_size=500, seed=0, progress=False)
+    dag = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, max_leaves=16, n_particles=6,
+                                                                    n_stages=4, window=2000), mode="dagger", **kw)
+    reward, _ = evaluate(dag, "CartPole-v1", n_episodes=20, seed=0)
+    assert reward >= 200  # measured 367 (teacher mode on the same seed: 221; the teacher: 492)
+
+
+def test_tensorboard_logs_read_back(tmp_path):
+    ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    seen = []
+    distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=1500,
+            batch_size=500, eval_every=1000, eval_episodes=2, holdout=300, logger=str(tmp_path), seed=0,
+            progress=False, callback=lambda info: seen.append((info["transitions"], dict(info["metrics"]))))
+    acc = ea.EventAccumulator(str(tmp_path), size_guidance={ea.TENSORS: 0, ea.SCALARS: 0})
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"distill/mae", "distill/rmse", "distill/agreement", "distill/n_leaves", "distill/reward",
+            "distill/holdout_mae", "distill/n_leaves_max"} <= tags
+    assert [e.step for e in acc.Scalars("distill/n_leaves")] == [500, 1000, 1500]
+    assert [e.step for e in acc.Scalars("distill/mae")] == [1000, 1500]  # prequential: from the 2nd batch
+    assert [e.step for e in acc.Scalars("distill/reward")] == [1000, 1500]  # every 1000 and at the end
+    for step, metrics in seen:
+        for tag, value in metrics.items():
+            logged = {e.step: e.value for e in acc.Scalars(tag)}
+            assert logged[step] == pytest.approx(value, rel=1e-6), tag
+    text = acc.Tensors("hparams/text_summary")[0].tensor_proto.string_val[0].decode()
+    assert "| mode | dagger |" in text and "| forest.max_leaves | 8 |" in text
+
+
+def test_select_best_returns_the_best_evaluated_iterate():
+    log = []
+    f = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=2000,
+                batch_size=250, eval_every=250, eval_episodes=3, holdout=0, select_best=True, seed=1,
+                progress=False, callback=lambda i: log.append((i["metrics"]["distill/reward"], i["batch"])))
+    rewards = [r for r, _ in log]
+    assert len(set(rewards)) > 1  # otherwise the test could not tell selection from "last"
+    best_batch = log[int(np.argmax(rewards))][1]  # first maximum
+    assert f.n_batches_ == best_batch
+
+
+def test_callback_false_stops_and_keyboard_interrupt_returns_the_last_fitted_forest():
+    f = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=5000,
+                batch_size=250, seed=0, progress=False, callback=lambda info: False)
+    assert f.n_batches_ == 1
+
+    def interrupt(info):
+        if info["batch"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.warns(RuntimeWarning, match="interrupted after 500 transitions"):
+        f = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=5000,
+                    batch_size=250, seed=0, progress=False, callback=interrupt)
+    assert f.n_batches_ == 2
+
+
+class InterruptedForest(QBSPForest):
+    """A real forest whose fit number ``interrupt_at`` (0-based) is interrupted halfway (inside the SMC)."""
+
+    interrupt_at = 2
+
+    def _fit_batch(self, *args, **kwargs):
+        if getattr(self, "_n_batches", 0) == self.interrupt_at:
+            raise KeyboardInterrupt
+        return super()._fit_batch(*args, **kwargs)
+
+
+def test_ctrl_c_inside_a_fit_keeps_the_previous_forest():
+    seen = {}
+
+    def remember(info):
+        seen["pred"] = info["forest"].predict(np.zeros((3, 4)))
+
+    with pytest.warns(RuntimeWarning, match="interrupted"):
+        f = distill(CallableTeacher(_pd, 2), "CartPole-v1", InterruptedForest(2, seed=0, **TINY),
+                    n_transitions=5000, batch_size=250, seed=0, progress=False, callback=remember)
+    assert f.n_batches_ == 2
+    np.testing.assert_array_equal(f.predict(np.zeros((3, 4))), seen["pred"])
+    first = InterruptedForest(2, seed=0, **TINY)
+    first.interrupt_at = 0
+    with pytest.raises(KeyboardInterrupt, match="before the first batch was learned"):  # nothing to return
+        distill(CallableTeacher(_pd, 2), "CartPole-v1", first, n_transitions=100, batch_size=50, seed=0,
+                progress=False)
+
+
+def test_gym_env_objects_and_vec_envs():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_util import make_vec_env
+
+    f = distill(CallableTeacher(_pd, 2), gym.make("CartPole-v1"), SpyForest(2, seed=0, **TINY), n_transitions=600,
+                batch_size=300, eval_every=300, eval_episodes=2, holdout=100, seed=0, progress=False)
+    assert sum(len(x) for x, _ in f.batches) == 600
+    venv = make_vec_env("CartPole-v1", n_envs=3, seed=0)
+    f = distill(CallableTeacher(_pd, 2), venv, SpyForest(2, seed=0, **TINY), n_transitions=700, batch_size=300,
+                seed=0, progress=False)
+    assert [len(x) for x, _ in f.batches] == [300, 300, 100]  # 3 states per step, cut to exactly 700
+
+
+def test_vecnormalize_env_raw_states_and_frozen_statistics():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    kw = dict(n_transitions=600, batch_size=300, mode="teacher", seed=0, progress=False)
+    raw = distill(CallableTeacher(_pd, 2), make_vec_env("CartPole-v1", n_envs=2, seed=0),
+                  SpyForest(2, seed=0, **TINY), **kw)
+    vn = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=0), norm_reward=False)
+    vn.reset()
+    for _ in range(30):
+        vn.step(np.array([0, 1]))
+    mean, count = vn.obs_rms.mean.copy(), vn.obs_rms.count
+    normed = distill(CallableTeacher(_pd, 2), vn, SpyForest(2, seed=0, **TINY), **kw)
+    for (xa, _), (xb, _) in zip(raw.batches, normed.batches):
+        np.testing.assert_allclose(xa, xb, atol=1e-6)  # the forest saw raw observations, not normalised ones
+    assert vn.training is True  # restored
+    np.testing.assert_array_equal(vn.obs_rms.mean, mean)
+    assert vn.obs_rms.count == count  # frozen during the run
+
+
+def test_sb3_models_are_wrapped_automatically():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import DQN
+
+    model = DQN("MlpPolicy", "CartPole-v1", seed=0, device="cpu")
+    f = distill(model, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=400, batch_size=200,
+                mode="teacher", seed=0, progress=False)
+    from qbsp_rl.teachers import SB3Teacher
+
+    x, q = f.batches[0]
+    np.testing.assert_allclose(q, SB3Teacher(model).q_values(x), atol=1e-6)
+
+
+def test_collect_states_is_teacher_played_and_seeded():
+    X, Q = collect_states(CallableTeacher(_pd, 2), "CartPole-v1", 300, seed=4)
+    X2, _ = collect_states(CallableTeacher(_pd, 2), "CartPole-v1", 300, seed=4)
+    np.testing.assert_array_equal(X, X2)
+    np.testing.assert_array_equal(Q, _pd(X))
+    assert X.shape == (300, 4)
+
+
+def test_parameter_errors():
+    t = CallableTeacher(_pd, 2)
+    with pytest.raises(ValueError, match="'mode' parameter of distill must be one of"):
+        distill(t, "CartPole-v1", mode="viper")
+    with pytest.raises(ValueError, match="'beta' parameter of distill only applies to mode='dagger'"):
+        distill(t, "CartPole-v1", mode="teacher", beta=0.5)
+    with pytest.raises(ValueError, match="'beta' parameter of distill must be a float in \\[0, 1\\]. Got 2"):
+        distill(t, "CartPole-v1", beta=2)
+    with pytest.raises(ValueError, match="select_best=True needs eval_every"):
+        distill(t, "CartPole-v1", select_best=True)
+    with pytest.raises(ValueError, match="'batch_size' parameter of distill must be an int >= 1. Got 0"):
+        distill(t, "CartPole-v1", batch_size=0)
+    with pytest.raises(ValueError, match="forest has 3 actions but the teacher has 2"):
+        distill(t, "CartPole-v1", QBSPForest(3))
+    with pytest.raises(ValueError, match="beta schedule must return a float in \\[0, 1\\]. Got 3 at batch 1"):
+        distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=200, batch_size=100,
+                beta=lambda i: 3, progress=False)
+    with pytest.raises(TypeError, match="'logger' parameter must be"):
+        distill(t, "CartPole-v1", logger=42)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a valid call emits nothing
+        distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=100, batch_size=100, progress=False)
