@@ -94,6 +94,50 @@ class FlatForest:
             f = getattr(self, name)[internal]
             if f.size and (f.min() < 0 or f.max() >= self.n_features):
                 raise ValueError(f"FlatForest.{name} must index features 0..{self.n_features - 1}.")
+        self._pack()
+
+    def _pack(self):
+        """Build the kernels' packed, self-looping form (see :mod:`qbsp_rl._kernels.predict`)."""
+        n = self.left.shape[0]
+        internal = self.left >= 0
+        node_i = np.empty((n, 3), np.int32)
+        node_i[:, 0] = np.where(internal, self.left, np.arange(n, dtype=np.int32))
+        node_i[:, 1] = np.where(internal, self.f1, 0)
+        node_i[:, 2] = np.where(internal, self.f2, 0)
+        node_f = np.empty((n, 3))
+        node_f[:, 0] = np.where(internal, self.w1, 0.0)
+        node_f[:, 1] = np.where(internal, self.w2, 0.0)
+        node_f[:, 2] = np.where(internal, self.b, 1.0)
+        T = self.n_trees
+        tinfo = np.empty((T, 2), np.int64)
+        for t in range(T):
+            lo, hi = int(self.tree_offset[t]), int(self.tree_offset[t + 1])
+            if hi <= lo:
+                raise ValueError(f"FlatForest tree {t} has no nodes.")
+            depth = 0
+            seen = 0
+            frontier = [lo]
+            while frontier:
+                seen += len(frontier)
+                if seen > hi - lo:
+                    raise ValueError(f"FlatForest tree {t} is not a tree (a node is reached twice).")
+                nxt = []
+                for k in frontier:
+                    if self.left[k] >= 0:
+                        c = int(self.left[k])
+                        if not (lo <= c and c + 1 < hi):
+                            raise ValueError(f"FlatForest tree {t}: node {k}'s children lie outside the tree.")
+                        nxt += [c, c + 1]
+                if nxt:
+                    depth += 1
+                frontier = nxt
+            tinfo[t] = (lo, depth)
+        rows_vary = [np.ptp(self.value[self.tree_nodes(t)], axis=1).max() > 0 for t in range(T)]
+        object.__setattr__(self, "_node_i", node_i)
+        object.__setattr__(self, "_node_f", node_f)
+        object.__setattr__(self, "_tinfo", tinfo)
+        # trees whose every node adds the same amount to all actions cannot change the argmax
+        object.__setattr__(self, "_tinfo_act", np.ascontiguousarray(tinfo[np.array(rows_vary, dtype=bool)]))
 
     # ------------------------------------------------------------------ queries
     @property
@@ -122,25 +166,24 @@ class FlatForest:
             raise ValueError("States must be finite. Got NaN or inf.")
         return np.ascontiguousarray(X), single
 
-    def _cuts(self):
-        return (self.tree_offset, self.left, self.f1, self.f2, self.w1, self.w2, self.b)
-
     def predict(self, X, *, n_jobs: int = 1) -> np.ndarray:
         """Q-estimates, shape (n, n_actions); a single state (d,) gives (n_actions,)."""
         X, single = self._check(X)
         out = np.empty((X.shape[0], self.n_actions))
         kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
-        kern(X, *self._cuts(), self.value, self.bias, out)
+        kern(X, self._node_i, self._node_f, self.value, self._tinfo, self.bias, out)
         return out[0] if single else out
 
     def act(self, X, *, n_jobs: int = 1):
         """Greedy actions (ties to the lowest index); a single state gives an int."""
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim == 1 and X.shape[0] == self.n_features:
-            a = _pk.act_one(np.ascontiguousarray(X), *self._cuts(), self.value, self.bias)
+        if type(X) is np.ndarray and X.ndim == 1 and X.dtype == np.float64 and X.shape[0] == self.n_features:
+            a = _pk.act_one(X, self._node_i, self._node_f, self.value, self._tinfo_act, self.bias)
             if a < 0:
                 raise ValueError("States must be finite. Got NaN or inf.")
             return int(a)
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1 and X.shape[0] == self.n_features:
+            return self.act(np.ascontiguousarray(X))
         return np.argmax(self.predict(X, n_jobs=n_jobs), axis=1)
 
     def apply(self, X, *, n_jobs: int = 1) -> np.ndarray:
@@ -148,7 +191,7 @@ class FlatForest:
         X, _ = self._check(X)
         out = np.empty((X.shape[0], self.n_trees), dtype=np.int64)
         kern = _pk.apply_parallel if n_jobs != 1 else _pk.apply_serial
-        kern(X, *self._cuts(), out)
+        kern(X, self._node_i, self._node_f, self._tinfo, out)
         return out
 
     # ------------------------------------------------------------------ (de)serialisation helpers

@@ -529,8 +529,12 @@ class QBSPForest:
 
     def act(self, states):
         """Greedy actions (argmax of ``predict``, ties to the lowest index); a single state gives an int."""
-        self._check_fitted()
-        return self.flat_.act(self._as_states(states), n_jobs=1 if self.n_jobs == 1 else -1)
+        flat = getattr(self, "flat_", None)
+        if flat is None:
+            self._check_fitted()
+        if type(states) is np.ndarray and states.dtype == np.float64 and states.ndim == 1:
+            return flat.act(states)  # the one-state fast path (validated inside the kernel)
+        return flat.act(self._as_states(states), n_jobs=1 if self.n_jobs == 1 else -1)
 
     @property
     def n_leaves(self) -> np.ndarray:
