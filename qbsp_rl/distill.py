@@ -407,7 +407,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = 30_000, batch_siz
     Examples
     --------
     >>> from stable_baselines3 import DQN                                        # doctest: +SKIP
-    >>> from qbsp_rl import distill                                              # doctest: +SKIP
+    >>> from qbsp_rl.distill import distill                                      # doctest: +SKIP
     >>> model = DQN.load("cartpole_dqn.zip")                                     # doctest: +SKIP
     >>> forest = distill(model, "CartPole-v1", n_transitions=10_000, mode="dagger",
     ...                  eval_every=5_000, logger="runs/distill")                # doctest: +SKIP
