@@ -1,0 +1,48 @@
+"""examples/torchrl_dqn_distill.py end to end with tiny budgets."""
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+pytest.importorskip("torchrl")
+
+EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "torchrl_dqn_distill.py"
+
+
+def load_example():
+    spec = importlib.util.spec_from_file_location("torchrl_dqn_distill", EXAMPLE)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("categorical", [False, True])
+def test_example_smoke_run(tmp_path, capsys, categorical):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from qbsp_rl import QBSPForest
+
+    ex = load_example()
+    argv = ["--smoke", "--log-dir", str(tmp_path), "--seed", "1"] + (["--categorical"] if categorical else [])
+    args = ex.parse_args(argv)
+    assert args.total_frames == ex.SMOKE["total_frames"] and args.max_leaves == ex.SMOKE["max_leaves"]
+    summary = ex.run(args)
+    out = capsys.readouterr().out
+    assert "teacher (DQN)" in out and "Q-BSP forest" in out
+    assert summary["frames"] == 600 and summary["gradient_steps"] > 0
+    # 100 random warm-up frames never reach the forest; 500 labelled rows -> 3 fits, + 1 DAgger fit
+    assert summary["skipped_rows"] == 100 and summary["fits"] == 4
+    assert 0.0 <= summary["heldout_agreement"] <= 1.0 and summary["heldout_mae"] >= 0.0
+    assert summary["forest_return_mean"] >= 1.0 and summary["teacher_return_mean"] >= 1.0
+    assert json.loads((tmp_path / "summary.json").read_text())["leaves_total"] == summary["leaves_total"]
+    forest = QBSPForest.load(tmp_path / "forest.qbsp")
+    assert forest.n_leaves_total == summary["leaves_total"]
+    acc = EventAccumulator(str(tmp_path / "run"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"distill/mae", "distill/agreement", "distill/n_leaves", "dagger/n_leaves", "eval/teacher_return",
+            "eval/forest_return", "final/forest_return_mean", "dqn/loss"} <= tags
+    assert acc.Scalars("final/heldout_agreement")[0].value == pytest.approx(summary["heldout_agreement"])
+    # explicit flags win over the --smoke preset
+    assert ex.parse_args(["--smoke", "--max-leaves", "12"]).max_leaves == 12
