@@ -17,14 +17,14 @@ def load_example():
     return mod
 
 
-@pytest.mark.parametrize("categorical", [False, True])
-def test_example_smoke_run(tmp_path, capsys, categorical):
+def test_example_smoke_run(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from qbsp_rl import QBSPForest
 
     ex = load_example()
-    argv = ["--smoke", "--log-dir", str(tmp_path), "--seed", "1"] + (["--categorical"] if categorical else [])
+    # categorical actions here; the one-hot default is what the other TorchRL tests mostly use
+    argv = ["--smoke", "--categorical", "--log-dir", str(tmp_path), "--seed", "1"]
     args = ex.parse_args(argv)
     assert args.total_frames == ex.SMOKE["total_frames"] and args.max_leaves == ex.SMOKE["max_leaves"]
     summary = ex.run(args)
