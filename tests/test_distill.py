@@ -241,3 +241,32 @@ def test_parameter_errors():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a valid call emits nothing
         distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=100, batch_size=100, progress=False)
+
+
+@pytest.mark.parametrize("kind", ["summary_writer", "sb3_logger", "torchrl_logger"])
+def test_every_logger_kind_writes_the_same_tags(kind, tmp_path):
+    ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    if kind == "summary_writer":
+        from torch.utils.tensorboard import SummaryWriter
+
+        logger, logdir = SummaryWriter(log_dir=str(tmp_path)), tmp_path
+    elif kind == "sb3_logger":
+        pytest.importorskip("stable_baselines3")
+        from stable_baselines3.common.logger import configure
+
+        logger, logdir = configure(str(tmp_path), ["tensorboard"]), tmp_path
+    else:
+        pytest.importorskip("torchrl")
+        from torchrl.record.loggers import TensorboardLogger
+
+        logger = TensorboardLogger(exp_name="run", log_dir=str(tmp_path))
+        logdir = tmp_path / "run"
+    distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=600,
+            batch_size=300, seed=0, progress=False, logger=logger)
+    if hasattr(logger, "flush"):
+        logger.flush()
+    acc = ea.EventAccumulator(str(logdir))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("distill/n_leaves")] == [300, 600]
+    assert [e.step for e in acc.Scalars("distill/mae")] == [600]
+    assert "hparams/text_summary" in acc.Tags()["tensors"]
