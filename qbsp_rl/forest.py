@@ -99,9 +99,10 @@ class QBSPForest:
         Free SMC particles R per stage.
     n_stages : int, default 10
         SMC stages S over the budget intervals (B_{i-1}, B_i], B_i = i B / S.
-    ranking_weight : float in [0, 1], default 0.5
+    ranking_weight : float in [0, 1], default 0.9
         α of the Mode-A mixture W = (1 - α) softmax(log-likelihood ratio) + α softmax(-η N ρ), where ρ
-        is the ranking loss over all actions (spec §3.3). 0 is pure regression.
+        is the ranking loss over all actions (spec §3.3). 0 is pure regression; the default 0.9 played
+        best on CartPole-v1 under DAgger (docs/algorithm.md, "How the defaults were chosen").
     ranking_temperature : float > 0, default 1.0
         η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight.
     window : int, default 10000
@@ -133,7 +134,7 @@ class QBSPForest:
     """
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves=32, budget=None,
-                 n_particles=20, n_stages=10, ranking_weight=0.5, ranking_temperature=1.0, window=10_000,
+                 n_particles=20, n_stages=10, ranking_weight=0.9, ranking_temperature=1.0, window=10_000,
                  min_leaf_samples=6, n_sweeps=2, feature_bounds=None, seed=None, n_jobs=1):
         self.n_actions = n_actions
         self.target = target
