@@ -13,8 +13,10 @@ target update, and ``TensorboardLogger``. qbsp-rl adds two objects:
    recorder labels every state the forest visits with the frozen teacher (DAgger). Its weights reach the
    collector workers through ``collector.update_policy_weights_``.
 
-At the end it prints teacher vs forest reward over ``--final-episodes`` seeded episodes, fidelity on
-held-out teacher-played states, and the leaves per action, and writes ``summary.json`` and the forest.
+At the end it compares, on the same ``--final-episodes`` seeded episodes and the same held-out
+teacher-played states, the teacher, the forest as distilled during training (``forest_online.qbsp``) and
+the forest after DAgger (``forest_dagger.qbsp``): return, MAE, RMSE, agreement and leaves per action, also
+written to ``summary.json``.
 
 Run (from the repository root)::
 
@@ -222,6 +224,9 @@ def run(args) -> dict:
     finally:
         collector.shutdown()
     recorder.flush()
+    # a frozen copy of the forest distilled during training, to compare with the DAgger-refined one
+    forest.save(os.path.join(args.log_dir, "forest_online.qbsp"))
+    forests = {"online": QBSPForest.load(os.path.join(args.log_dir, "forest_online.qbsp"))}
 
     # ---- DAgger: the forest acts, the frozen teacher labels every state it visits
     dagger = None
@@ -241,39 +246,53 @@ def run(args) -> dict:
         finally:
             collector.shutdown()
         dagger.flush()
+        forest.save(os.path.join(args.log_dir, "forest_dagger.qbsp"))
+        forests["dagger"] = forest
 
-    # ---- final evaluation on fixed seeds and held-out teacher states
-    actor = QBSPActor(forest, spec) if actor is None else actor.refresh()
+    # ---- final evaluation: the same seeded episodes and held-out teacher-played states for everyone
     teacher_returns = play(eval_env, teacher, args.final_episodes, seed=20_000)
-    forest_returns = play(eval_env, actor, args.final_episodes, seed=20_000)
     X, Q = teacher_states(eval_env, teacher, args.heldout, seed=30_000)
-    fid = fidelity(Q, forest.predict(X))
     summary = {
         "frames": frames, "gradient_steps": grad_steps, "dagger_frames": args.dagger_frames,
-        "teacher_return_mean": float(np.mean(teacher_returns)), "teacher_return_std": float(np.std(teacher_returns)),
-        "forest_return_mean": float(np.mean(forest_returns)), "forest_return_std": float(np.std(forest_returns)),
-        "heldout_states": int(len(X)), **{f"heldout_{k}": v for k, v in fid.items()},
-        "leaves_per_action": np.asarray(forest.n_leaves).tolist(), "leaves_total": int(forest.n_leaves_total),
-        "fits": recorder.n_fits + (dagger.n_fits if dagger else 0), "skipped_rows": recorder.n_skipped,
-        "wall_seconds": time.perf_counter() - t_start, "args": vars(args),
+        "heldout_states": int(len(X)), "skipped_rows": recorder.n_skipped,
+        "fits": recorder.n_fits + (dagger.n_fits if dagger else 0),
+        "teacher": {"return_mean": float(np.mean(teacher_returns)), "return_std": float(np.std(teacher_returns))},
     }
-    for k in ("teacher_return_mean", "forest_return_mean", "heldout_mae", "heldout_rmse", "heldout_agreement",
-              "leaves_total"):
-        logger.log_scalar(f"final/{k}", float(summary[k]), step=frames + args.dagger_frames)
+    for name, f in forests.items():
+        returns = play(eval_env, QBSPActor(f, spec), args.final_episodes, seed=20_000)
+        summary[f"forest_{name}"] = {
+            "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            **{f"heldout_{k}": v for k, v in fidelity(Q, f.predict(X)).items()},
+            "leaves_per_action": np.asarray(f.n_leaves).tolist(), "leaves_total": int(f.n_leaves_total),
+        }
+    step = frames + args.dagger_frames
+    logger.log_scalar("final/teacher_return_mean", summary["teacher"]["return_mean"], step=step)
+    for name in forests:
+        for k in ("return_mean", "heldout_mae", "heldout_rmse", "heldout_agreement", "leaves_total"):
+            logger.log_scalar(f"final/{name}_{k}", float(summary[f"forest_{name}"][k]), step=step)
     logger.experiment.flush()
-    forest.save(os.path.join(args.log_dir, "forest.qbsp"))
+    summary["wall_seconds"] = time.perf_counter() - t_start
+    summary["args"] = vars(args)
     with open(os.path.join(args.log_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
 
-    print(f"\n{'':28s}{'teacher (DQN)':>16s}{'Q-BSP forest':>16s}")
-    print(f"{'return over ' + str(args.final_episodes) + ' episodes':28s}"
-          f"{summary['teacher_return_mean']:9.1f} ± {summary['teacher_return_std']:<5.1f}"
-          f"{summary['forest_return_mean']:9.1f} ± {summary['forest_return_std']:<5.1f}")
-    print(f"{'held-out MAE / RMSE':28s}{'':>16s}{fid['mae']:9.4f} / {fid['rmse']:.4f}")
-    print(f"{'held-out agreement':28s}{'':>16s}{fid['agreement']:16.3f}")
-    print(f"{'leaves per action (total)':28s}{'':>16s}"
-          f"{' '.join(f'{v:g}' for v in summary['leaves_per_action']):>10s} ({summary['leaves_total']})")
-    print(f"frames {frames} + DAgger {args.dagger_frames}, {summary['fits']} fits, "
+    cols = [("teacher (DQN)", summary["teacher"])] + [
+        ({"online": "forest (online)", "dagger": "forest (+DAgger)"}[n], summary[f"forest_{n}"]) for n in forests]
+    w = 20
+    print("\n" + " " * 28 + "".join(f"{c:>{w}s}" for c, _ in cols))
+    print(f"{'return, ' + str(args.final_episodes) + ' seeded episodes':28s}"
+          + "".join(f"{d['return_mean']:>{w - 8}.1f} ± {d['return_std']:<5.1f}" for _, d in cols))
+    rows = [("held-out MAE", "heldout_mae", ".4f"), ("held-out RMSE", "heldout_rmse", ".4f"),
+            ("held-out agreement", "heldout_agreement", ".3f")]
+    for label, key, fmt in rows:
+        print(f"{label:28s}" + "".join(f"{format(d[key], fmt) if key in d else '-':>{w}s}" for _, d in cols))
+    def leaves(d):
+        if "leaves_total" not in d:
+            return "-"
+        return " ".join(f"{v:g}" for v in d["leaves_per_action"]) + f" ({d['leaves_total']})"
+
+    print(f"{'leaves per action (total)':28s}" + "".join(f"{leaves(d):>{w}s}" for _, d in cols))
+    print(f"frames {frames} + DAgger {args.dagger_frames}, {summary['fits']} fits, {len(X)} held-out states, "
           f"{summary['wall_seconds']:.0f} s; logs in {logger.log_dir}")
     logger.close()
     return summary
