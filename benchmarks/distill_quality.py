@@ -106,6 +106,7 @@ def run_one(teacher, env_id, mode, seed, args, teacher_reward, holdout):
         "leaves_per_action": leaves.tolist(), "leaves_per_action_max": float(leaves.max()),
         "leaves_total": int(forest.n_leaves_total),
         "distill_seconds": wall, "n_batches": int(forest.n_batches_),
+        "forest_params": forest.get_params(),
     }
 
 

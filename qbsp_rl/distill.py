@@ -444,7 +444,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = 30_000, batch_siz
     log = _Logger(logger)
     params = {
         "teacher": repr(teacher), "env": env if isinstance(env, str) else type(env).__name__,
-        "mode": mode, "beta": getattr(beta, "__name__", beta) if mode == "dagger" else None,
+        "mode": mode, "beta": (1.0 if beta is None else getattr(beta, "__name__", beta)) if mode == "dagger" else None,
         "epsilon": epsilon, "n_transitions": n_transitions, "batch_size": batch_size,
         "eval_every": eval_every, "eval_episodes": eval_episodes, "holdout": holdout,
         "select_best": select_best, "seed": seed,
@@ -455,9 +455,6 @@ def distill(teacher, env, forest=None, *, n_transitions: int = 30_000, batch_siz
     log.text("hparams", hparams_text(params))
 
     hold = None
-    if eval_every is not None and holdout > 0:
-        hold = collect_states(teacher, eval_env, holdout, seed=hold_seed)
-
     from tqdm.auto import tqdm
 
     bar = tqdm(total=n_transitions, desc=f"distill ({mode})", unit="step", disable=not progress, leave=False)
@@ -514,6 +511,8 @@ def distill(teacher, env, forest=None, *, n_transitions: int = 30_000, batch_siz
 
     interrupted = False
     try:
+        if eval_every is not None and holdout > 0:
+            hold = collect_states(teacher, eval_env, holdout, seed=hold_seed)
         with _Runner(env, np.random.default_rng(env_ss)) as runner:
             buf = TransitionBuffer(batch_size + runner.n_envs - 1)
             pending: list[np.ndarray] = []  # states of the current batch; labelled together at fit time

@@ -79,12 +79,15 @@ def test_same_seed_same_forest():
     np.testing.assert_array_equal(a.predict(X), b.predict(X))
 
 
-def test_dagger_plays_better_than_teacher_mode_on_this_seed():
-    kw = dict(n_transitions=2000, batch_size=500, seed=0, progress=False)
-    dag = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, max_leaves=16, n_particles=6,
-                                                                    n_stages=4, window=2000), mode="dagger", **kw)
-    reward, _ = evaluate(dag, "CartPole-v1", n_episodes=20, seed=0)
-    assert reward >= 200  # measured 367 (teacher mode on the same seed: 221; the teacher: 492)
+def test_dagger_distillation_plays_cartpole():
+    # A seeded end-to-end floor: random play scores ~22; a label/action mix-up stays far below 100.
+    rewards = []
+    for seed in range(3):
+        forest = QBSPForest(2, seed=seed, max_leaves=16, n_particles=6, n_stages=4, window=2000, ranking_weight=0.9)
+        forest = distill(CallableTeacher(_pd, 2), "CartPole-v1", forest, n_transitions=2000, batch_size=500,
+                         mode="dagger", seed=seed, progress=False)
+        rewards.append(evaluate(forest, "CartPole-v1", n_episodes=20, seed=0)[0])
+    assert np.mean(rewards) >= 150  # measured 195, 214, 310 (the teacher: 492)
 
 
 def test_tensorboard_logs_read_back(tmp_path):
