@@ -1,8 +1,10 @@
 """Train a TorchRL DQN on CartPole-v1 and distil it online into a Q-BSP forest.
 
 The whole pipeline uses TorchRL's own pieces: a ``QValueActor`` with ``EGreedyModule`` exploration, a
-``Collector`` (or ``MultiSyncCollector`` with ``--workers 2``), a replay buffer, ``DQNLoss`` with a hard
-target update, and ``TensorboardLogger``. qbsp-rl adds two objects:
+``Collector`` (or ``MultiSyncCollector`` with ``--workers 2``), a replay buffer, ``DQNLoss`` (Huber loss,
+a hard target update once per batch: rl-zoo's CartPole recipe) and ``TensorboardLogger``. The teacher kept
+for DAgger and the final comparison is the DQN's best evaluated weights (``--last-teacher`` to opt out).
+qbsp-rl adds two objects:
 
 1. ``QBSPRecorder`` as the collector's ``postproc``: every collected batch passes through it in the main
    process, the teacher's ``action_value`` rows go into the distillation buffer (random warm-up frames are
@@ -29,6 +31,7 @@ Run (from the repository root)::
 from __future__ import annotations
 
 import argparse
+import copy
 import functools
 import json
 import os
@@ -68,15 +71,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--categorical", action="store_true", help="categorical instead of one-hot actions")
     p.add_argument("--seed", type=int, default=0)
     g = p.add_argument_group("DQN (rl-zoo's CartPole recipe, in TorchRL terms)")
-    g.add_argument("--total-frames", type=int, default=50_000)
-    g.add_argument("--frames-per-batch", type=int, default=250)
+    g.add_argument("--total-frames", type=int, default=51_200)
+    g.add_argument("--frames-per-batch", type=int, default=256)
     g.add_argument("--init-random-frames", type=int, default=1000)
     g.add_argument("--utd", type=float, default=0.5, help="gradient steps per collected frame")
     g.add_argument("--dqn-batch", type=int, default=64)
     g.add_argument("--buffer-size", type=int, default=100_000)
     g.add_argument("--lr", type=float, default=2.3e-3)
     g.add_argument("--gamma", type=float, default=0.99)
-    g.add_argument("--target-update", type=int, default=10, help="gradient steps between target copies")
+    g.add_argument("--target-update", type=int, default=128,
+                   help="gradient steps between target copies (128: once per batch, SB3's effective schedule)")
+    g.add_argument("--max-grad-norm", type=float, default=10.0)
+    g.add_argument("--last-teacher", action="store_true",
+                   help="distil from the last DQN weights instead of the best evaluated ones")
     g.add_argument("--eps-frames", type=int, default=8000, help="frames to anneal epsilon from 1 to --eps-end")
     g.add_argument("--eps-end", type=float, default=0.04)
     g.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
@@ -172,7 +179,7 @@ def run(args) -> dict:
                           in_keys=["observation"], spec=spec)
     egreedy = EGreedyModule(spec, eps_init=1.0, eps_end=args.eps_end, annealing_num_steps=args.eps_frames)
     explore = TensorDictSequential(teacher, egreedy)
-    loss = DQNLoss(teacher, action_space=spec, delay_value=True)
+    loss = DQNLoss(teacher, action_space=spec, delay_value=True, loss_function="smooth_l1")
     loss.make_value_estimator(gamma=args.gamma)
     target_updater = HardUpdate(loss, value_network_update_interval=args.target_update)
     optim = torch.optim.Adam(loss.parameters(), lr=args.lr)
@@ -197,6 +204,7 @@ def run(args) -> dict:
     collector, remote = make_collector(args, explore, args.total_frames, postproc=recorder,
                                        init_random_frames=args.init_random_frames)
     frames, grad_steps, next_eval = 0, 0, args.eval_every
+    best = (-np.inf, None, None)  # (return, frames, weights) of the best evaluated teacher
     try:
         for batch in collector:
             batch = batch.reshape(-1)
@@ -208,6 +216,7 @@ def run(args) -> dict:
                     loss_td = loss(rb.sample())
                     optim.zero_grad()
                     loss_td["loss"].backward()
+                    torch.nn.utils.clip_grad_norm_(loss.parameters(), args.max_grad_norm)
                     optim.step()
                     target_updater.step()
                     grad_steps += 1
@@ -218,12 +227,21 @@ def run(args) -> dict:
             if frames >= next_eval:
                 next_eval += args.eval_every
                 row = evaluate(frames, args.eval_episodes, seed=10_000)
+                if row["teacher"] >= best[0]:
+                    best = (row["teacher"], frames, copy.deepcopy(teacher.state_dict()))
                 last = recorder.last_metrics
                 print(f"[train] frames {frames:>7d}  teacher {row['teacher']:6.1f}  forest {row.get('forest', float('nan')):6.1f}"
                       f"  agreement {last.get('agreement', float('nan')):.3f}  leaves {last.get('n_leaves', 0)}", flush=True)
     finally:
         collector.shutdown()
     recorder.flush()
+    # DQN on CartPole is unstable (returns can collapse late in training); like SB3's EvalCallback with
+    # best_model_save_path, keep the best evaluated weights as the teacher from here on
+    teacher_frames = frames
+    if best[2] is not None and not args.last_teacher:
+        teacher.load_state_dict(best[2])
+        teacher_frames = best[1]
+        print(f"[teacher] using the weights evaluated at frame {teacher_frames} (return {best[0]:.1f})")
     # a frozen copy of the forest distilled during training, to compare with the DAgger-refined one
     forest.save(os.path.join(args.log_dir, "forest_online.qbsp"))
     forests = {"online": QBSPForest.load(os.path.join(args.log_dir, "forest_online.qbsp"))}
@@ -254,6 +272,7 @@ def run(args) -> dict:
     X, Q = teacher_states(eval_env, teacher, args.heldout, seed=30_000)
     summary = {
         "frames": frames, "gradient_steps": grad_steps, "dagger_frames": args.dagger_frames,
+        "teacher_frames": teacher_frames,
         "heldout_states": int(len(X)), "skipped_rows": recorder.n_skipped,
         "fits": recorder.n_fits + (dagger.n_fits if dagger else 0),
         "teacher": {"return_mean": float(np.mean(teacher_returns)), "return_std": float(np.std(teacher_returns))},
