@@ -405,6 +405,7 @@ class QBSPForest:
         eq = (DQ[:, None, :] == DQ[:, :, None]).sum(axis=2) - 1
         trank = np.ascontiguousarray(1.0 + gt + 0.5 * eq, dtype=np.float64)
 
+        ols = self._ols_design(DX)
         n_jobs = os.cpu_count() if self.n_jobs == -1 else self.n_jobs
         pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
         try:
@@ -417,7 +418,7 @@ class QBSPForest:
                     m0 = 0.5 * (y_lo + y_hi)
                     tau = (y_hi - y_lo) / (2.0 * _BART_K)
                     tau2 = np.maximum(tau * tau, 1e-12 * (1.0 + m0 * m0))
-                    sig_hat = self._ols_residual_variance(DX, y)
+                    sig_hat = self._ols_residual_variance(ols, y)
                     if first and sweep == 0:
                         s.sigma2 = sig_hat.copy()
                     sigma2 = np.maximum(s.sigma2, 1e-12 * (1.0 + tau2))
@@ -449,13 +450,18 @@ class QBSPForest:
         return {"budget": budget, "n_inserted": n_inserted}
 
     @staticmethod
-    def _ols_residual_variance(X, y):
+    def _ols_design(X):
+        """The window's OLS design [1, x] and a pseudo-inverse of its Gram matrix (shared by all trees)."""
+        A = np.hstack([np.ones((X.shape[0], 1)), X])
+        return A, np.linalg.pinv(A.T @ A)
+
+    @staticmethod
+    def _ols_residual_variance(ols, y):
         """σ̂²: residual variance of an OLS fit of y on [1, x] (BART / BSP-forest default)."""
-        N = X.shape[0]
-        A = np.hstack([np.ones((N, 1)), X])
-        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        A, gram_pinv = ols
+        coef = gram_pinv @ (A.T @ y)
         res = y - A @ coef
-        dof = max(N - A.shape[1], 1)
+        dof = max(A.shape[0] - A.shape[1], 1)
         var = np.sum(res * res, axis=0) / dof
         floor = 1e-6 * np.var(y, axis=0) + 1e-12
         return np.maximum(var, floor)

@@ -41,7 +41,7 @@ def _same(a, b):
 @pytest.mark.parametrize("target", ["advantage", "q", "shared"])
 def test_learns_and_plays_the_teacher(target):
     X, Q = toy(1200, seed=2)
-    f = QBSPForest(2, target=target, seed=0, **SMALL)
+    f = QBSPForest(2, target=target, seed=0, ranking_weight=0.5, **SMALL)
     f.partial_fit(X[:600], Q[:600]).partial_fit(X[600:], Q[600:])
     Xt, Qt = toy(1000, seed=3)
     P = f.predict(Xt)

@@ -59,7 +59,10 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
         if left[k] >= 0:
             parent[left[k]] = k
             parent[right[k]] = k
-    for k in range(n_nodes):
+    # Children always come after their parent in a particle, so a reverse sweep meets children
+    # first: a leaf's hull is built from its points, an internal node's from its two children's hull
+    # vertices (the hull of a union is the hull of the parts' hulls), N·P work instead of N·depth·P.
+    for k in range(n_nodes - 1, -1, -1):
         a = p_start[k]
         b = p_end[k]
         n = b - a
@@ -71,12 +74,22 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
             mu[k, o] = m0[o] + post_mean(n, p_S[k, o], tau2[o], sigma2[o])
         sse[k] = tot
         for p in range(P):
-            d1 = pairs[p, 0]
-            d2 = pairs[p, 1]
-            for i in range(n):
-                bufx[i] = X[p_perm[a + i], d1]
-                bufy[i] = X[p_perm[a + i], d2]
-            h = convex_hull(bufx, bufy, n, hx, hy, work)
+            if p_left[k] < 0:
+                d1 = pairs[p, 0]
+                d2 = pairs[p, 1]
+                for i in range(n):
+                    bufx[i] = X[p_perm[a + i], d1]
+                    bufy[i] = X[p_perm[a + i], d2]
+                h = convex_hull(bufx, bufy, n, hx, hy, work)
+            else:
+                c = 0
+                for child in (p_left[k], p_right[k]):
+                    off = hoff[child, p]
+                    for i in range(hlen[child, p]):
+                        bufx[c] = poolx[off + i]
+                        bufy[c] = pooly[off + i]
+                        c += 1
+                h = convex_hull(bufx, bufy, c, hx, hy, work)
             poolx, pooly = _room(poolx, pooly, used, h)
             for i in range(h):
                 poolx[used + i] = hx[i]
