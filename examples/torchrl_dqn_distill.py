@@ -1,8 +1,8 @@
 """Train a TorchRL DQN on CartPole-v1 and distil it online into a Q-BSP forest.
 
 The whole pipeline uses TorchRL's own pieces: a ``QValueActor`` with ``EGreedyModule`` exploration, a
-``Collector`` (or ``MultiSyncCollector`` with ``--workers 2``), a replay buffer, ``DQNLoss`` (Huber loss,
-a hard target update once per batch: rl-zoo's CartPole recipe) and ``TensorboardLogger``. The teacher kept
+``Collector`` (or ``MultiSyncCollector`` with ``--workers 2``), a replay buffer, ``DQNLoss`` (rl-zoo's CartPole
+hyper-parameters, with a hard target copy every 10 gradient steps) and ``TensorboardLogger``. The teacher kept
 for DAgger and the final comparison is the DQN's best evaluated weights (``--last-teacher`` to opt out).
 qbsp-rl adds two objects:
 
@@ -79,9 +79,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--buffer-size", type=int, default=100_000)
     g.add_argument("--lr", type=float, default=2.3e-3)
     g.add_argument("--gamma", type=float, default=0.99)
-    g.add_argument("--target-update", type=int, default=128,
-                   help="gradient steps between target copies (128: once per batch, SB3's effective schedule)")
-    g.add_argument("--max-grad-norm", type=float, default=10.0)
+    g.add_argument("--target-update", type=int, default=10, help="gradient steps between target copies")
+    g.add_argument("--loss", default="l2", choices=["l2", "smooth_l1"])
+    g.add_argument("--max-grad-norm", type=float, default=None, help="clip gradients to this norm")
     g.add_argument("--last-teacher", action="store_true",
                    help="distil from the last DQN weights instead of the best evaluated ones")
     g.add_argument("--eps-frames", type=int, default=8000, help="frames to anneal epsilon from 1 to --eps-end")
@@ -179,7 +179,7 @@ def run(args) -> dict:
                           in_keys=["observation"], spec=spec)
     egreedy = EGreedyModule(spec, eps_init=1.0, eps_end=args.eps_end, annealing_num_steps=args.eps_frames)
     explore = TensorDictSequential(teacher, egreedy)
-    loss = DQNLoss(teacher, action_space=spec, delay_value=True, loss_function="smooth_l1")
+    loss = DQNLoss(teacher, action_space=spec, delay_value=True, loss_function=args.loss)
     loss.make_value_estimator(gamma=args.gamma)
     target_updater = HardUpdate(loss, value_network_update_interval=args.target_update)
     optim = torch.optim.Adam(loss.parameters(), lr=args.lr)
@@ -216,7 +216,8 @@ def run(args) -> dict:
                     loss_td = loss(rb.sample())
                     optim.zero_grad()
                     loss_td["loss"].backward()
-                    torch.nn.utils.clip_grad_norm_(loss.parameters(), args.max_grad_norm)
+                    if args.max_grad_norm:
+                        torch.nn.utils.clip_grad_norm_(loss.parameters(), args.max_grad_norm)
                     optim.step()
                     target_updater.step()
                     grad_steps += 1
