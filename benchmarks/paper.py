@@ -1,0 +1,848 @@
+"""Reproduce the Q-BSP paper's Section V side by side with peers: one command, JSON + Markdown + PNG.
+
+Run::
+
+    python -m benchmarks.paper --quick            # CI smoke: CartPole only, tiny sizes, ~1 minute
+    python -m benchmarks.paper --full             # the tables of docs/results.md (2 workers)
+    python -m benchmarks.paper --full --resume    # continue an interrupted run from its cache
+
+Protocol (the paper's, Sec. V-A): for every environment and seed, a teacher (the bundled zoo DQN) plays
+greedily; its first 30,000 consecutive transitions (states + full Q-vectors) train every system and the
+next 10,000 test it. Every system then plays 100 episodes on the same seeds (Table III's APER).
+Systems: see :data:`benchmarks.fidelity.SYSTEMS`. CART and the two classifiers get ``max_leaf_nodes``
+equal to the Q-BSP tree's mean leaves per action on the same environment and seed.
+
+Outputs (``--out DIR``; default ``docs/`` + ``benchmarks/results/`` for ``--full``):
+``results.md`` (tables, figures, the exact command), ``figures/*.png``, and a JSON with every run.
+Every job runs in a fresh worker process (``--workers``, default 2), so each peak RSS is that job's own;
+``--workers 0`` runs everything in this process (RSS figures are then not per job).
+Teacher transitions and per-job results are cached under ``--cache`` (``--resume`` reuses them).
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import multiprocessing as mp
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+ENVS = ("CartPole-v1", "MountainCar-v0", "LunarLander-v3")
+FEATURES = {
+    "CartPole-v1": ["cart position", "cart velocity", "pole angle", "pole angular velocity"],
+    "MountainCar-v0": ["position", "velocity"],
+    "LunarLander-v3": ["x", "y", "vx", "vy", "angle", "angular velocity", "left leg", "right leg"],
+}
+ACTIONS = {"CartPole-v1": ["left", "right"], "MountainCar-v0": ["left", "none", "right"],
+           "LunarLander-v3": ["noop", "left engine", "main engine", "right engine"]}
+
+#: Numbers printed in the paper (Tables I-V). Other teachers, other code: NOT comparable with ours.
+PUBLISHED = {
+    "fidelity": {
+        "CartPole-v1": [("FIMT [27]", 32.744, 62.862, 2195), ("LMUT [17]", 14.230, 43.847, 416),
+                        ("Q-BSP-Tree (paper)", 2.222, 3.700, 45)],
+        "MountainCar-v0": [("FIMT [27]", 3.735, 5.002, 1021), ("LMUT [17]", 0.475, 1.015, 453),
+                           ("Q-BSP-Tree (paper)", 0.461, 0.984, 68)],
+    },
+    "reward": [("DQN (paper's)", 194.85, -130.32, 200.0), ("FIMT [27]", 40.54, -189.29, None),
+               ("LMUT [17]", 147.91, -149.91, None), ("Q-BSP-Tree (paper)", 200.00, -141.65, 200.00)],
+    "influence": {
+        "CartPole-v1": {"features": ["cart position", "cart velocity", "pole angle", "pole angular velocity"],
+                        "gi": [0.231, 0.209, 0.106, 0.455], "mda": [0.339, 0.244, 0.123, 0.295],
+                        "ig": [0.49, 0.17, 0.06, 0.28]},
+        "MountainCar-v0": {"features": ["position", "velocity"], "gi": [0.784, 0.216], "mda": [0.521, 0.479],
+                           "ig": [0.53, 0.47]},
+    },
+}
+
+#: (seeds) per system and environment in --full. Expensive systems get fewer seeds to fit the 90-minute
+#: budget on 2 cores; the tables print how many seeds every cell is over.
+FULL_SEEDS = {
+    "qbsp-tree": {"*": 5},
+    "qbsp-tree-q": {"*": 5, "LunarLander-v3": 2},
+    "qbsp-forest": {"*": 3, "LunarLander-v3": 1},
+    "qbsp-dagger": {"*": 5, "LunarLander-v3": 3},
+    "hoeffding": {"*": 5},
+    "amf": {"*": 2, "LunarLander-v3": 0},
+    "cart": {"*": 5},
+    "qgap-cart": {"*": 5},
+    "viper": {"*": 5},
+}
+#: Rough cost in seconds of one job on a loaded 2-core machine (for longest-first scheduling only).
+COST = {"qbsp-tree": 60, "qbsp-tree-q": 55, "qbsp-forest": 180, "qbsp-dagger": 80, "hoeffding": 15, "amf": 200,
+        "cart": 3, "qgap-cart": 3, "viper": 60}
+ENV_COST = {"CartPole-v1": 1.0, "MountainCar-v0": 1.1, "LunarLander-v3": 3.5}
+
+
+def config(quick: bool) -> dict:
+    if quick:
+        tiny = {"window": 600, "n_particles": 4, "n_stages": 3, "max_leaves": 8}
+        return {
+            "mode": "quick", "envs": ["CartPole-v1"], "n_train": 1200, "n_test": 400, "batch": 300,
+            "checkpoint": 600, "episodes": 3, "episode_seed": 100_000, "seeds": {k: {"*": 1} for k in FULL_SEEDS},
+            "forest": tiny, "amf_train": 300,
+            "viper": {"initial_states": 300, "iterations": 3, "states_per_iteration": 300, "eval_episodes": 2},
+            "curve": {"env": "CartPole-v1", "runs": 2, "iterations": 4, "per_iteration": 50,
+                      "systems": ["qbsp-tree", "hoeffding"]},
+            "memory": {"env": "CartPole-v1", "n": 1200, "checkpoints": [600, 1200], "amf_checkpoints": [300],
+                       "systems": ["qbsp-tree", "hoeffding", "cart", "qgap-cart"]},
+            "speed": {"envs": ["CartPole-v1"], "n_stream": 1000, "batch": 500},
+            "verify": {"horizon": 2, "max_angle_deg": 10.0, "timeout": 60},
+            "importance_n": 300,
+        }
+    return {
+        "mode": "full", "envs": list(ENVS), "n_train": 30_000, "n_test": 10_000, "batch": 1000,
+        "checkpoint": 5000, "episodes": 100, "episode_seed": 100_000, "seeds": FULL_SEEDS, "forest": {},
+        "amf_train": 10_000,
+        "viper": {"initial_states": 3000, "iterations": 10, "states_per_iteration": 3000, "eval_episodes": 10},
+        "curve": {"env": "CartPole-v1", "runs": 5, "iterations": 100, "per_iteration": 100,
+                  "systems": ["qbsp-tree", "hoeffding"]},
+        "memory": {"env": "CartPole-v1", "n": 60_000,
+                   "checkpoints": [2500, 5000, 10_000, 20_000, 30_000, 40_000, 50_000, 60_000],
+                   "amf_checkpoints": [2500, 5000],
+                   "systems": ["qbsp-tree", "hoeffding", "amf", "cart", "qgap-cart"]},
+        "speed": {"envs": ["CartPole-v1", "LunarLander-v3"], "n_stream": 30_000, "batch": 1000},
+        "verify": {"horizon": 8, "max_angle_deg": 10.0, "timeout": 600},
+        "importance_n": 5000,
+    }
+
+
+def n_seeds(cfg, system, env) -> int:
+    plan = cfg["seeds"][system]
+    return int(plan.get(env, plan["*"]))
+
+
+#: Why a system has fewer runs than the others (printed under the tables).
+NOTES = {
+    "amf": "AMF trains on the first {amf_train:,} transitions of each stream only and runs on 2 seeds, "
+           "none on LunarLander-v3: its Mondrian trees grow a leaf per sample (≈ 1.3 GB and ~10 min for 30,000 "
+           "CartPole transitions, 2 actions x 10 trees, measured on this machine) and its prediction cost grows "
+           "with them (≈ 11 ms per state at 30,000), so 100 test episodes alone would take longer than the budget.",
+}
+
+
+# ------------------------------------------------------------------------------------------- the plan
+class Job:
+    def __init__(self, jid, spec, deps=(), cost=1.0, finalize=None):
+        self.id, self.spec, self.deps, self.cost, self.finalize = jid, spec, list(deps), cost, finalize
+
+
+def build_plan(cfg, cache: Path, teachers: dict, fig_dir: Path) -> list[Job]:
+    jobs: list[Job] = []
+    data = lambda env, seed: str(cache / f"data_{env}_s{seed}.npz")
+    res = lambda jid: str(cache / "results" / f"{jid}.json")
+    base = {"n_train": cfg["n_train"], "n_test": cfg["n_test"], "batch": cfg["batch"],
+            "checkpoint": cfg["checkpoint"], "episodes": cfg["episodes"], "episode_seed": cfg["episode_seed"]}
+    mem = cfg["memory"]
+    curve = cfg["curve"]
+    envs = [e for e in cfg["envs"] if e in teachers]
+    max_seeds = {e: max(n_seeds(cfg, s, e) for s in FULL_SEEDS) for e in envs}
+    for env in envs:
+        tp = teachers[env]
+        seeds_needed = max(max_seeds[env], curve["runs"] if env == curve["env"] else 0)
+        for seed in range(seeds_needed):
+            n = cfg["n_train"] + cfg["n_test"]
+            if env == mem["env"] and seed == 0:
+                n = max(n, mem["n"])
+            jobs.append(Job(f"data_{env}_s{seed}", {"kind": "data", "env": env, "seed": seed, "n": n,
+                                                    "data": data(env, seed), "teacher_path": tp,
+                                                    "result": res(f"data_{env}_s{seed}")},
+                            cost=20 * ENV_COST[env]))
+        jobs.append(Job(f"teacher_{env}", {"kind": "teacher", "env": env, "episodes": cfg["episodes"],
+                                           "episode_seed": cfg["episode_seed"], "teacher_path": tp,
+                                           "result": res(f"teacher_{env}")}, cost=10 * ENV_COST[env]))
+        for system in FULL_SEEDS:
+            for seed in range(n_seeds(cfg, system, env)):
+                jid = f"{system}_{env}_s{seed}"
+                spec = {"kind": "distill", "system": system, "env": env, "seed": seed, "data": data(env, seed),
+                        "teacher_path": tp, "result": res(jid), **base, "params": {"forest": cfg["forest"]}}
+                deps = [f"data_{env}_s{seed}"]
+                if system.startswith("qbsp"):
+                    spec["save"] = str(cache / f"forest_{jid}.qbsp")
+                if system == "amf" and cfg["amf_train"]:
+                    spec["train_limit"] = cfg["amf_train"]
+                fin = None
+                if system in ("cart", "qgap-cart", "viper"):
+                    deps.append(f"qbsp-tree_{env}_s{seed}")
+                    if system == "viper":
+                        spec["params"].update(cfg["viper"])
+                    fin = _match_leaves(f"qbsp-tree_{env}_s{seed}")
+                jobs.append(Job(jid, spec, deps, COST[system] * ENV_COST[env], fin))
+    # Fig. 5: RMSE over 100 iterations, 80:20 split of each iteration's batch
+    if curve["env"] in envs:
+        env = curve["env"]
+        for system in curve["systems"]:
+            for seed in range(curve["runs"]):
+                jid = f"curve_{system}_s{seed}"
+                jobs.append(Job(jid, {"kind": "curve", "system": system, "env": env, "seed": seed,
+                                      "data": data(env, seed), "iterations": curve["iterations"],
+                                      "per_iteration": curve["per_iteration"], "test_start": cfg["n_train"],
+                                      "n_test": cfg["n_test"], "params": {"forest": cfg["forest"]},
+                                      "result": res(jid)},
+                                [f"data_{env}_s{seed}"], cost=(100 if system.startswith("qbsp") else 10)))
+    # memory against stream length, under tracemalloc, one fresh process per system
+    if mem["env"] in envs:
+        for system in mem["systems"]:
+            cps = mem["amf_checkpoints"] if system == "amf" else mem["checkpoints"]
+            jid = f"memory_{system}"
+            jobs.append(Job(jid, {"kind": "memory", "system": system, "env": mem["env"], "seed": 0,
+                                  "data": data(mem["env"], 0), "batch": cfg["batch"], "checkpoints": cps,
+                                  "max_leaf_nodes": 32, "result": res(jid)},
+                            [f"data_{mem['env']}_s0"], cost={"qbsp-tree": 150, "amf": 150}.get(system, 20)))
+    # the lead's core speed benchmark (its own stream from the bundled teacher)
+    for env in cfg["speed"]["envs"]:
+        if env in envs:
+            jid = f"speed_{env}"
+            jobs.append(Job(jid, {"kind": "speed", "env": env, "n_stream": cfg["speed"]["n_stream"],
+                                  "batch": cfg["speed"]["batch"], "quick": cfg["mode"] == "quick",
+                                  "result": res(jid)}, cost=100 * ENV_COST[env]))
+    # analyses of saved forests
+    if "CartPole-v1" in envs:
+        for system in ("qbsp-tree", "qbsp-dagger"):
+            src = f"{system}_CartPole-v1_s0"
+            forest = str(cache / f"forest_{src}.qbsp")
+            jobs.append(Job(f"verify_{system}", {"kind": "verify", "forest": forest, **cfg["verify"],
+                                                 "result": res(f"verify_{system}")}, [src], cost=60))
+            jobs.append(Job(f"partition_{system}", {
+                "kind": "partition", "forest": forest, "dims": [2, 3],
+                "png": str(fig_dir / f"partition_cartpole_{system}.png"),
+                "feature_names": FEATURES["CartPole-v1"], "action_names": ACTIONS["CartPole-v1"],
+                "title": f"CartPole-v1, {system} (seed 0): slice at x = v = 0",
+                "result": res(f"partition_{system}")}, [src], cost=5))
+    for env in ("CartPole-v1", "MountainCar-v0"):
+        if env in envs:
+            src = f"qbsp-tree_{env}_s0"
+            jobs.append(Job(f"importance_{env}", {
+                "kind": "importance", "env": env, "forest": str(cache / f"forest_{src}.qbsp"),
+                "data": data(env, 0), "n": cfg["importance_n"], "seed": 0, "teacher_path": teachers[env],
+                "result": res(f"importance_{env}")}, [src], cost=30))
+    return jobs
+
+
+def _match_leaves(src_id):
+    def finalize(spec, results):
+        src = results.get(src_id)
+        if not src or not src.get("ok"):
+            raise RuntimeError(f"{src_id} failed: its leaf count is needed")
+        spec["params"]["max_leaf_nodes"] = max(2, int(round(src["leaves"]["mean_per_action"])))
+    return finalize
+
+
+# --------------------------------------------------------------------------------------- the scheduler
+def run_jobs(jobs: list[Job], workers: int, resume: bool, log) -> dict:
+    """Run jobs respecting dependencies, longest first; returns {job id: result}."""
+    from benchmarks.fidelity import run_job
+
+    results: dict = {}
+    pending = {j.id: j for j in jobs}
+    for j in jobs:
+        path = j.spec.get("result")
+        if resume and path and os.path.exists(path):
+            with open(path) as fh:
+                r = json.load(fh)
+            if r.get("ok"):
+                results[j.id] = r
+                del pending[j.id]
+    if results:
+        log(f"resumed {len(results)} finished jobs from the cache")
+    n_total = len(jobs)
+    t_start = time.perf_counter()
+
+    def ready():
+        out = []
+        for j in list(pending.values()):
+            if any(d in pending or d in running_ids for d in j.deps):
+                continue
+            failed = [d for d in j.deps if d in results and not results[d].get("ok")]
+            if failed:
+                results[j.id] = {"ok": False, "error": f"skipped: dependency {failed[0]} failed", "spec": j.spec}
+                del pending[j.id]
+                continue
+            out.append(j)
+        return sorted(out, key=lambda j: -j.cost)
+
+    def prepare(j):
+        if j.finalize is not None:
+            j.finalize(j.spec, results)
+
+    def done(j, r):
+        results[j.id] = r
+        state = "ok" if r.get("ok") else "FAILED: " + r.get("error", "?")
+        log(f"[{len(results):>3}/{n_total}] {j.id:<40} {r.get('job_seconds', 0):7.1f} s  {state}  "
+            f"(elapsed {time.perf_counter() - t_start:6.0f} s)")
+
+    running_ids: set = set()
+    if workers <= 0:
+        while pending:
+            batch = ready()
+            if not batch:
+                break
+            j = batch[0]
+            del pending[j.id]
+            try:
+                prepare(j)
+                r = run_job(j.spec)
+            except Exception as exc:
+                r = {"ok": False, "error": f"{type(exc).__name__}: {exc}", "spec": j.spec}
+            done(j, r)
+        return results
+
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=1) as pool:
+        futures = {}
+        while pending or futures:
+            for j in ready():
+                if len(futures) >= workers:
+                    break
+                del pending[j.id]
+                try:
+                    prepare(j)
+                except Exception as exc:
+                    done(j, {"ok": False, "error": f"{type(exc).__name__}: {exc}", "spec": j.spec})
+                    continue
+                futures[pool.submit(run_job, j.spec)] = j
+                running_ids.add(j.id)
+            if not futures:
+                if pending:  # nothing runnable: unmet dependencies outside the plan
+                    for jid in list(pending):
+                        results[jid] = {"ok": False, "error": "unmet dependency", "spec": pending.pop(jid).spec}
+                break
+            finished, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
+            for fut in finished:
+                j = futures.pop(fut)
+                running_ids.discard(j.id)
+                try:
+                    r = fut.result()
+                except Exception as exc:  # the worker died (e.g. out of memory)
+                    r = {"ok": False, "error": f"worker died: {type(exc).__name__}: {exc}", "spec": j.spec}
+                done(j, r)
+    return results
+
+
+# ------------------------------------------------------------------------------------------ summarise
+def _ms(values, fmt="{:.3f}"):
+    v = [x for x in values if x is not None]
+    if not v:
+        return "—"
+    if len(v) == 1:
+        return fmt.format(v[0])
+    return f"{fmt.format(np.mean(v))} ± {fmt.format(np.std(v))}"
+
+
+def summarise(cfg, results: dict) -> dict:
+    """Per environment and system: per-seed values and their mean ± std (JSON-able)."""
+    from benchmarks.fidelity import SYSTEMS
+
+    out = {"teacher": {}, "systems": {}, "errors": {}}
+    for jid, r in results.items():
+        if not r.get("ok"):
+            out["errors"][jid] = r.get("error", "?")
+    for env in cfg["envs"]:
+        t = results.get(f"teacher_{env}")
+        if t and t.get("ok"):
+            out["teacher"][env] = {"reward_mean": t["reward_mean"], "reward_std": t["reward_std"],
+                                   "episode_rewards": t["episode_rewards"]}
+        out["systems"][env] = {}
+        for system in SYSTEMS:
+            runs = [results.get(f"{system}_{env}_s{s}") for s in range(n_seeds(cfg, system, env))]
+            runs = [r for r in runs if r and r.get("ok")]
+            if not runs:
+                continue
+            col = lambda k: [r[k] for r in runs]
+            out["systems"][env][system] = {
+                "label": SYSTEMS[system][0], "online": SYSTEMS[system][1], "n_seeds": len(runs),
+                "mae": col("mae"), "rmse": col("rmse"), "agreement": col("agreement"),
+                "leaves_per_action": [r["leaves"]["mean_per_action"] for r in runs],
+                "leaves_total": [r["leaves"]["total"] for r in runs],
+                "reward": col("reward_mean"), "reward_std_over_episodes": col("reward_std"),
+                "episode_rewards_seed0": runs[0]["episode_rewards"],
+                "wall_s": col("wall_s"), "cpu_s": col("cpu_s"), "state_bytes": col("state_bytes"),
+                "rss_growth_bytes": col("rss_growth_bytes"), "rss_peak_bytes": col("rss_peak_bytes"),
+                "checkpoints_seed0": runs[0]["checkpoints"], "n_train": runs[0]["spec"]["n_train"],
+                "max_leaf_nodes": runs[0]["spec"]["params"].get("max_leaf_nodes"),
+                **({"viper": [r["viper"] for r in runs]} if system == "viper" else {}),
+            }
+    curve = {}
+    for system in cfg["curve"]["systems"]:
+        runs = [results.get(f"curve_{system}_s{s}") for s in range(cfg["curve"]["runs"])]
+        runs = [r for r in runs if r and r.get("ok")]
+        if runs:
+            curve[system] = {"split_rmse": [r["split_rmse"] for r in runs], "test_rmse": [r["test_rmse"] for r in runs],
+                             "fit_seconds": [float(np.sum(r["fit_seconds"])) for r in runs]}
+    out["curve"] = curve
+    out["memory"] = {s: results[f"memory_{s}"]["rows"] for s in cfg["memory"]["systems"]
+                     if results.get(f"memory_{s}", {}).get("ok")}
+    out["speed"] = [results[f"speed_{e}"] for e in cfg["speed"]["envs"] if results.get(f"speed_{e}", {}).get("ok")]
+    out["verify"] = {s: results[f"verify_{s}"] for s in ("qbsp-tree", "qbsp-dagger")
+                     if results.get(f"verify_{s}", {}).get("ok")}
+    out["importance"] = {e: results[f"importance_{e}"] for e in ("CartPole-v1", "MountainCar-v0")
+                         if results.get(f"importance_{e}", {}).get("ok")}
+    out["partition"] = {s: results[f"partition_{s}"]["png"] for s in ("qbsp-tree", "qbsp-dagger")
+                        if results.get(f"partition_{s}", {}).get("ok")}
+    for key, r in results.items():  # keep specs out of the summary, but strip big arrays from errors
+        r.get("spec", {}).pop("traceback", None)
+    return out
+
+
+# --------------------------------------------------------------------------------------------- figures
+def make_figures(cfg, summary, fig_dir: Path) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    made = {}
+    names = {"qbsp-tree": "Q-BSP tree (defaults)", "hoeffding": "river HoeffdingTree (model leaves)",
+             "qbsp-tree-q": 'Q-BSP tree, target="q"'}
+    if summary["curve"]:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for system, c in summary["curve"].items():
+            a = np.asarray(c["split_rmse"])
+            x = np.arange(1, a.shape[1] + 1)
+            m, s = a.mean(axis=0), a.std(axis=0)
+            line, = ax.plot(x, m, label=f"{names.get(system, system)}: 20 % split of each batch")
+            ax.fill_between(x, np.maximum(m - s, 1e-6), m + s, alpha=0.2, color=line.get_color())
+            t = np.asarray(c["test_rmse"]).mean(axis=0)
+            ax.plot(x, t, ls="--", color=line.get_color(), label=f"{names.get(system, system)}: {cfg['n_test']:,} test transitions")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"iteration ({cfg['curve']['per_iteration']} teacher transitions each, 80:20 split)")
+        ax.set_ylabel("RMSE of Q (log scale)")
+        ax.set_title(f"Fig. 5: RMSE over {cfg['curve']['iterations']} iterations, CartPole-v1, "
+                     f"mean ± std over {len(next(iter(summary['curve'].values()))['split_rmse'])} runs")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        made["fig5"] = fig_dir / "fig5_rmse_curve.png"
+        fig.savefig(made["fig5"], dpi=110)
+        plt.close(fig)
+    env = "CartPole-v1"
+    if env in summary["teacher"] and env in summary["systems"]:
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        games = np.arange(1, len(summary["teacher"][env]["episode_rewards"]) + 1)
+        ax.plot(games, summary["teacher"][env]["episode_rewards"], lw=2.5, label="teacher DQN", color="k", alpha=0.6)
+        for system, style in (("qbsp-tree", "-"), ("qbsp-dagger", "-"), ("viper", ":")):
+            s = summary["systems"][env].get(system)
+            if s:
+                ax.plot(games, s["episode_rewards_seed0"], ls=style, marker=".", ms=3,
+                        label=f"{s['label']} (seed 0)")
+        ax.set_xlabel("game (episode seed 100000 + k)")
+        ax.set_ylabel("reward")
+        ax.set_title("Fig. 6: reward per game, CartPole-v1")
+        ax.legend(fontsize=7, loc="lower right")
+        fig.tight_layout()
+        made["fig6"] = fig_dir / "fig6_reward_per_game.png"
+        fig.savefig(made["fig6"], dpi=110)
+        plt.close(fig)
+    if summary["memory"]:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        labels = {"qbsp-tree": f"Q-BSP tree (window {cfg['forest'].get('window', 10_000):,})", "hoeffding": "river HoeffdingTree (model leaves)",
+                  "amf": "river AMF (10 trees / action)", "cart": "CART per action (holds its data)",
+                  "qgap-cart": "Q-gap CART classifier / VIPER (holds its data)"}
+        for system, rows in summary["memory"].items():
+            ax.plot([r["n"] for r in rows], [r["state_bytes"] / 2**20 for r in rows], marker="o",
+                    label=labels.get(system, system))
+        ax.set_xlabel("stream length (teacher transitions)")
+        ax.set_ylabel("state size (MiB, log scale)")
+        ax.set_yscale("log")
+        ax.set_title(f"Memory against stream length, {cfg['memory']['env']}")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        made["memory"] = fig_dir / "memory_vs_stream.png"
+        fig.savefig(made["memory"], dpi=110)
+        plt.close(fig)
+    return made
+
+
+# ------------------------------------------------------------------------------------------- markdown
+def _table(head, rows) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _mib(b):
+    return b / 2**20
+
+
+ORDER = ("qbsp-tree", "qbsp-tree-q", "qbsp-forest", "qbsp-dagger", "hoeffding", "amf", "cart", "qgap-cart", "viper")
+
+
+def render(cfg, summary, figs, meta, md_path: Path) -> str:
+    rel = lambda p: os.path.relpath(p, md_path.parent)
+    L = []
+    w = L.append
+    w("# Results: the paper's Section V, side by side with peers\n")
+    w(f"Generated by `{meta['command']}` ({cfg['mode']} mode) on {meta['date']}; wall time "
+      f"**{meta['wall_s'] / 60:.1f} min** with {meta['workers']} worker processes on {meta['cpus']} CPUs "
+      f"(`{meta['platform']}`, Python {meta['python']}). The machine was shared with other jobs, so timings are "
+      "noisy. Every number below is recomputed by that command; raw per-run values are in "
+      f"`{meta['json_rel']}`.\n")
+    w("**Protocol** (the paper's, Sec. V-A): per environment and seed the bundled zoo DQN plays greedily; its first "
+      f"{cfg['n_train']:,} consecutive transitions (states + full Q-vectors) train every system, the next "
+      f"{cfg['n_test']:,} test it. Seed *s* means teacher stream *s* and learner seed *s*. Online systems see the "
+      f"training stream in batches of {cfg['batch']:,}; offline ones get it all at once. MAE and RMSE are the "
+      "paper's eqs. (3)-(4) over all actions; *agree* is the fraction of test states where the greedy actions "
+      f"match. Reward: {cfg['episodes']} episodes, episode *k* reset with seed {cfg['episode_seed']} + *k*, the same "
+      "for every system; cells are mean ± std over seeds of the per-seed mean reward. The DAgger systems "
+      "(qbsp-rl DAgger, VIPER) do not train on the shared stream alone: they query the teacher on states the "
+      f"student visits (same budget, {cfg['n_train']:,} labelled states), and are tested on the same test transitions.\n")
+    window = cfg["forest"].get("window", 10_000)
+    n_train, batch = cfg["n_train"], cfg["batch"]
+    over = f" overridden by {cfg['forest']}" if cfg["forest"] else ""
+    w(f"Systems: **Q-BSP tree** = `QBSPForest(m)` with the library defaults{over} (advantage targets, one tree per "
+      f"action plus a value tree, leaf control at 32, window {window:,}); **target=\"q\"** = the paper's literal "
+      "reading (one tree per action on Q); **forest** = 3 trees per action; **DAgger** = `qbsp_rl.distill(mode="
+      f"\"dagger\")`, {n_train // batch} batches of {batch:,}; river **HoeffdingTreeRegressor** "
+      "(`leaf_prediction=\"model\"`, linear leaves: the FIMT-DD design) and **AMFRegressor** (aggregated Mondrian "
+      "forest, 10 trees), one per action, `learn_one` over the stream; sklearn **CART** regressor per action with "
+      "`max_leaf_nodes` = the Q-BSP tree's mean leaves per action on the same seed; **Q-gap CART classifier** on the "
+      "teacher's argmax weighted by max Q − min Q, same leaf count, no DAgger; **VIPER-style** (our implementation): "
+      f"that classifier refit on an aggregated dataset over {cfg['viper']['iterations']} DAgger iterations "
+      f"({cfg['viper']['initial_states']:,} teacher states, then {cfg['viper']['states_per_iteration']:,} "
+      f"student-visited states per iteration), best iterate by reward on {cfg['viper']['eval_episodes']} "
+      "separate episodes.\n")
+    plan = ", ".join(f"{s}: " + "/".join(str(n_seeds(cfg, s, e)) for e in cfg["envs"]) for s in ORDER)
+    w(f"Seeds per system ({' / '.join(cfg['envs'])}): {plan}. Expensive systems get fewer seeds to fit the time "
+      "budget; a cell over one seed shows no ± .\n")
+    for note in NOTES.values():
+        w(note.format(**cfg) + "\n")
+
+    # ---- Tables I-II
+    w(f"## Tables I–II: regression fidelity on the {cfg['n_test']:,} test transitions\n")
+    for env in cfg["envs"]:
+        S = summary["systems"].get(env, {})
+        if not S:
+            w(f"### {env}\n\nNo results (see the errors at the end).\n")
+            continue
+        w(f"### {env}\n")
+        rows = [["teacher DQN", "—", "0", "0", "1", "—", "—"]]
+        for sys_ in ORDER:
+            s = S.get(sys_)
+            if s:
+                rows.append([s["label"], s["n_seeds"], _ms(s["mae"]), _ms(s["rmse"]), _ms(s["agreement"]),
+                             _ms(s["leaves_per_action"], "{:.1f}"), _ms(s["leaves_total"], "{:.0f}")])
+        w(_table(["system", "seeds", "MAE", "RMSE", "agree", "leaves / action", "leaves (all trees)"], rows))
+        pub = PUBLISHED["fidelity"].get(env)
+        if pub:
+            w(f"\n*Published in the paper (Table {'I' if env.startswith('Cart') else 'II'}); other teachers "
+              "(CartPole-v0 / older gym), other data: **not comparable** with the rows above.*\n")
+            w(_table(["published system", "MAE", "RMSE", "leaves"], [[n, a, b, c] for n, a, b, c in pub]))
+        w("")
+    # ---- Table III
+    w(f"## Table III: reward over {cfg['episodes']} episodes\n")
+    head = ["system"] + list(cfg["envs"])
+    rows = [["teacher DQN"] + [
+        (f"{summary['teacher'][e]['reward_mean']:.1f} (± {summary['teacher'][e]['reward_std']:.1f} over episodes)"
+         if e in summary["teacher"] else "—") for e in cfg["envs"]]]
+    for sys_ in ORDER:
+        cells, label = [], None
+        for e in cfg["envs"]:
+            s = summary["systems"].get(e, {}).get(sys_)
+            label = label or (s and s["label"])
+            cells.append(f"{_ms(s['reward'], '{:.1f}')} ({s['n_seeds']})" if s else "—")
+        if label:
+            rows.append([label] + cells)
+    w(_table(head, rows))
+    w("\nCells: mean ± std over seeds of the mean episode reward (number of seeds in brackets). CartPole-v1 caps "
+      "at 500, MountainCar-v0 is −200 when the car never reaches the flag, LunarLander-v3 counts ≥ 200 as solved.\n")
+    w("*Published in the paper (Table III, CartPole capped at 200 there); not comparable:*\n")
+    w(_table(["published system", "Cart Pole", "Mountain Car", "Lunar Lander"],
+             [[n] + ["—" if v is None else v for v in vals] for n, *vals in PUBLISHED["reward"]]))
+    if "fig6" in figs:
+        w(f"\n![Fig. 6]({rel(figs['fig6'])})\n")
+        w("Fig. 6: reward per game of the teacher and of the seed-0 students on CartPole-v1 (the paper plots "
+          "the teacher and its one-tree-per-action forest).\n")
+    # ---- Fig 5
+    if "fig5" in figs:
+        c = cfg["curve"]
+        w("## Fig. 5: RMSE over iterations\n")
+        w(f"![Fig. 5]({rel(figs['fig5'])})\n")
+        w(f"{c['iterations']} iterations of {c['per_iteration']} fresh consecutive teacher transitions (CartPole-v1); "
+          "each iteration's batch is split 80:20 at random, the system learns the 80 % and is scored on the 20 % "
+          f"(solid, ± std band over {c['runs']} runs) and on the fixed {cfg['n_test']:,} test transitions (dashed).\n")
+        rows = []
+        for system, cv in summary["curve"].items():
+            a = np.asarray(cv["split_rmse"])
+            t = np.asarray(cv["test_rmse"])
+            rows.append([system, f"{a[:, 0].mean():.3f}", f"{a[:, -1].mean():.3f} ± {a[:, -1].std():.3f}",
+                         f"{t[:, -1].mean():.3f} ± {t[:, -1].std():.3f}", _ms(cv["fit_seconds"], "{:.0f}")])
+        w(_table(["system", "RMSE first iteration", "RMSE last iteration (20 % split)", "RMSE last (test set)",
+                  "total fit s"], rows))
+        w("")
+    # ---- Tables IV-V
+    w("## Tables IV–V: feature influence\n")
+    if summary["importance"]:
+        for env, imp in summary["importance"].items():
+            feats = FEATURES[env]
+            w(f"### {env} (relative importance, rank in brackets)\n")
+            cols = [k for k in ("gi", "mda", "ig") if imp.get(k) is not None]
+            rows = []
+            for i, f in enumerate(feats):
+                row = [f]
+                for k in cols:
+                    v = np.asarray(imp[k])
+                    rank = int((v > v[i]).sum()) + 1
+                    row.append(f"{rank} ({v[i]:.3f})")
+                pub = PUBLISHED["influence"].get(env)
+                if pub:
+                    for k in ("gi", "mda", "ig"):
+                        v = np.asarray(pub[k])
+                        row.append(f"{int((v > v[i]).sum()) + 1} ({v[i]:.3f})")
+                rows.append(row)
+            names = {"gi": "GI (forest)", "mda": "MDA (forest)", "ig": "IG (teacher)"}
+            w(_table(["feature"] + [names[k] for k in cols] + ["paper GI", "paper MDA", "paper IG"], rows))
+            w("")
+    else:
+        err = summary["errors"].get("importance_CartPole-v1", "not run")
+        w(f"Not produced: {err}\n")
+    # ---- verification
+    w("## Verification (paper Sec. V-D)\n")
+    if summary["verify"]:
+        v = cfg["verify"]
+        rows = [[s, r["status"], f"{r['seconds']:.1f}", r["text"]] for s, r in summary["verify"].items()]
+        w(f"`qbsp_rl.verify.verify_cartpole(forest, horizon={v['horizon']}, max_angle_deg={v['max_angle_deg']})` on the "
+          "seed-0 CartPole forests: linearised dynamics s' = As + Ba, every initial state in gymnasium's start box "
+          "[−0.05, 0.05]⁴; property |θ| ≤ 10° at every step.\n")
+        w(_table(["forest", "result", "seconds", "detail"], rows))
+        w("")
+    else:
+        w(f"Not produced: {summary['errors'].get('verify_qbsp-tree', 'not run')}\n")
+    for s, png in summary["partition"].items():
+        w(f"![partition {s}]({rel(png)})\n")
+    if summary["partition"]:
+        w("CartPole partition plots: greedy action over (pole angle, pole angular velocity) with cart position and "
+          "velocity at 0, and every tree's leaf cells in that slice (`qbsp_rl.export.plot_partition`).\n")
+    # ---- cost
+    w("## Cost of each distiller: wall time and memory\n")
+    w("Wall and CPU seconds of training only (warm: numba kernels loaded first; state-size measurements "
+      "excluded; for the DAgger systems environment stepping and teacher queries are included). *state* = deep "
+      "size of what the learner holds at the end (for offline learners, the training set they keep plus the trees). "
+      "*RSS growth* = peak RSS of the job's fresh process minus its peak after imports and data loading.\n")
+    for env in cfg["envs"]:
+        S = summary["systems"].get(env, {})
+        if not S:
+            continue
+        rows = []
+        for sys_ in ORDER:
+            s = S.get(sys_)
+            if s:
+                rows.append([s["label"], s["n_seeds"], _ms(s["wall_s"], "{:.1f}"), _ms(s["cpu_s"], "{:.1f}"),
+                             _ms([_mib(b) for b in s["state_bytes"]], "{:.2f}"),
+                             _ms([_mib(b) for b in s["rss_growth_bytes"]], "{:.0f}")])
+        w(f"### {env}\n")
+        w(_table(["system", "seeds", "wall s", "CPU s", "state MiB", "RSS growth MiB"], rows))
+        w("")
+    if summary["memory"]:
+        w("### Memory against stream length\n")
+        w(f"One fresh process per system on {cfg['memory']['env']} stream 0, under tracemalloc (so these runs are "
+          "not timed). *state*: deep size; *traced*: bytes allocated and still held (Python, NumPy and numba "
+          "allocations); *traced peak*: the peak during learning, temporaries included. Offline systems are refit "
+          "on the first *n* transitions for each *n* (they must hold them).\n")
+        if "memory" in figs:
+            w(f"![memory]({rel(figs['memory'])})\n")
+        rows = []
+        for system, rs in summary["memory"].items():
+            for r in rs:
+                rows.append([system, f"{r['n']:,}", f"{_mib(r['state_bytes']):.2f}", f"{_mib(r['traced_bytes']):.2f}",
+                             f"{_mib(r['traced_peak_bytes']):.2f}", f"{_mib(r['rss_peak_bytes']):.0f}"])
+        w(_table(["system", "stream length", "state MiB", "traced MiB", "traced peak MiB", "process peak RSS MiB"], rows))
+        w("")
+        q = summary["memory"].get("qbsp-tree")
+        win = cfg["forest"].get("window", 10_000)
+        after = [r["state_bytes"] for r in (q or []) if r["n"] >= win]
+        if len(after) >= 2:
+            w(f"Q-BSP state once the stream exceeds the {win:,}-row window: {_mib(min(after)):.2f}–"
+              f"{_mib(max(after)):.2f} MiB (max/min {max(after) / min(after):.2f}) over stream lengths "
+              f"{win:,}–{q[-1]['n']:,}.\n")
+    # ---- speed
+    if summary["speed"]:
+        w("## Speed (the core benchmark, `benchmarks/core_speed.py`)\n")
+        rows = []
+        for r in summary["speed"]:
+            nk = r["n_stream"] / 1000
+            rows.append([r["env"], "Q-BSP (defaults)", f"{r['qbsp_act_us']:.2f}", f"{r['qbsp_predict_Mps']:.2f}",
+                         f"{r['qbsp_fit_per_1k_s']:.3f}", f"{r['qbsp_stream_s']:.1f}"])
+            rows.append(["", "sklearn CART (offline)", f"{r['cart_act_us']:.2f}", f"{r['cart_predict_Mps']:.2f}",
+                         f"{r['cart_fit_stream_s'] / nk:.3f}", f"{r['cart_fit_stream_s']:.1f}"])
+            if np.isfinite(r.get("river_stream_s", float("nan"))):
+                rows.append(["", "river HoeffdingTree", f"{r['river_act_us']:.2f}", f"{r['river_predict_Mps']:.3f}",
+                             f"{r['river_stream_s'] / nk:.3f}", f"{r['river_stream_s']:.1f}"])
+            rows.append(["", f"data: {r['source']}", "", "", "", ""])
+        w(_table(["env", "system", "act µs", "predict M states/s", "fit s / 1k", "stream s"], rows))
+        w("\nRun in parallel with another benchmark job, so slower than `python -m benchmarks.core_speed` alone.\n")
+    # ---- closing note
+    w("## Closing note: headline rows and where qbsp-rl loses\n")
+    w("\n".join(closing_note(cfg, summary)))
+    w("")
+    if summary["errors"]:
+        w("## Errors and missing runs\n")
+        for jid, e in sorted(summary["errors"].items()):
+            w(f"- `{jid}`: {e}")
+        w("")
+    text = "\n".join(L) + "\n"
+    return text
+
+
+def closing_note(cfg, summary) -> list[str]:
+    """Headline rows and every place a peer beats the best qbsp-rl system, computed from the numbers."""
+    out = []
+    for env in cfg["envs"]:
+        S = summary["systems"].get(env, {})
+        if not S:
+            continue
+        ours = {k: v for k, v in S.items() if k.startswith("qbsp")}
+        peers = {k: v for k, v in S.items() if not k.startswith("qbsp")}
+        if not ours:
+            continue
+        mean = lambda s, k: float(np.mean(s[k])) if s[k] and s[k][0] is not None else None
+        best_r = max(ours, key=lambda k: mean(ours[k], "reward"))
+        reg = {k: v for k, v in ours.items() if mean(v, "rmse") is not None}
+        best_e = min(reg, key=lambda k: mean(reg[k], "rmse"))
+        t = summary["teacher"].get(env)
+        out.append(f"- **{env}**: teacher {t['reward_mean']:.1f}. " if t else f"- **{env}**: ")
+        out[-1] += (f"Best qbsp-rl reward: {ours[best_r]['label']} {_ms(ours[best_r]['reward'], '{:.1f}')} "
+                    f"({_ms(ours[best_r]['leaves_per_action'], '{:.0f}')} leaves/action); lowest qbsp-rl RMSE: "
+                    f"{ours[best_e]['label']} {_ms(ours[best_e]['rmse'])}.")
+        lose_r = [k for k, v in peers.items() if mean(v, "reward") > mean(ours[best_r], "reward")]
+        lose_e = [k for k, v in peers.items() if mean(v, "rmse") is not None and mean(v, "rmse") < mean(ours[best_e], "rmse")]
+        if lose_r:
+            out.append("  - Loses on reward to: " + "; ".join(
+                f"{peers[k]['label']} {_ms(peers[k]['reward'], '{:.1f}')}" for k in lose_r) + ".")
+        else:
+            out.append("  - No peer gets a higher mean reward.")
+        if lose_e:
+            out.append("  - Loses on RMSE to: " + "; ".join(
+                f"{peers[k]['label']} {_ms(peers[k]['rmse'])}" for k in lose_e) + ".")
+        else:
+            out.append("  - No peer gets a lower RMSE.")
+        fast = [k for k, v in peers.items() if peers[k]["online"] and np.mean(v["wall_s"]) < np.mean(ours[best_r]["wall_s"])]
+        if fast:
+            out.append("  - Faster online peers: " + "; ".join(
+                f"{peers[k]['label']} {np.mean(peers[k]['wall_s']):.0f} s vs {np.mean(ours[best_r]['wall_s']):.0f} s"
+                for k in fast) + ".")
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ main
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--quick", action="store_true", help="CI smoke run: CartPole only, tiny sizes")
+    g.add_argument("--full", action="store_true", help="the full reproduction (docs/results.md)")
+    p.add_argument("--out", help="write results.md, figures/ and results.json here "
+                                 "(default for --full: docs/ and benchmarks/results/paper_full.json)")
+    p.add_argument("--cache", help="teacher transitions, forests and per-job results "
+                                   "(default /tmp/qbsp-rl-paper-<mode>)")
+    p.add_argument("--resume", action="store_true", help="reuse finished jobs found in the cache")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (0: run in this process)")
+    p.add_argument("--envs", nargs="+", choices=ENVS, help="subset of environments")
+    p.add_argument("--teacher", action="append", default=[], metavar="ENV=PATH",
+                   help="a qbsp-rl teacher checkpoint to use instead of the bundled one")
+    args = p.parse_args(argv)
+    if args.quick and args.out is None:
+        p.error("--quick needs --out DIR (it must not overwrite the committed docs/results.md)")
+    return args
+
+
+def resolve_teachers(envs, overrides) -> tuple[dict, dict]:
+    """{env: checkpoint path or None (bundled)} for the envs that have a teacher, and {env: reason} for the rest."""
+    from qbsp_rl import zoo
+
+    paths, missing = {}, {}
+    over = {}
+    for spec in overrides:
+        env, _, path = spec.partition("=")
+        if not path:
+            raise SystemExit(f"--teacher expects ENV=PATH, got {spec!r}")
+        over[env] = path
+    bundled = zoo.available()
+    for env in envs:
+        if env in over:
+            paths[env] = over[env]
+        elif env in bundled:
+            paths[env] = None
+        else:
+            missing[env] = f"no bundled teacher for {env} (qbsp_rl.zoo.available() = {bundled}); pass --teacher"
+    return paths, missing
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    t0 = time.perf_counter()
+    cfg = config(args.quick)
+    if args.envs:
+        cfg["envs"] = [e for e in cfg["envs"] if e in args.envs] or list(args.envs)
+    if args.out:
+        out = Path(args.out).resolve()
+        md_path, fig_dir, json_path = out / "results.md", out / "figures", out / "results.json"
+    else:
+        md_path, fig_dir = ROOT / "docs" / "results.md", ROOT / "docs" / "figures"
+        json_path = ROOT / "benchmarks" / "results" / "paper_full.json"
+    cache = Path(args.cache or f"/tmp/qbsp-rl-paper-{cfg['mode']}").resolve()
+    if not args.resume and (cache / "results").exists():
+        shutil.rmtree(cache / "results")
+    (cache / "results").mkdir(parents=True, exist_ok=True)
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    # Worker processes inherit these: one thread each, so that 2 workers use 2 cores.
+    for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+    logf = open(cache / "log.txt", "a")
+
+    def log(msg):
+        print(msg, flush=True)
+        logf.write(msg + "\n")
+        logf.flush()
+
+    teachers, missing = resolve_teachers(cfg["envs"], args.teacher)
+    for env, why in missing.items():
+        log(f"skipping {env}: {why}")
+    jobs = build_plan(cfg, cache, teachers, fig_dir)
+    log(f"{len(jobs)} jobs, {args.workers} workers, cache {cache}")
+    results = run_jobs(jobs, args.workers, args.resume, log)
+    summary = summarise(cfg, results)
+    for env, why in missing.items():
+        summary["errors"][f"env_{env}"] = why
+    figs = make_figures(cfg, summary, fig_dir)
+    wall = time.perf_counter() - t0
+    command = "python -m benchmarks.paper " + " ".join(argv if argv is not None else sys.argv[1:])
+    meta = {"command": command.strip(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "wall_s": wall, "workers": args.workers, "cpus": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "json_rel": os.path.relpath(json_path, ROOT)
+            if str(json_path).startswith(str(ROOT)) else str(json_path),
+            "teachers": {e: (p or "bundled") for e, p in teachers.items()}}
+    text = render(cfg, summary, figs, meta, md_path)
+    for path, write in ((json_path, lambda fh: json.dump({"meta": meta, "config": cfg, "summary": summary,
+                                                           "runs": results}, fh, indent=1, default=_default)),
+                        (md_path, lambda fh: fh.write(text))):
+        tmp = Path(str(path) + ".tmp")
+        with open(tmp, "w") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    log(f"wrote {md_path}, {json_path}, {len(figs) + len(summary['partition'])} figures in {fig_dir}; "
+        f"wall {wall / 60:.1f} min; {len(summary['errors'])} failed jobs")
+    logf.close()
+    return 0 if not summary["errors"] else 1
+
+
+def _default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
