@@ -14,7 +14,7 @@ Examples
 True
 >>> X = np.random.default_rng(0).uniform(size=(200, 2))
 >>> leaves = process.sample_partition(X, budget=1.0, seed=0)
->>> leaves.shape, leaves.min()
+>>> leaves.shape, int(leaves.min())
 ((200,), 0)
 """
 from __future__ import annotations
