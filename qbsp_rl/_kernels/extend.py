@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit
 
 from .geometry import convex_hull, hull_add_point, perimeter, point_in_hull, sample_exterior_cut
-from .grow import post_mean
+from .grow import hull_scratch, post_mean
 from .rng import categorical, exponential
 
 _EPS_PE = 1e-12
@@ -40,11 +40,7 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
     P = pairs.shape[0]
     N = X.shape[0]
     mo = p_S.shape[1]
-    bufx = np.empty(N)
-    bufy = np.empty(N)
-    hx = np.empty(N + 1)
-    hy = np.empty(N + 1)
-    work = np.empty(N, np.int64)
+    bufx, bufy, hx, hy, work = hull_scratch(N)
     used = 0
     for k in range(n_nodes):
         left[k] = p_left[k]

@@ -128,18 +128,23 @@ def perimeter(vx, vy, h):
 
 
 @njit(cache=True, nogil=True)
-def width(vx, vy, h, theta):
-    """l(θ): length of the projection of the polygon onto direction (cos θ, sin θ)."""
-    if h < 1:
-        return 0.0
-    c = np.cos(theta)
-    s = np.sin(theta)
+def projection_range(vx, vy, h, c, s):
+    """(min, max) of c x + s y over the polygon's vertices."""
     lo = np.inf
     hi = -np.inf
     for i in range(h):
         v = c * vx[i] + s * vy[i]
         lo = min(lo, v)
         hi = max(hi, v)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
+def width(vx, vy, h, theta):
+    """l(θ): length of the projection of the polygon onto direction (cos θ, sin θ)."""
+    if h < 1:
+        return 0.0
+    lo, hi = projection_range(vx, vy, h, np.cos(theta), np.sin(theta))
     return hi - lo
 
 
@@ -165,12 +170,7 @@ def sample_cut(vx, vy, h, rng):
     theta = sample_theta(vx, vy, h, rng)
     c = np.cos(theta)
     s = np.sin(theta)
-    lo = np.inf
-    hi = -np.inf
-    for i in range(h):
-        v = c * vx[i] + s * vy[i]
-        lo = min(lo, v)
-        hi = max(hi, v)
+    lo, hi = projection_range(vx, vy, h, c, s)
     u = lo + uniform_pos(rng) * (hi - lo)
     if u <= lo:  # floating-point guard: keep the lowest vertex on the left
         u = np.nextafter(lo, np.inf)

@@ -24,6 +24,29 @@ _LOG2PI = np.log(2.0 * np.pi)
 
 
 @njit(cache=True, nogil=True)
+def hull_scratch(N):
+    """Scratch arrays for hulls of up to N points: projections, hull output (N + 1), sort work."""
+    return np.empty(N), np.empty(N), np.empty(N + 1), np.empty(N + 1), np.empty(N, np.int64)
+
+
+@njit(cache=True, nogil=True)
+def partition_range(perm, a, b, X, d1, d2, c, s, u):
+    """Reorder perm[a:b] in place so the points left of the cut (c x_d1 + s x_d2 < u) come first;
+    returns the first index of the right part."""
+    i = a
+    j = b - 1
+    while i <= j:
+        q = perm[i]
+        if c * X[q, d1] + s * X[q, d2] < u:
+            i += 1
+        else:
+            perm[i] = perm[j]
+            perm[j] = q
+            j -= 1
+    return i
+
+
+@njit(cache=True, nogil=True)
 def leaf_logm(n, S, Q2, tau2, sigma2):
     """Σ over outputs of log m(y) for a Normal leaf, prior μ ~ N(0, τ²), noise σ² (spec §2.2)."""
     if n <= 0:
@@ -139,11 +162,7 @@ def init_root(X, Y, pairs, tau2, sigma2, min_leaf, use_rank, base, amapw, trank,
     start[0] = 0
     end[0] = N
     set_leaf_stats(0, X, Y, perm, start, end, S, Q2, logm, pred, tau2, sigma2, 0.0)
-    bufx = np.empty(N)
-    bufy = np.empty(N)
-    hx = np.empty(N + 1)
-    hy = np.empty(N + 1)
-    work = np.empty(N, np.int64)
+    bufx, bufy, hx, hy, work = hull_scratch(N)
     tot = node_perimeters(X, perm, 0, N, pairs, pe[0], bufx, bufy, hx, hy, work)
     rate[0] = tot if N >= min_leaf else 0.0
     rs = 0.0
@@ -176,11 +195,7 @@ def grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, use_rank, base, 
     N = X.shape[0]
     m = base.shape[1]
     mo = Y.shape[1]
-    bufx = np.empty(N)
-    bufy = np.empty(N)
-    hx = np.empty(N + 1)
-    hy = np.empty(N + 1)
-    work = np.empty(N, np.int64)
+    bufx, bufy, hx, hy, work = hull_scratch(N)
     qbuf = np.empty(m)
     rbuf = np.empty(m)
     pair_w = np.empty(pairs.shape[0])
@@ -229,18 +244,7 @@ def grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, use_rank, base, 
             bufy[i] = X[perm[a + i], d2]
         h = convex_hull(bufx, bufy, n, hx, hy, work)
         theta, c, s, u = sample_cut(hx, hy, h, rng)           # θ ∝ l(θ), u uniform (l. 9-11)
-        # partition perm[a:b] in place: left points first
-        i = a
-        j = b - 1
-        while i <= j:
-            q = perm[i]
-            if c * X[q, d1] + s * X[q, d2] < u:
-                i += 1
-            else:
-                perm[i] = perm[j]
-                perm[j] = q
-                j -= 1
-        mid = i
+        mid = partition_range(perm, a, b, X, d1, d2, c, s, u)
         L = nn
         R = nn + 1
         left[k] = L
@@ -319,16 +323,7 @@ def materialize(X, Y, tau2, sigma2, use_rank, base, amapw, trank,
         u = r_uu[v]
         a = start[k]
         b = end[k]
-        i = a
-        j = b - 1
-        while i <= j:
-            q = perm[i]
-            if c * X[q, d1] + s * X[q, d2] < u:
-                i += 1
-            else:
-                perm[i] = perm[j]
-                perm[j] = q
-                j -= 1
+        i = partition_range(perm, a, b, X, d1, d2, c, s, u)
         L = nn
         R = nn + 1
         nn += 2
@@ -433,11 +428,7 @@ def finish_rates(X, pairs, min_leaf, left, start, end, pe, rate, perm, ist, all_
     """Exact perimeters and cut rates of the leaves whose rate is only bounded (rate < 0), or of every
     leaf when ``all_leaves`` (a truncated reference that won a stage has none computed)."""
     N = X.shape[0]
-    bufx = np.empty(N)
-    bufy = np.empty(N)
-    hx = np.empty(N + 1)
-    hy = np.empty(N + 1)
-    work = np.empty(N, np.int64)
+    bufx, bufy, hx, hy, work = hull_scratch(N)
     for k in range(ist[0]):
         if left[k] >= 0:
             rate[k] = 0.0
