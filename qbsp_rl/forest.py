@@ -12,7 +12,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from numbers import Integral, Real
 import numpy as np
 
 from . import _smc
+from ._io import atomic_write
 from .buffer import TransitionBuffer
 from .flat import FlatForest
 
@@ -599,19 +599,8 @@ class QBSPForest:
             arrays[f"slot{i}/amap"] = s.amap
             arrays[f"slot{i}/sigma2"] = s.sigma2
             arrays.update(s.tree.to_arrays(f"slot{i}/"))
-        path = os.fspath(path)
-        directory = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix=".qbsp-", suffix=".tmp", dir=directory)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, __meta__=np.array(json.dumps(meta)), **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write(os.fspath(path),
+                     lambda fh: np.savez_compressed(fh, __meta__=np.array(json.dumps(meta)), **arrays))
 
     @classmethod
     def load(cls, path) -> "QBSPForest":

@@ -168,7 +168,7 @@ def test_save_load_roundtrip_and_identical_continuation(tmp_path, fitted):
     f2.partial_fit(X2, Q2)
     g.partial_fit(X2, Q2)
     np.testing.assert_array_equal(f2.predict(X), g.predict(X))
-    assert not any(p.name.startswith(".qbsp-") for p in tmp_path.iterdir())  # no temp file left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["forest.qbsp"]  # no temporary file left
 
 
 def test_load_rejects_corrupted_truncated_newer(tmp_path, fitted):
