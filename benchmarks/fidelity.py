@@ -302,39 +302,32 @@ def _job_verify(spec):
 
 
 def _job_importance(spec):
-    import importlib
-
-    imp = importlib.import_module("qbsp_rl.importance")
+    """GI / MDA of the forest and IG of the teacher, through qbsp_rl.importance when it exists."""
     from qbsp_rl import QBSPForest
 
     forest = QBSPForest.load(spec["forest"])
     teacher = _load_teacher(spec["env"], spec.get("teacher_path"))
     with np.load(spec["data"]) as z:
         X, Q = z["X"][:spec["n"]], z["Q"][:spec["n"]]
-    return imp.paper_table(forest, teacher, X, Q, seed=spec["seed"]) if hasattr(imp, "paper_table") else \
-        _importance_generic(imp, forest, teacher, X, Q, spec["seed"])
+    try:
+        import qbsp_rl.importance as imp  # noqa: F401
+    except ImportError:
+        imp = None
+    if imp is not None and hasattr(imp, "paper_table"):
+        return {"source": "qbsp_rl.importance.paper_table", **imp.paper_table(forest, teacher, X, Q, seed=spec["seed"])}
+    from benchmarks import influence
 
+    import torch
 
-def _importance_generic(imp, forest, teacher, X, Q, seed):
-    """Tree (GI), permutation (MDA) importance of the forest and integrated gradients (IG) of the teacher,
-    each normalised to sum to 1, through whichever of qbsp_rl.importance's functions exist."""
-    out = {}
-    for key, names, args in (
-        ("gi", ("tree_importance", "gini_importance", "split_importance"), (forest,)),
-        ("mda", ("permutation_importance",), (forest, X, Q)),
-        ("ig", ("integrated_gradients",), (teacher, X)),
-    ):
-        fn = next((getattr(imp, n) for n in names if hasattr(imp, n)), None)
-        if fn is None:
-            out[key] = None
-            continue
-        try:
-            v = fn(*args, random_state=seed) if key == "mda" else fn(*args)
-        except TypeError:
-            v = fn(*args)
-        v = np.asarray(getattr(v, "importances_mean", v), dtype=float).reshape(-1)
-        out[key] = (np.abs(v) / max(np.abs(v).sum(), 1e-300)).tolist()
-    return out
+    net = teacher.policy.q_net
+    net.train(False)
+    return {
+        "source": "benchmarks/influence.py (qbsp_rl.importance not available)",
+        "gi": influence.split_importance(forest.flat()).tolist(),
+        "mda": influence.permutation_importance(forest.predict, X, Q, seed=spec["seed"]).tolist(),
+        "ig": influence.integrated_gradients(lambda x: net(x), X).tolist(),
+        "n_states": int(len(X)), "torch": torch.__version__,
+    }
 
 
 def _job_partition(spec):
@@ -367,12 +360,14 @@ def run_job(spec: dict) -> dict:
     stop a benchmark of many.
     """
     _setup_worker()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = {"ok": True, **_KINDS[spec["kind"]](spec)}
     except Exception as exc:  # a benchmark of many runs reports failures instead of stopping
         res = {"ok": False, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
     res["job_seconds"] = time.perf_counter() - t0
+    res["job_cpu_seconds"] = time.process_time() - c0
+    res["loadavg_1min"] = os.getloadavg()[0]  # how contended the machine was when the job ended
     res["spec"] = spec
     if spec.get("result"):
         tmp = spec["result"] + ".tmp"

@@ -142,3 +142,30 @@ def test_viper_keeps_the_best_iterate():
     assert info["best_iteration"] == int(np.argmax(info["rewards"]))  # ties keep the earlier iterate
     assert best.leaves()["total"] <= 4
     np.testing.assert_allclose(q_gap([[1.0, 3.0, 2.0]]), [2.0])
+
+
+def test_influence_fallback_measures():
+    from benchmarks import influence
+    from qbsp_rl.flat import FlatForest
+
+    # one cut x0 - x1 < 0 with unit scales: its gain is split equally between the two features
+    flat = FlatForest(n_features=3, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[0, 0, 0], f2=[1, 0, 0],
+                      w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0], value=[[0, 0], [1.0, 0], [0, 2.0]],
+                      bias=[0.0, 0.0], n_samples=[10, 4, 6], sse=[5, 1, 1], lo=[0, 0, 0], scale=[1, 1, 1],
+                      tree_kind=("shared",), tree_action=[-1])
+    np.testing.assert_allclose(influence.split_importance(flat), [0.5, 0.5, 0.0])
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(500, 3))
+    Q = np.stack([2 * X[:, 0], -X[:, 0]], 1)
+    mda = influence.permutation_importance(lambda Z: np.stack([2 * Z[:, 0], -Z[:, 0]], 1), X, Q)
+    np.testing.assert_allclose(mda, [1.0, 0.0, 0.0])
+    torch = pytest.importorskip("torch")
+    lin = torch.nn.Linear(3, 2, bias=False)
+    with torch.no_grad():
+        lin.weight.copy_(torch.tensor([[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]]))
+    ig = influence.integrated_gradients(lin, X)
+    # completeness for a linear net from the zero baseline: attribution = x * w of the greedy action
+    Qs = X @ np.array([[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]]).T
+    a = np.argmax(Qs, axis=1)
+    expect = np.abs(X * np.array([[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]])[a]).mean(axis=0)
+    np.testing.assert_allclose(ig, expect / expect.sum(), rtol=1e-5)
