@@ -1,0 +1,628 @@
+"""Reading a forest: text rules, JSON, Graphviz DOT and 2-D partition plots.
+
+Everything here reads the frozen :class:`~qbsp_rl.flat.FlatForest` (``forest.flat()`` for a
+:class:`~qbsp_rl.forest.QBSPForest`); no function re-derives a cut. A cut of node ``k`` is printed
+as the raw-unit inequality that prediction evaluates, ``w1[k]*x[f1[k]] + w2[k]*x[f2[k]] < b[k]``
+(true: left child; false: right child), so a reader who evaluates the printed rules by hand gets
+the forest's actions. With ``precision=None`` every number is printed with Python's shortest
+round-trip ``repr``, which makes hand evaluation bit-exact.
+
+Every public function accepts a ``QBSPForest`` (anything with a ``.flat()`` method) or a
+``FlatForest``. matplotlib is imported only by :func:`plot_partition`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ._io import atomic_write
+from .flat import FlatForest
+
+__all__ = [
+    "export_text",
+    "export_graphviz",
+    "to_json",
+    "from_json",
+    "plot_partition",
+    "load_forest",
+    "KNOWN_FEATURE_NAMES",
+    "KNOWN_ACTION_NAMES",
+]
+
+JSON_FORMAT = "qbsp-rl.FlatForest"
+JSON_VERSION = 1
+
+#: Observation names of the environments the zoo bundles (gymnasium's documentation order).
+KNOWN_FEATURE_NAMES = {
+    "CartPole-v1": ("Cart Position", "Cart Velocity", "Pole Angle", "Pole Velocity"),
+    "MountainCar-v0": ("Position", "Velocity"),
+    "LunarLander-v3": ("x", "y", "vx", "vy", "angle", "angular velocity", "left leg", "right leg"),
+}
+#: Action names of the same environments.
+KNOWN_ACTION_NAMES = {
+    "CartPole-v1": ("push left", "push right"),
+    "MountainCar-v0": ("accelerate left", "no acceleration", "accelerate right"),
+    "LunarLander-v3": ("noop", "fire left", "fire main", "fire right"),
+}
+
+
+# ---------------------------------------------------------------------------------------- helpers
+def _as_flat(forest) -> FlatForest:
+    """The FlatForest behind ``forest`` (a FlatForest, or anything with a ``.flat()`` method)."""
+    if isinstance(forest, FlatForest):
+        return forest
+    flat = getattr(forest, "flat", None)
+    if callable(flat):
+        out = flat()
+        if not isinstance(out, FlatForest):
+            raise TypeError(f"forest.flat() must return a FlatForest. Got {type(out).__name__} instead.")
+        return out
+    raise TypeError(f"Expected a QBSPForest or a FlatForest. Got {type(forest).__name__} instead.")
+
+
+def _names(names, n: int, what: str, default) -> list[str]:
+    if names is None:
+        return [default(i) for i in range(n)]
+    names = [str(s) for s in names]
+    if len(names) != n:
+        raise ValueError(f"Expected {n} {what}. Got {len(names)} instead: {names!r}.")
+    return names
+
+
+def _fmt(v: float, precision) -> str:
+    v = float(v)
+    if precision is None:
+        return repr(v)
+    return f"{v:.{int(precision)}g}"
+
+
+def _check_precision(precision):
+    if precision is not None and (
+        isinstance(precision, bool) or not isinstance(precision, (int, np.integer)) or precision < 1
+    ):
+        raise ValueError(f"'precision' must be None or an int >= 1. Got {precision!r} instead.")
+
+
+def _cut_lhs(flat: FlatForest, k: int, fnames, precision) -> str:
+    """Left-hand side of node k's cut; a zero coefficient's term is dropped (exact: w*x + 0*y == w*x)."""
+    terms = [(flat.w1[k], fnames[flat.f1[k]]), (flat.w2[k], fnames[flat.f2[k]])]
+    terms = [(w, n) for w, n in terms if w != 0.0]
+    if not terms:
+        return "0"
+    out = ""
+    for i, (w, n) in enumerate(terms):
+        neg = math.copysign(1.0, w) < 0
+        mag = _fmt(abs(w), precision)
+        if i == 0:
+            out += f"{'-' if neg else ''}{mag}*{n}"
+        else:
+            out += f" {'-' if neg else '+'} {mag}*{n}"
+    return out
+
+
+def _cut_text(flat, k, fnames, precision, *, true_branch: bool) -> str:
+    op = "<" if true_branch else ">="
+    return f"{_cut_lhs(flat, k, fnames, precision)} {op} {_fmt(flat.b[k], precision)}"
+
+
+def _value_text(row: np.ndarray, anames, precision) -> str:
+    """A leaf's contribution: ``Q[a] += v`` (one action), ``Q[:] += v`` (all equal) or ``Q += [..]``."""
+    nz = np.flatnonzero(row != 0.0)
+    if nz.size == 0:
+        return "Q += 0"
+    if nz.size == 1 and row.size > 1:
+        return f"Q[{anames[nz[0]]}] += {_fmt(row[nz[0]], precision)}"
+    if np.all(row == row[0]):
+        return f"Q[:] += {_fmt(row[0], precision)}"
+    return "Q += [" + ", ".join(_fmt(v, precision) for v in row) + "]"
+
+
+def _count(v: float) -> str:
+    v = float(v)
+    return str(int(v)) if v.is_integer() else f"{v:.3g}"
+
+
+def _tree_title(flat: FlatForest, t: int, anames) -> str:
+    kind = flat.tree_kind[t] if t < len(flat.tree_kind) else "tree"
+    act = int(flat.tree_action[t]) if t < flat.tree_action.shape[0] else -1
+    n_leaves = int(flat.n_leaves_per_tree()[t])
+    what = f"{kind} of action {anames[act]}" if act >= 0 else kind
+    return f"tree {t} ({what}, {n_leaves} leaves)"
+
+
+# ---------------------------------------------------------------------------------------- text
+def export_text(forest, *, feature_names=None, action_names=None, precision=4, show_samples=True) -> str:
+    """The forest as nested if/else rules with raw-unit linear cuts and leaf Q-contributions.
+
+    Each internal node prints two lines, its cut (taken to the left child) and the negated cut
+    (taken to the right child), with the child's subtree indented below. A leaf prints what it
+    adds to the Q-vector: ``Q[a] += v`` when only action ``a`` is affected (a per-action tree),
+    ``Q[:] += v`` when every action gets the same amount (a value tree), ``Q += [v0, v1, ...]``
+    otherwise. The Q-vector of a state is the printed bias plus what each tree's leaf adds; the
+    greedy action is its argmax, ties to the lowest index.
+
+    Parameters
+    ----------
+    forest : QBSPForest or FlatForest
+    feature_names : sequence of str, optional
+        One per feature; default ``x[0]``, ``x[1]``, ...
+    action_names : sequence of str, optional
+        One per action; default ``0``, ``1``, ...
+    precision : int or None, default 4
+        Significant digits of every number; ``None`` prints the shortest round-trip repr, so the
+        rules evaluate bit-exactly to the forest's predictions.
+    show_samples : bool, default True
+        Append each leaf's training-window count ``(n=...)``.
+
+    Returns
+    -------
+    str
+
+    Examples
+    --------
+    >>> from qbsp_rl.flat import FlatForest
+    >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+    ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[-2.0, 0, 0], b=[0.5, 0, 0],
+    ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],
+    ...     sse=[5, 1, 1], lo=[0, 0], scale=[1, 1], tree_kind=("shared",), tree_action=[-1])
+    >>> print(export_text(flat, feature_names=["pos", "vel"]))
+    Q-BSP forest: 1 trees, 2 features, 2 actions. Q(x) = bias + the rows the leaves below add; action = argmax (ties: lowest).
+    bias: Q = [0, 0]
+    tree 0 (shared, 2 leaves)
+    |--- 1*pos - 2*vel < 0.5
+    |   |--- Q[0] += 1  (n=4)
+    |--- 1*pos - 2*vel >= 0.5
+    |   |--- Q[1] += 2  (n=6)
+    """
+    flat = _as_flat(forest)
+    _check_precision(precision)
+    fnames = _names(feature_names, flat.n_features, "feature names", lambda i: f"x[{i}]")
+    anames = _names(action_names, flat.n_actions, "action names", str)
+    lines = [
+        f"Q-BSP forest: {flat.n_trees} trees, {flat.n_features} features, {flat.n_actions} actions. "
+        "Q(x) = bias + the rows the leaves below add; action = argmax (ties: lowest).",
+        "bias: Q = [" + ", ".join(_fmt(v, precision) for v in flat.bias) + "]",
+    ]
+    for t in range(flat.n_trees):
+        lines.append(_tree_title(flat, t, anames))
+        # Explicit stack: trees can be deeper than Python's recursion limit allows comfortably.
+        stack = [(int(flat.tree_offset[t]), 0, None)]
+        while stack:
+            k, depth, header = stack.pop()
+            pad = "|   " * depth
+            if header is not None:
+                lines.append(pad + "|--- " + header)
+                depth += 1
+                pad = "|   " * depth
+            if flat.left[k] >= 0:
+                lft = int(flat.left[k])
+                # Pushed in reverse so the true branch prints first.
+                stack.append((lft + 1, depth, _cut_text(flat, k, fnames, precision, true_branch=False)))
+                stack.append((lft, depth, _cut_text(flat, k, fnames, precision, true_branch=True)))
+            else:
+                leaf = _value_text(flat.value[k], anames, precision)
+                if show_samples:
+                    leaf += f"  (n={_count(flat.n_samples[k])})"
+                if header is None:  # a single-leaf tree
+                    lines.append("|--- " + leaf)
+                else:
+                    lines.append(pad + "|--- " + leaf)
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------- JSON
+def _encode_array(a: np.ndarray) -> dict:
+    flat = a.ravel()
+    if a.dtype.kind == "f":
+        data = [float(v) if math.isfinite(v) else repr(float(v)) for v in flat.tolist()]
+    else:
+        data = [int(v) for v in flat.tolist()]
+    return {"dtype": str(a.dtype), "shape": list(a.shape), "data": data}
+
+
+def _decode_array(name: str, spec) -> np.ndarray:
+    if not isinstance(spec, dict) or not {"dtype", "shape", "data"} <= set(spec):
+        raise ValueError(f"Corrupted FlatForest JSON: array {name!r} must be an object with dtype, shape and data.")
+    dtype = np.dtype(spec["dtype"])
+    if dtype.kind not in "fiu":
+        raise ValueError(f"Corrupted FlatForest JSON: array {name!r} has unsupported dtype {spec['dtype']!r}.")
+    data = spec["data"]
+    if dtype.kind == "f":
+        # Non-finite floats are stored as the strings 'nan', 'inf', '-inf' (JSON has no literal for them).
+        data = [float(v) if isinstance(v, str) and v in ("nan", "inf", "-inf") else v for v in data]
+    try:
+        arr = np.asarray(data, dtype=dtype)
+        shape = tuple(int(s) for s in spec["shape"])
+        return arr.reshape(shape)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"Corrupted FlatForest JSON: array {name!r} does not match its shape: {exc}") from None
+
+
+def to_json(forest, path=None, *, indent=None) -> str:
+    """Serialise the flat forest to versioned JSON (no pickle); optionally write it atomically.
+
+    Floats are written with Python's shortest round-trip repr, so :func:`from_json` rebuilds every
+    array bit for bit and the loaded forest gives identical predictions and actions.
+
+    Parameters
+    ----------
+    forest : QBSPForest or FlatForest
+    path : str or PathLike, optional
+        Where to write the JSON (atomically: temporary file, then rename).
+    indent : int, optional
+        Passed to :func:`json.dumps`.
+
+    Returns
+    -------
+    str
+        The JSON document.
+
+    Examples
+    --------
+    >>> from qbsp_rl.flat import FlatForest
+    >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+    ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[0.1, 0, 0], w2=[0.2, 0, 0], b=[0.3, 0, 0],
+    ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],
+    ...     sse=[5, 1, 1], lo=[0, 0], scale=[1, 1], tree_kind=("shared",), tree_action=[-1])
+    >>> back = from_json(to_json(flat))
+    >>> bool((back.w1 == flat.w1).all()), back.act([1.0, 1.0])
+    (True, 1)
+    """
+    from . import __version__
+
+    flat = _as_flat(forest)
+    meta, arrays = flat.to_arrays()
+    doc = {
+        "format": JSON_FORMAT,
+        "version": JSON_VERSION,
+        "qbsp_rl_version": __version__,
+        "meta": meta,
+        "arrays": {name: _encode_array(np.asarray(a)) for name, a in arrays.items()},
+    }
+    text = json.dumps(doc, indent=indent, allow_nan=False)
+    if path is not None:
+
+        atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))
+    return text
+
+
+def from_json(source) -> FlatForest:
+    """Rebuild a :class:`FlatForest` from :func:`to_json` output (a JSON string or a file path).
+
+    Raises
+    ------
+    ValueError
+        If the document is not a qbsp-rl FlatForest, comes from a newer format version, or is
+        corrupted (missing or inconsistent arrays).
+    """
+    if isinstance(source, (str, os.PathLike)) and not (isinstance(source, str) and source.lstrip().startswith("{")):
+        with open(source, encoding="utf-8") as fh:
+            source = fh.read()
+    elif isinstance(source, bytes):
+        source = source.decode("utf-8")
+    elif not isinstance(source, str):
+        raise TypeError(f"from_json expects a JSON string or a path. Got {type(source).__name__} instead.")
+    try:
+        doc = json.loads(source)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"Corrupted FlatForest JSON: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != JSON_FORMAT:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise ValueError(f"Expected a JSON document with format {JSON_FORMAT!r}. Got {found!r} instead.")
+    version = doc.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"Corrupted FlatForest JSON: 'version' must be an int >= 1. Got {version!r} instead.")
+    if version > JSON_VERSION:
+        raise ValueError(
+            f"This FlatForest JSON has format version {version}, newer than the supported {JSON_VERSION}; "
+            "upgrade qbsp-rl to read it."
+        )
+    meta, arrays = doc.get("meta"), doc.get("arrays")
+    if not isinstance(meta, dict) or not isinstance(arrays, dict):
+        raise ValueError("Corrupted FlatForest JSON: 'meta' and 'arrays' must be objects.")
+    try:
+        decoded = {name: _decode_array(name, spec) for name, spec in arrays.items()}
+        return FlatForest.from_arrays(meta, decoded)
+    except KeyError as exc:
+        raise ValueError(f"Corrupted FlatForest JSON: missing field {exc}.") from None
+    except TypeError as exc:
+        raise ValueError(f"Corrupted FlatForest JSON: {exc}") from None
+
+
+# ---------------------------------------------------------------------------------------- DOT
+def _dot_escape(s: str) -> str:
+    return s.replace("\\", "\\\\").replace('"', '\\"')
+
+
+def export_graphviz(forest, *, feature_names=None, action_names=None, precision=4, trees=None) -> str:
+    """The forest as a Graphviz DOT digraph, one cluster per tree.
+
+    Internal nodes show their cut; the edge labelled ``true`` leads to the side where the cut holds
+    (the left child). Leaves show what they add to the Q-vector and their window count.
+
+    Parameters
+    ----------
+    forest : QBSPForest or FlatForest
+    feature_names, action_names : sequence of str, optional
+    precision : int or None, default 4
+    trees : sequence of int, optional
+        Which trees to draw (default all).
+
+    Returns
+    -------
+    str
+        DOT source; render with ``dot -Tpng``.
+
+    Examples
+    --------
+    >>> from qbsp_rl.flat import FlatForest
+    >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+    ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[-2.0, 0, 0], b=[0.5, 0, 0],
+    ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],
+    ...     sse=[5, 1, 1], lo=[0, 0], scale=[1, 1], tree_kind=("shared",), tree_action=[-1])
+    >>> dot = export_graphviz(flat)
+    >>> dot.splitlines()[0], dot.count("->")
+    ('digraph QBSPForest {', 2)
+    """
+    flat = _as_flat(forest)
+    _check_precision(precision)
+    fnames = _names(feature_names, flat.n_features, "feature names", lambda i: f"x[{i}]")
+    anames = _names(action_names, flat.n_actions, "action names", str)
+    if trees is None:
+        trees = range(flat.n_trees)
+    else:
+        trees = [int(t) for t in trees]
+        bad = [t for t in trees if not 0 <= t < flat.n_trees]
+        if bad:
+            raise ValueError(f"'trees' must index 0..{flat.n_trees - 1}. Got {bad} instead.")
+    out = [
+        "digraph QBSPForest {",
+        '  node [shape=box, style="rounded,filled", fillcolor="#ffffff", fontname="Helvetica"];',
+        '  edge [fontname="Helvetica"];',
+        f'  label="{_dot_escape("bias: Q = [" + ", ".join(_fmt(v, precision) for v in flat.bias) + "]")}";',
+    ]
+    for t in trees:
+        out.append(f"  subgraph cluster_{t} {{")
+        out.append(f'    label="{_dot_escape(_tree_title(flat, t, anames))}";')
+        sl = flat.tree_nodes(t)
+        for k in range(sl.start, sl.stop):
+            if flat.left[k] >= 0:
+                label = _dot_escape(_cut_text(flat, k, fnames, precision, true_branch=True))
+                label += f"\\nn={_count(flat.n_samples[k])}"
+                out.append(f'    n{k} [label="{label}"];')
+                lft = int(flat.left[k])
+                out.append(f'    n{k} -> n{lft} [label="true"];')
+                out.append(f'    n{k} -> n{lft + 1} [label="false"];')
+            else:
+                label = _dot_escape(_value_text(flat.value[k], anames, precision))
+                label += f"\\nn={_count(flat.n_samples[k])}"
+                out.append(f'    n{k} [label="{label}", fillcolor="#e8f0fe"];')
+        out.append("  }")
+    out.append("}")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------- plots
+def _clip(poly: list, a: float, b: float, c: float) -> list:
+    """Sutherland-Hodgman: the part of convex polygon ``poly`` where ``a*u + b*v <= c``."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        p, q = poly[i], poly[(i + 1) % n]
+        fp = a * p[0] + b * p[1] - c
+        fq = a * q[0] + b * q[1] - c
+        if fp <= 0:
+            out.append(p)
+        if (fp < 0 < fq) or (fq < 0 < fp):
+            s = fp / (fp - fq)
+            out.append((p[0] + s * (q[0] - p[0]), p[1] + s * (q[1] - p[1])))
+    return out
+
+
+def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box) -> list:
+    """Polygons of tree t's leaves in the slice through x0 spanned by features i (u) and j (v)."""
+    (u0, u1), (v0, v1) = box
+    polys = []
+    stack = [(int(flat.tree_offset[t]), [(u0, v0), (u1, v0), (u1, v1), (u0, v1)])]
+    while stack:
+        k, poly = stack.pop()
+        if len(poly) < 3:
+            continue
+        if flat.left[k] < 0:
+            polys.append(poly)
+            continue
+        a = b = 0.0
+        c = float(flat.b[k])
+        for w, f in ((flat.w1[k], flat.f1[k]), (flat.w2[k], flat.f2[k])):
+            if f == i:
+                a += w
+            elif f == j:
+                b += w
+            else:
+                c -= w * x0[f]
+        lft = int(flat.left[k])
+        if a == 0.0 and b == 0.0:  # the cut does not vary in this slice: one side takes everything
+            stack.append((lft if c > 0 else lft + 1, poly))
+            continue
+        stack.append((lft, _clip(poly, a, b, c)))
+        stack.append((lft + 1, _clip(poly, -a, -b, -c)))
+    return polys
+
+
+def plot_partition(
+    forest,
+    dims=(0, 1),
+    fixed=None,
+    *,
+    bounds=None,
+    resolution: int = 300,
+    path=None,
+    ax=None,
+    feature_names=None,
+    action_names=None,
+    show_cells: bool = True,
+    title=None,
+    dpi: int = 120,
+):
+    """Draw a 2-D slice of the partition and the greedy action in each point of it.
+
+    The slice varies features ``dims = (i, j)`` and holds every other feature at ``fixed``. The
+    background colour is the greedy action (``forest.act`` on a ``resolution`` x ``resolution``
+    grid of cell centres); the outlines are every tree's leaf cells in the slice, clipped exactly
+    from the cut lines (so overlapping trees show the overlay of their partitions).
+
+    Parameters
+    ----------
+    forest : QBSPForest or FlatForest
+    dims : (int, int), default (0, 1)
+        Features on the horizontal and vertical axes.
+    fixed : array-like (d,) or dict {feature: value}, optional
+        Values of the other features; default the centre ``lo + scale / 2`` of the range the
+        forest learned in (entries at ``dims`` are ignored).
+    bounds : ((float, float), (float, float)), optional
+        Axis ranges; default ``[lo, lo + scale]`` of each plotted feature.
+    resolution : int, default 300
+    path : str or PathLike, optional
+        Write a PNG there (atomically).
+    ax : matplotlib Axes, optional
+        Draw into this Axes instead of a new figure.
+    feature_names, action_names : sequence of str, optional
+    show_cells : bool, default True
+    title : str, optional
+    dpi : int, default 120
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+
+    Examples
+    --------
+    >>> from qbsp_rl.flat import FlatForest
+    >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+    ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0],
+    ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],
+    ...     sse=[5, 1, 1], lo=[0, 0], scale=[1, 1], tree_kind=("shared",), tree_action=[-1])
+    >>> fig = plot_partition(flat, dims=(0, 1), resolution=20)
+    >>> fig.axes[0].get_xlabel()
+    'x[0]'
+    """
+    flat = _as_flat(forest)
+    d = flat.n_features
+    try:
+        i, j = (int(v) for v in dims)
+    except (TypeError, ValueError):
+        raise ValueError(f"'dims' must be two feature indices. Got {dims!r} instead.") from None
+    if not (0 <= i < d and 0 <= j < d) or i == j:
+        raise ValueError(f"'dims' must be two different features in 0..{d - 1}. Got {dims!r} instead.")
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 2:
+        raise ValueError(f"'resolution' must be an int >= 2. Got {resolution!r} instead.")
+    x0 = flat.lo + flat.scale / 2.0
+    if isinstance(fixed, dict):
+        x0 = x0.copy()
+        for f, v in fixed.items():
+            if not 0 <= int(f) < d:
+                raise ValueError(f"'fixed' keys must be features in 0..{d - 1}. Got {f!r} instead.")
+            x0[int(f)] = float(v)
+    elif fixed is not None:
+        x0 = np.asarray(fixed, dtype=np.float64).copy()
+        if x0.shape != (d,):
+            raise ValueError(f"'fixed' must have shape ({d},) or be a dict. Got shape {x0.shape} instead.")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("'fixed' must be finite.")
+    if bounds is None:
+        box = ((flat.lo[i], flat.lo[i] + flat.scale[i]), (flat.lo[j], flat.lo[j] + flat.scale[j]))
+    else:
+        try:
+            box = tuple((float(lo), float(hi)) for lo, hi in bounds)
+        except (TypeError, ValueError):
+            raise ValueError(f"'bounds' must be ((umin, umax), (vmin, vmax)). Got {bounds!r} instead.") from None
+        if len(box) != 2:
+            raise ValueError(f"'bounds' must be ((umin, umax), (vmin, vmax)). Got {bounds!r} instead.")
+    for lo, hi in box:
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"Each bound must be finite with min < max. Got {box!r} instead.")
+    fnames = _names(feature_names, d, "feature names", lambda k: f"x[{k}]")
+    anames = _names(action_names, flat.n_actions, "action names", str)
+
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.patches import Patch
+
+    (u0, u1), (v0, v1) = box
+    n = int(resolution)
+    us = u0 + (np.arange(n) + 0.5) * (u1 - u0) / n
+    vs = v0 + (np.arange(n) + 0.5) * (v1 - v0) / n
+    uu, vv = np.meshgrid(us, vs)
+    grid = np.repeat(x0[None, :], n * n, axis=0)
+    grid[:, i] = uu.ravel()
+    grid[:, j] = vv.ravel()
+    actions = flat.act(grid).reshape(n, n)
+
+    if ax is None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        # A bare Figure on the Agg canvas: no pyplot, so the caller's backend and figure registry are untouched.
+        fig = Figure(figsize=(6.0, 5.0), dpi=dpi)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot(1, 1, 1)
+    else:
+        fig = ax.figure
+    base = [
+        "#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c", "#ccb974", "#64b5cd",
+    ]
+    colours = [base[a % len(base)] for a in range(flat.n_actions)]
+    cmap = ListedColormap(colours)
+    norm = BoundaryNorm(np.arange(flat.n_actions + 1) - 0.5, flat.n_actions)
+    ax.imshow(
+        actions, origin="lower", extent=(u0, u1, v0, v1), aspect="auto", cmap=cmap, norm=norm,
+        interpolation="nearest", alpha=0.55,
+    )
+    if show_cells:
+        for t in range(flat.n_trees):
+            for poly in _leaf_polygons(flat, t, i, j, x0, box):
+                xs = [p[0] for p in poly] + [poly[0][0]]
+                ys = [p[1] for p in poly] + [poly[0][1]]
+                ax.plot(xs, ys, color="k", linewidth=0.6, alpha=0.7)
+    ax.set_xlim(u0, u1)
+    ax.set_ylim(v0, v1)
+    ax.set_xlabel(fnames[i])
+    ax.set_ylabel(fnames[j])
+    present = sorted(set(np.unique(actions).tolist()))
+    ax.legend(
+        handles=[Patch(facecolor=colours[a], alpha=0.55, label=f"action {anames[a]}") for a in present],
+        loc="upper right", fontsize="small", framealpha=0.8,
+    )
+    if title is None:
+        others = [f"{fnames[k]}={x0[k]:.3g}" for k in range(d) if k not in (i, j)]
+        title = "greedy action" + (" at " + ", ".join(others) if others else "")
+    ax.set_title(title, fontsize="medium")
+    if path is not None:
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=dpi, bbox_inches="tight"))
+    return fig
+
+
+# ---------------------------------------------------------------------------------------- loading
+def load_forest(path):
+    """Open a forest file: a :meth:`QBSPForest.save` file, or a JSON file written by :func:`to_json`.
+
+    Returns
+    -------
+    QBSPForest or FlatForest
+        Whichever the file holds; both work with every function in this module.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"Expected a forest file. Got {str(path)!r}, which is not a file.")
+    with open(path, "rb") as fh:
+        head = fh.read(64).lstrip()
+    if head.startswith(b"{"):
+        return from_json(path)
+    try:
+        from .forest import QBSPForest
+    except ImportError as exc:  # pragma: no cover - forest.py is part of the package
+        raise ValueError(f"{str(path)!r} is not a FlatForest JSON file and QBSPForest is unavailable: {exc}") from None
+    return QBSPForest.load(path)
