@@ -190,7 +190,7 @@ def _job_distill(spec):
             nonlocal measured
             tm = time.perf_counter()
             checkpoints.append({"n": int(len(X_all)), "state_bytes": state_bytes({"data": (X_all, Q_all),
-                                                                                 "tree": clf.state()}),
+                                                                                 "clf": clf.state()}),
                                 "rss_peak_bytes": peak_rss_bytes()})
             measured += time.perf_counter() - tm
 

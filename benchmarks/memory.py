@@ -146,7 +146,7 @@ def stream_memory(system: str, X, Q, *, batch: int, checkpoints, max_leaf_nodes:
                     held = model.state()
                 else:
                     model = peers.QGapClassifier(max_leaf_nodes, seed).fit(Xl, Ql)
-                    held = {"data": (Xl, Ql), "tree": model.state()}
+                    held = model.state()
                 cur, peak = tracemalloc.get_traced_memory() if trace else (0, 0)
                 rows.append({"n": L, "state_bytes": state_bytes(held), "traced_bytes": cur - base,
                              "traced_peak_bytes": peak - base, "rss_peak_bytes": peak_rss_bytes()})

@@ -380,7 +380,9 @@ def summarise(cfg, results: dict) -> dict:
                 "leaves_total": [r["leaves"]["total"] for r in runs],
                 "reward": col("reward_mean"), "reward_std_over_episodes": col("reward_std"),
                 "episode_rewards_seed0": runs[0]["episode_rewards"],
-                "wall_s": col("wall_s"), "cpu_s": col("cpu_s"), "state_bytes": col("state_bytes"),
+                "wall_s": col("wall_s"), "cpu_s": col("cpu_s"),
+                # the largest state held at any point of training (VIPER's aggregated data, not just its tree)
+                "state_bytes": [max([r["state_bytes"]] + [c["state_bytes"] for c in r["checkpoints"]]) for r in runs],
                 "rss_growth_bytes": col("rss_growth_bytes"), "rss_peak_bytes": col("rss_peak_bytes"),
                 "checkpoints_seed0": runs[0]["checkpoints"], "n_train": runs[0]["spec"]["n_train"],
                 "max_leaf_nodes": runs[0]["spec"]["params"].get("max_leaf_nodes"),
@@ -652,7 +654,8 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
     w("## Cost of each distiller: wall time and memory\n")
     w("Wall and CPU seconds of training only (warm: numba kernels loaded first; state-size measurements "
       "excluded; for the DAgger systems environment stepping and teacher queries are included). *state* = deep "
-      "size of what the learner holds at the end (for offline learners, the training set they keep plus the trees). "
+      "size of the most the learner holds at any checkpoint of training (for offline and DAgger-aggregating learners "
+      "this includes the training set they keep, plus the trees). "
       "*RSS growth* = peak RSS of the job's fresh process minus its peak after imports and data loading.\n")
     for env in cfg["envs"]:
         S = summary["systems"].get(env, {})

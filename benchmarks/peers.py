@@ -186,7 +186,8 @@ class QGapClassifier:
         w = q_gap(Q)
         if not np.any(w > 0):  # a teacher indifferent everywhere: fall back to uniform weights
             w = np.ones_like(w)
-        self.model.fit(np.asarray(X), y, sample_weight=w)
+        self.X_, self.y_, self.w_ = np.asarray(X), y, w  # offline: the whole training set is held
+        self.model.fit(self.X_, y, sample_weight=w)
         return self
 
     def predict(self, X):
@@ -200,7 +201,7 @@ class QGapClassifier:
         return {"per_action": [n], "mean_per_action": n, "total": int(n)}
 
     def state(self):
-        return self.model.tree_.__getstate__()
+        return {"data": (self.X_, self.y_, self.w_), "tree": self.model.tree_.__getstate__()}
 
 
 # ---------------------------------------------------------------------------------------------- VIPER
