@@ -76,6 +76,9 @@ def test_errors_are_reported_not_raised(teacher_zip, tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["distill", "CartPole-v1", "--teacher", teacher_zip, "--batch-size", "0", "--no-progress"]) == 2
     assert "'batch_size' parameter of distill" in capsys.readouterr().err
+    assert main(["distill", "CartPole-v1", "--teacher", teacher_zip, "--eval-every", "0", "--select-best",
+                 "--no-progress"]) == 2
+    assert "select_best=True needs eval_every" in capsys.readouterr().err
 
 
 def test_demo_small(teacher_zip, tmp_path, capsys):
@@ -94,6 +97,7 @@ def test_demo_small(teacher_zip, tmp_path, capsys):
         assert re.search(r"Cart Position|Cart Velocity|Pole Angle|Pole Velocity", rules)
     res = json.loads((out / "results.json").read_text())
     assert res["leaves_total"] == forest.n_leaves_total
+    assert res["select_best"] is True  # on by default when there are evaluations
     acc = ea.EventAccumulator(str(out / "tensorboard"))
     acc.Reload()
     assert [e.step for e in acc.Scalars("distill/reward")] == [300, 600]

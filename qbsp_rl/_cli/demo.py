@@ -1,8 +1,9 @@
 """``qbsp-rl demo``: distill the bundled CartPole-v1 teacher online and show what came out.
 
 It runs the whole loop a user would: load the bundled DQN, distill it with DAgger (the forest plays
-after the first batch, the teacher labels every state), compare teacher and forest (reward over 100
-episodes on the same seeds, MAE / RMSE / agreement on held-out teacher states, leaves per action),
+after the first batch, the teacher labels every state; the forest that scores best at the periodic
+evaluations is kept), compare teacher and forest (reward over 100 episodes on the same seeds, other seeds
+than the periodic evaluations; MAE / RMSE / agreement on held-out teacher states; leaves per action),
 print the forest's rules, and leave TensorBoard logs, the saved forest, the rules and a JSON summary in
 the output directory.
 """
@@ -29,10 +30,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default="qbsp_demo", help="output directory (TensorBoard logs, forest, rules, JSON)")
     p.add_argument("--teacher", metavar="PATH", default=None,
                    help="use this SB3 .zip / teacher checkpoint instead of the bundled CartPole teacher")
-    p.add_argument("--n-transitions", type=int, default=10_000, help="labelled transitions")
+    p.add_argument("--n-transitions", type=int, default=20_000, help="labelled transitions")
     p.add_argument("--batch-size", type=int, default=1_000, help="transitions per partial_fit")
     p.add_argument("--eval-every", type=int, default=2_000, help="periodic evaluation (TensorBoard curve)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per periodic evaluation")
+    p.add_argument("--select-best", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep the evaluated forest with the best reward (VIPER's rule) instead of the last "
+                        "(default: on when --eval-every is not 0)")
     p.add_argument("--episodes", type=int, default=100, help="final comparison episodes")
     p.add_argument("--holdout", type=int, default=10_000, help="held-out teacher states for MAE / RMSE")
     p.add_argument("--seed", type=int, default=0)
@@ -56,7 +60,7 @@ def _run(args) -> int:
     torch.set_num_threads(1)
     from ..distill import distill
     from ..forest import QBSPForest
-    from .distill import compare, comparison_table, forest_kwargs, load_teacher
+    from .distill import _select_best, compare, comparison_table, forest_kwargs, load_teacher
 
     os.makedirs(args.out, exist_ok=True)
     logdir = os.path.join(args.out, "tensorboard")
@@ -69,7 +73,7 @@ def _run(args) -> int:
     forest = distill(
         teacher, ENV_ID, forest, n_transitions=args.n_transitions, batch_size=args.batch_size, mode="dagger",
         eval_every=args.eval_every or None, eval_episodes=args.eval_episodes, logger=logdir,
-        progress=not args.no_progress, seed=args.seed,
+        select_best=_select_best(args), progress=not args.no_progress, seed=args.seed,
     )
     wall = time.perf_counter() - t0
     forest.save(forest_path)
@@ -78,6 +82,7 @@ def _run(args) -> int:
     res = compare(teacher, forest, ENV_ID, episodes=args.episodes, seed=100_000 + args.seed,
                   holdout=args.holdout, holdout_seed=200_000 + args.seed)
     res.update({"mode": "dagger", "n_transitions": args.n_transitions, "distill_seconds": wall,
+                "select_best": _select_best(args),
                 "forest": forest_path, "forest_params": forest.get_params()})
     print()
     print(comparison_table(res))

@@ -116,6 +116,11 @@ def comparison_table(res) -> str:
     return format_table(head, rows)
 
 
+def _select_best(args) -> bool:
+    """--select-best defaults to on whenever there are evaluations to select from."""
+    return bool(args.eval_every) if args.select_best is None else args.select_best
+
+
 def default_out(env_id: str) -> str:
     return f"{env_id}.qbsp"
 
@@ -137,9 +142,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--batch-size", type=int, default=1_000, help="transitions per partial_fit")
     p.add_argument("--beta", type=float, default=None, help="dagger: probability that the forest acts (default 1)")
     p.add_argument("--epsilon", type=float, default=0.0, help="random-action probability while collecting")
-    p.add_argument("--eval-every", type=int, default=None, help="evaluate the forest every N transitions")
+    p.add_argument("--eval-every", type=int, default=2_000, help="evaluate the forest every N transitions (0: never)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per periodic evaluation")
-    p.add_argument("--select-best", action="store_true", help="keep the best evaluated forest (needs --eval-every)")
+    p.add_argument("--select-best", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep the evaluated forest with the best reward instead of the last "
+                        "(default: on when --eval-every is not 0)")
     p.add_argument("--episodes", type=int, default=100, help="final teacher-vs-forest comparison episodes (0: skip)")
     p.add_argument("--holdout", type=int, default=10_000, help="held-out teacher states for the final MAE/RMSE")
     p.add_argument("--logdir", default=None, help="TensorBoard log directory")
@@ -170,8 +177,9 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     forest = distill(
         teacher, args.env, forest, n_transitions=args.n_transitions, batch_size=args.batch_size, mode=args.mode,
-        beta=args.beta, epsilon=args.epsilon, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-        select_best=args.select_best, logger=args.logdir, progress=not args.no_progress, seed=args.seed,
+        beta=args.beta, epsilon=args.epsilon, eval_every=args.eval_every or None, eval_episodes=args.eval_episodes,
+        select_best=_select_best(args), logger=args.logdir, progress=not args.no_progress,
+        seed=args.seed,
     )
     wall = time.perf_counter() - t0
     out = args.out or default_out(args.env)
@@ -179,6 +187,7 @@ def _run(args) -> int:
     res = compare(teacher, forest, args.env, episodes=args.episodes, seed=100_000 + args.seed,
                   holdout=args.holdout, holdout_seed=200_000 + args.seed)
     res.update({"mode": args.mode, "n_transitions": args.n_transitions, "distill_seconds": wall, "forest": out,
+                "select_best": _select_best(args),
                 "forest_params": forest.get_params()})
     print(comparison_table(res))
     print(f"distilled {args.n_transitions} transitions ({args.mode}) in {wall:.1f} s; forest saved to {out}")
