@@ -140,9 +140,11 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="a short stream (CI smoke)")
     ap.add_argument("--batch", type=int, default=1000, help="transitions per partial_fit (default 1000)")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--envs", nargs="+", default=None,
+                    help="environments (default: CartPole-v1 and LunarLander-v3; CartPole-v1 with --quick)")
     args = ap.parse_args(argv)
     n = 3000 if args.quick else 30_000
-    envs = ["CartPole-v1"] if args.quick else ["CartPole-v1", "LunarLander-v3"]
+    envs = args.envs or (["CartPole-v1"] if args.quick else ["CartPole-v1", "LunarLander-v3"])
     rows = [bench_env(e, n, min(args.batch, n), args.quick) for e in envs]
     print(f"cpu count {os.cpu_count()}, python {sys.version.split()[0]}")
     hdr = f"{'env':<16}{'system':<26}{'act µs':>9}{'predict M/s':>13}{'fit s / 1k':>12}{'stream s':>10}"
