@@ -424,7 +424,7 @@ def _clip(poly: list, a: float, b: float, c: float) -> list:
 
 
 def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box) -> list:
-    """Polygons of tree t's leaves in the slice through x0 spanned by features i (u) and j (v)."""
+    """(leaf, polygon) for tree t's leaves in the slice through x0 spanned by features i (u) and j (v)."""
     (u0, u1), (v0, v1) = box
     polys = []
     stack = [(int(flat.tree_offset[t]), [(u0, v0), (u1, v0), (u1, v1), (u0, v1)])]
@@ -433,7 +433,7 @@ def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box
         if len(poly) < 3:
             continue
         if flat.left[k] < 0:
-            polys.append(poly)
+            polys.append((k, poly))
             continue
         a = b = 0.0
         c = float(flat.b[k])
@@ -583,7 +583,7 @@ def plot_partition(
     )
     if show_cells:
         for t in range(flat.n_trees):
-            for poly in _leaf_polygons(flat, t, i, j, x0, box):
+            for _, poly in _leaf_polygons(flat, t, i, j, x0, box):
                 xs = [p[0] for p in poly] + [poly[0][0]]
                 ys = [p[1] for p in poly] + [poly[0][1]]
                 ax.plot(xs, ys, color="k", linewidth=0.6, alpha=0.7)
