@@ -169,8 +169,8 @@ def available() -> list[str]:
     Examples
     --------
     >>> from qbsp_rl import zoo
-    >>> set(zoo.available()) <= set(zoo.recipes())
-    True
+    >>> zoo.available()
+    ['CartPole-v1', 'LunarLander-v3', 'MountainCar-v0']
     """
     return sorted(
         env_id
@@ -201,9 +201,9 @@ def info(env_id: str) -> dict:
     Examples
     --------
     >>> from qbsp_rl import zoo
-    >>> meta = zoo.info("CartPole-v1")  # doctest: +SKIP
-    >>> meta["evaluation"]["mean_reward"] >= 475  # doctest: +SKIP
-    True
+    >>> meta = zoo.info("CartPole-v1")
+    >>> meta["evaluation"]["mean_reward"], meta["evaluation"]["n_episodes"]
+    (500.0, 100)
     """
     _check_env_id(env_id, available(), "bundled teacher")
     return read_metadata(_bundled_stem(env_id))
@@ -272,6 +272,10 @@ def _atomic_write(path: Path, write) -> None:
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
+        # mkstemp creates the file as 0600; give it the permissions a plain open() would have.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
