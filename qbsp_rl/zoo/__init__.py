@@ -37,13 +37,14 @@ import io
 import json
 import os
 import sys
-import tempfile
 import time
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .._io import atomic_write
 
 __all__ = [
     "FORMAT_VERSION",
@@ -262,27 +263,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Write through a temporary file in the target directory and ``os.replace`` it into place, so a crash
-    never leaves a half-written file under the final name."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        # mkstemp creates the file as 0600; give it the permissions a plain open() would have.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def read_metadata(path: str | os.PathLike) -> dict:
     """Read and validate the JSON metadata of a checkpoint.
 
@@ -471,7 +451,7 @@ def save_teacher(
         np.savez(buf, **state)
         fh.write(buf.getvalue())
 
-    _atomic_write(npz_path, write_npz)
+    atomic_write(npz_path, write_npz)
     meta = {
         "format": _FORMAT,
         "format_version": FORMAT_VERSION,
@@ -494,7 +474,7 @@ def save_teacher(
         },
     }
     text = json.dumps(meta, indent=2) + "\n"
-    _atomic_write(meta_path, lambda fh: fh.write(text.encode("utf-8")))
+    atomic_write(meta_path, lambda fh: fh.write(text.encode("utf-8")))
     return meta_path
 
 
