@@ -329,7 +329,7 @@ def _torch_q_function(teacher):
     )
 
 
-def integrated_gradients(teacher, states, *, baseline="mean", n_steps: int = 50, internal_batch_size=None):
+def integrated_gradients(teacher, states, *, baseline="mean", n_steps: int = 50, internal_batch_size=4096):
     """Integrated Gradients of the teacher's Q-value of its greedy action, per state and feature.
 
     For a state ``x`` with greedy action ``a = argmax_b Q(x, b)`` and a baseline ``x̄``, feature
@@ -350,8 +350,9 @@ def integrated_gradients(teacher, states, *, baseline="mean", n_steps: int = 50,
     states : array (n, d)
     baseline : "mean", "zeros" or array (d,)
     n_steps : int, default 50
-    internal_batch_size : int, optional
-        Passed to captum to bound memory.
+    internal_batch_size : int or None, default 4096
+        Rows (states x integration points) per forward pass, passed to captum to bound memory;
+        ``None`` evaluates everything at once.
 
     Returns
     -------
@@ -411,7 +412,8 @@ def integrated_gradients(teacher, states, *, baseline="mean", n_steps: int = 50,
     return attr.detach().cpu().double().numpy(), delta.detach().cpu().double().numpy()
 
 
-def ig_importance(teacher, states, *, baseline="mean", n_steps: int = 50, normalize: bool = True) -> np.ndarray:
+def ig_importance(teacher, states, *, baseline="mean", n_steps: int = 50, normalize: bool = True,
+                  internal_batch_size=4096) -> np.ndarray:
     """Mean absolute Integrated-Gradients attribution per feature (relative if ``normalize``).
 
     See :func:`integrated_gradients` for the target (the greedy action) and the baseline.
@@ -426,7 +428,8 @@ def ig_importance(teacher, states, *, baseline="mean", n_steps: int = 50, normal
     >>> importance_ranks(ig_importance(net, X)).tolist()
     [1, 3, 2]
     """
-    attr, _ = integrated_gradients(teacher, states, baseline=baseline, n_steps=n_steps)
+    attr, _ = integrated_gradients(teacher, states, baseline=baseline, n_steps=n_steps,
+                                   internal_batch_size=internal_batch_size)
     imp = np.abs(attr).mean(axis=0)
     return relative_importance(imp) if normalize else imp
 

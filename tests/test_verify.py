@@ -390,3 +390,20 @@ def test_bad_inputs_raise_clear_errors():
         verify_cartpole(constant_forest(3, 2, 0))
     with pytest.raises(ValueError, match="'max_angle_deg' must be a number"):
         verify_cartpole(forest, max_angle_deg=-1)
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def test_cli_verify_exit_codes(tmp_path, capsys):
+    from qbsp_rl.cli import main
+    from qbsp_rl.export import to_json
+
+    bad, good = tmp_path / "left.json", tmp_path / "balancer.json"
+    to_json(constant_forest(4, 2, 0), bad)
+    to_json(one_cut_controller(), good)
+    assert main(["verify", str(good), "--env", "CartPole-v1", "--horizon", "8", "--max-angle-deg", "10"]) == 0
+    assert "result: verified" in capsys.readouterr().out
+    assert main(["verify", str(bad)]) == 1
+    out = capsys.readouterr().out
+    assert "result: counterexample" in out and "<- violation" in out and out.count("  t=") == 9
+    assert main(["verify", str(good), "--env", "MountainCar-v0"]) == 2
+    assert "no bundled linearisation" in capsys.readouterr().err
