@@ -44,6 +44,7 @@ SYSTEMS = {
     "qbsp-tree-q": ('Q-BSP tree, paper reading (target="q")', True, False),
     "qbsp-forest": ("Q-BSP forest (3 trees/action)", True, False),
     "qbsp-dagger": ("Q-BSP tree, qbsp-rl DAgger mode", True, True),
+    "qbsp-dagger-best": ("Q-BSP tree, DAgger + best-iterate selection", True, True),
     "hoeffding": ("river HoeffdingTreeRegressor, model leaves (FIMT-DD stand-in)", True, False),
     "amf": ("river AMFRegressor (online Mondrian forest)", True, False),
     "cart": ("sklearn CART regressor per action (offline, leaves matched)", False, False),
@@ -52,7 +53,7 @@ SYSTEMS = {
 }
 
 _QBSP_KWARGS = {"qbsp-tree": {}, "qbsp-tree-q": {"target": "q"}, "qbsp-forest": {"trees_per_action": 3},
-                "qbsp-dagger": {}}
+                "qbsp-dagger": {}, "qbsp-dagger-best": {}}
 
 
 def _setup_worker():
@@ -168,7 +169,7 @@ def _job_distill(spec):
     extra = {}
     t_cpu, t0 = time.process_time(), time.perf_counter()
     measured = 0.0  # seconds spent measuring state sizes, taken out of the wall time
-    if name == "qbsp-dagger":
+    if name in ("qbsp-dagger", "qbsp-dagger-best"):
         from qbsp_rl.distill import distill
 
         system = make_system(name, n_actions, n_features, seed, params)
@@ -183,8 +184,14 @@ def _job_distill(spec):
                 measured += time.perf_counter() - tm
             return True
 
-        distill(teacher, env_id, system.model, n_transitions=spec["n_train"], batch_size=spec["batch"],
-                mode="dagger", seed=seed, progress=False, callback=cb)
+        select = {}
+        if name == "qbsp-dagger-best":
+            # VIPER's selection budget: an evaluation every 3,000 transitions, 10 episodes each, best kept
+            select = {"eval_every": params.get("eval_every", 3000), "eval_episodes": params.get("eval_episodes", 10),
+                      "select_best": True, "holdout": 0}
+        system.model = distill(teacher, env_id, system.model, n_transitions=spec["n_train"],
+                               batch_size=spec["batch"], mode="dagger", seed=seed, progress=False, callback=cb,
+                               **select)
     elif name == "viper":
         def on_it(i, clf, X_all, Q_all):
             nonlocal measured

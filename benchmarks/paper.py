@@ -65,18 +65,19 @@ PUBLISHED = {
 #: (seeds) per system and environment in --full. Expensive systems get fewer seeds to fit the 90-minute
 #: budget on 2 cores; the tables print how many seeds every cell is over.
 FULL_SEEDS = {
-    "qbsp-tree": {"*": 5},
-    "qbsp-tree-q": {"*": 5, "LunarLander-v3": 2},
+    "qbsp-tree": {"*": 5, "LunarLander-v3": 3},
+    "qbsp-tree-q": {"*": 5, "LunarLander-v3": 1},
     "qbsp-forest": {"*": 3, "LunarLander-v3": 1},
     "qbsp-dagger": {"*": 5, "LunarLander-v3": 3},
-    "hoeffding": {"*": 5},
+    "qbsp-dagger-best": {"*": 5, "LunarLander-v3": 3},
+    "hoeffding": {"*": 5, "LunarLander-v3": 3},
     "amf": {"*": 2, "LunarLander-v3": 0},
-    "cart": {"*": 5},
-    "qgap-cart": {"*": 5},
-    "viper": {"*": 5},
+    "cart": {"*": 5, "LunarLander-v3": 3},
+    "qgap-cart": {"*": 5, "LunarLander-v3": 3},
+    "viper": {"*": 5, "LunarLander-v3": 3},
 }
 #: Rough cost in seconds of one job on a loaded 2-core machine (for longest-first scheduling only).
-COST = {"qbsp-tree": 60, "qbsp-tree-q": 55, "qbsp-forest": 180, "qbsp-dagger": 80, "hoeffding": 15, "amf": 200,
+COST = {"qbsp-tree": 60, "qbsp-tree-q": 55, "qbsp-forest": 180, "qbsp-dagger": 80, "qbsp-dagger-best": 100, "hoeffding": 15, "amf": 200,
         "cart": 3, "qgap-cart": 3, "viper": 60}
 ENV_COST = {"CartPole-v1": 1.0, "MountainCar-v0": 1.1, "LunarLander-v3": 3.5}
 
@@ -89,6 +90,7 @@ def config(quick: bool) -> dict:
             "checkpoint": 600, "episodes": 3, "episode_seed": 100_000, "seeds": {k: {"*": 1} for k in FULL_SEEDS},
             "forest": tiny, "amf_train": 300,
             "viper": {"initial_states": 300, "iterations": 3, "states_per_iteration": 300, "eval_episodes": 2},
+            "dagger_best": {"eval_every": 600, "eval_episodes": 2},
             "curve": {"env": "CartPole-v1", "runs": 2, "iterations": 4, "per_iteration": 50,
                       "systems": ["qbsp-tree", "hoeffding"]},
             "memory": {"env": "CartPole-v1", "n": 1200, "checkpoints": [600, 1200], "amf_checkpoints": [300],
@@ -102,6 +104,7 @@ def config(quick: bool) -> dict:
         "checkpoint": 5000, "episodes": 100, "episode_seed": 100_000, "seeds": FULL_SEEDS, "forest": {},
         "amf_train": 10_000,
         "viper": {"initial_states": 3000, "iterations": 10, "states_per_iteration": 3000, "eval_episodes": 10},
+        "dagger_best": {"eval_every": 3000, "eval_episodes": 10},
         "curve": {"env": "CartPole-v1", "runs": 5, "iterations": 100, "per_iteration": 100,
                   "systems": ["qbsp-tree", "hoeffding"]},
         "memory": {"env": "CartPole-v1", "n": 60_000,
@@ -121,6 +124,10 @@ def n_seeds(cfg, system, env) -> int:
 
 #: Why a system has fewer runs than the others (printed under the tables).
 NOTES = {
+    "seeds": "Fewer seeds where the cost demanded it: the 3-tree forest costs 3x a tree (3 seeds); LunarLander-v3 "
+             "(8 features, so 28 cut planes per node, and 4 actions + a value tree) costs about 4x CartPole per "
+             "Q-BSP fit, so it runs 3 seeds (1 for the 3-tree forest and for target=\"q\"); the peers whose leaf "
+             "count is matched to the Q-BSP tree's (CART, the classifiers, VIPER) follow the Q-BSP tree's seeds.",
     "amf": "AMF trains on the first {amf_train:,} transitions of each stream only and runs on 2 seeds, "
            "none on LunarLander-v3: its Mondrian trees grow a leaf per sample (≈ 1.3 GB and ~10 min for 30,000 "
            "CartPole transitions, 2 actions x 10 trees, measured on this machine) and its prediction cost grows "
@@ -166,6 +173,8 @@ def build_plan(cfg, cache: Path, teachers: dict, fig_dir: Path) -> list[Job]:
                 deps = [f"data_{env}_s{seed}"]
                 if system.startswith("qbsp"):
                     spec["save"] = str(cache / f"forest_{jid}.qbsp")
+                if system == "qbsp-dagger-best":
+                    spec["params"].update(cfg["dagger_best"])
                 if system == "amf" and cfg["amf_train"]:
                     spec["train_limit"] = cfg["amf_train"]
                 fin = None
@@ -384,8 +393,9 @@ def summarise(cfg, results: dict) -> dict:
                 # the largest state held at any point of training (VIPER's aggregated data, not just its tree)
                 "state_bytes": [max([r["state_bytes"]] + [c["state_bytes"] for c in r["checkpoints"]]) for r in runs],
                 "rss_growth_bytes": col("rss_growth_bytes"), "rss_peak_bytes": col("rss_peak_bytes"),
-                "checkpoints_seed0": runs[0]["checkpoints"], "n_train": runs[0]["spec"]["n_train"],
+                "checkpoints_seed0": runs[0]["checkpoints"],
                 "max_leaf_nodes": runs[0]["spec"]["params"].get("max_leaf_nodes"),
+                "n_train": runs[0]["spec"].get("train_limit") or runs[0]["spec"]["n_train"],
                 **({"viper": [r["viper"] for r in runs]} if system == "viper" else {}),
             }
     curve = {}
@@ -426,16 +436,16 @@ def make_figures(cfg, summary, fig_dir: Path) -> dict:
         for system, c in summary["curve"].items():
             a = np.asarray(c["split_rmse"])
             x = np.arange(1, a.shape[1] + 1)
-            m, s = a.mean(axis=0), a.std(axis=0)
-            line, = ax.plot(x, m, label=f"{names.get(system, system)}: 20 % split of each batch")
-            ax.fill_between(x, np.maximum(m - s, 1e-6), m + s, alpha=0.2, color=line.get_color())
+            line, = ax.plot(x, a.mean(axis=0), label=f"{names.get(system, system)}: 20 % split of each batch")
+            # min-max band over runs (a ± std band is meaningless on a log axis)
+            ax.fill_between(x, a.min(axis=0), a.max(axis=0), alpha=0.2, color=line.get_color())
             t = np.asarray(c["test_rmse"]).mean(axis=0)
             ax.plot(x, t, ls="--", color=line.get_color(), label=f"{names.get(system, system)}: {cfg['n_test']:,} test transitions")
         ax.set_yscale("log")
         ax.set_xlabel(f"iteration ({cfg['curve']['per_iteration']} teacher transitions each, 80:20 split)")
         ax.set_ylabel("RMSE of Q (log scale)")
         ax.set_title(f"Fig. 5: RMSE over {cfg['curve']['iterations']} iterations, CartPole-v1, "
-                     f"mean ± std over {len(next(iter(summary['curve'].values()))['split_rmse'])} runs")
+                     f"mean and range over {len(next(iter(summary['curve'].values()))['split_rmse'])} runs")
         ax.legend(fontsize=7)
         fig.tight_layout()
         made["fig5"] = fig_dir / "fig5_rmse_curve.png"
@@ -446,7 +456,7 @@ def make_figures(cfg, summary, fig_dir: Path) -> dict:
         fig, ax = plt.subplots(figsize=(7, 3.6))
         games = np.arange(1, len(summary["teacher"][env]["episode_rewards"]) + 1)
         ax.plot(games, summary["teacher"][env]["episode_rewards"], lw=2.5, label="teacher DQN", color="k", alpha=0.6)
-        for system, style in (("qbsp-tree", "-"), ("qbsp-dagger", "-"), ("viper", ":")):
+        for system, style in (("qbsp-tree", "-"), ("qbsp-dagger", "-"), ("qbsp-dagger-best", "-"), ("viper", ":")):
             s = summary["systems"][env].get(system)
             if s:
                 ax.plot(games, s["episode_rewards_seed0"], ls=style, marker=".", ms=3,
@@ -454,7 +464,7 @@ def make_figures(cfg, summary, fig_dir: Path) -> dict:
         ax.set_xlabel("game (episode seed 100000 + k)")
         ax.set_ylabel("reward")
         ax.set_title("Fig. 6: reward per game, CartPole-v1")
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="best")
         fig.tight_layout()
         made["fig6"] = fig_dir / "fig6_reward_per_game.png"
         fig.savefig(made["fig6"], dpi=110)
@@ -464,9 +474,10 @@ def make_figures(cfg, summary, fig_dir: Path) -> dict:
         labels = {"qbsp-tree": f"Q-BSP tree (window {cfg['forest'].get('window', 10_000):,})", "hoeffding": "river HoeffdingTree (model leaves)",
                   "amf": "river AMF (10 trees / action)", "cart": "CART per action (holds its data)",
                   "qgap-cart": "Q-gap CART classifier / VIPER (holds its data)"}
+        markers = {"qbsp-tree": "o", "hoeffding": "s", "amf": "^", "cart": "x", "qgap-cart": "+"}
         for system, rows in summary["memory"].items():
-            ax.plot([r["n"] for r in rows], [r["state_bytes"] / 2**20 for r in rows], marker="o",
-                    label=labels.get(system, system))
+            ax.plot([r["n"] for r in rows], [r["state_bytes"] / 2**20 for r in rows], marker=markers.get(system, "o"),
+                    ms=7, ls="--" if system in ("cart", "qgap-cart") else "-", label=labels.get(system, system))
         ax.set_xlabel("stream length (teacher transitions)")
         ax.set_ylabel("state size (MiB, log scale)")
         ax.set_yscale("log")
@@ -490,7 +501,7 @@ def _mib(b):
     return b / 2**20
 
 
-ORDER = ("qbsp-tree", "qbsp-tree-q", "qbsp-forest", "qbsp-dagger", "hoeffding", "amf", "cart", "qgap-cart", "viper")
+ORDER = ("qbsp-tree", "qbsp-tree-q", "qbsp-forest", "qbsp-dagger", "qbsp-dagger-best", "hoeffding", "amf", "cart", "qgap-cart", "viper")
 
 
 def render(cfg, summary, figs, meta, md_path: Path) -> str:
@@ -530,7 +541,9 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
     w(f"Systems: **Q-BSP tree** = `QBSPForest(m)` with the library defaults{over} (advantage targets, one tree per "
       f"action plus a value tree, leaf control at 32, window {window:,}); **target=\"q\"** = the paper's literal "
       "reading (one tree per action on Q); **forest** = 3 trees per action; **DAgger** = `qbsp_rl.distill(mode="
-      f"\"dagger\")`, {n_train // batch} batches of {batch:,}; river **HoeffdingTreeRegressor** "
+      f"\"dagger\")`, {n_train // batch} batches of {batch:,}, the last forest; **DAgger + best-iterate** = the same with "
+      f"`eval_every={cfg['dagger_best']['eval_every']}, eval_episodes={cfg['dagger_best']['eval_episodes']}, "
+      "select_best=True` (VIPER's selection budget); river **HoeffdingTreeRegressor** "
       "(`leaf_prediction=\"model\"`, linear leaves: the FIMT-DD design) and **AMFRegressor** (aggregated Mondrian "
       "forest, 10 trees), one per action, `learn_one` over the stream; sklearn **CART** regressor per action with "
       "`max_leaf_nodes` = the Q-BSP tree's mean leaves per action on the same seed; **Q-gap CART classifier** on the "
@@ -597,7 +610,11 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
         w(f"![Fig. 5]({rel(figs['fig5'])})\n")
         w(f"{c['iterations']} iterations of {c['per_iteration']} fresh consecutive teacher transitions (CartPole-v1); "
           "each iteration's batch is split 80:20 at random, the system learns the 80 % and is scored on the 20 % "
-          f"(solid, ± std band over {c['runs']} runs) and on the fixed {cfg['n_test']:,} test transitions (dashed).\n")
+          f"(solid: mean, band: range over {c['runs']} runs) and on the fixed {cfg['n_test']:,} test transitions "
+          "(dashed). The 20 % split is drawn from the same few consecutive seconds of play as the 80 % the system "
+          "just learned, so it flatters every learner: compare the dashed lines, which hold out later play. The "
+          "spikes recur every 5 iterations, the length of one teacher episode (500 steps): they coincide with the "
+          "batches that hold an episode's first steps.\n")
         rows = []
         for system, cv in summary["curve"].items():
             a = np.asarray(cv["split_rmse"])
@@ -754,11 +771,38 @@ def closing_note(cfg, summary) -> list[str]:
                 f"{peers[k]['label']} {_ms(peers[k]['rmse'])}" for k in lose_e) + ".")
         else:
             out.append("  - No peer gets a lower RMSE.")
-        fast = [k for k, v in peers.items() if peers[k]["online"] and np.mean(v["wall_s"]) < np.mean(ours[best_r]["wall_s"])]
-        if fast:
-            out.append("  - Faster online peers: " + "; ".join(
-                f"{peers[k]['label']} {np.mean(peers[k]['wall_s']):.0f} s vs {np.mean(ours[best_r]['wall_s']):.0f} s"
-                for k in fast) + ".")
+        base = ours.get("qbsp-tree", ours[best_r])
+        cheaper = [k for k, v in peers.items() if np.mean(v["cpu_s"]) < np.mean(base["cpu_s"])]
+        if cheaper:
+            out.append(f"  - Cheaper to train than the Q-BSP tree ({np.mean(base['cpu_s']):.1f} CPU s): " + "; ".join(
+                f"{peers[k]['label']} {np.mean(peers[k]['cpu_s']):.1f} CPU s" for k in cheaper) + ".")
+        q = ours.get("qbsp-tree-q")
+        if t and q and env in ("CartPole-v1",):
+            out.append(f"  - The paper's literal reading (target=\"q\") reaches {np.mean(q['reward']):.0f} of the "
+                       f"teacher's {t['reward_mean']:.0f}; the paper reports its Q-BSP tree at the cap (200 of 200 on "
+                       "CartPole-v0), which we do not reproduce on this teacher.")
+    # memory: Q-BSP against VIPER (the paper's "a third of VIPER's runtime memory") and the others
+    env = cfg["memory"]["env"]
+    S = summary["systems"].get(env, {})
+    if "qbsp-tree" in S and "viper" in S:
+        qs, vs = np.mean(S["qbsp-tree"]["state_bytes"]), np.mean(S["viper"]["state_bytes"])
+        qr, vr = np.mean(S["qbsp-tree"]["rss_growth_bytes"]), np.mean(S["viper"]["rss_growth_bytes"])
+        out.append(f"- **Memory** ({env}, {cfg['n_train']:,} transitions): Q-BSP tree state {_mib(qs):.2f} MiB vs "
+                   f"VIPER-style {_mib(vs):.2f} MiB (ratio {qs / vs:.2f}; the paper claims about a third); RSS growth "
+                   f"{_mib(qr):.0f} vs {_mib(vr):.0f} MiB (VIPER's includes the teacher network's inference on its "
+                   "rollouts).")
+        if "amf" in S:
+            out.append(f"  AMF holds {_mib(np.mean(S['amf']['state_bytes'])):.0f} MiB after only "
+                       f"{S['amf']['n_train']:,} transitions.")
+    mem = summary["memory"]
+    if "qbsp-tree" in mem and len(mem["qbsp-tree"]) >= 2:
+        win = cfg["forest"].get("window", 10_000)
+        qrows = [r for r in mem["qbsp-tree"] if r["n"] >= win] or mem["qbsp-tree"]
+        grow = [f"{k} {_mib(v[0]['state_bytes']):.2f} → {_mib(v[-1]['state_bytes']):.2f} MiB" for k, v in mem.items()
+                if k != "qbsp-tree" and len(v) >= 2]
+        out.append(f"  Against stream length, the Q-BSP state stays at {_mib(min(r['state_bytes'] for r in qrows)):.2f}–"
+                   f"{_mib(max(r['state_bytes'] for r in qrows)):.2f} MiB from {qrows[0]['n']:,} to {qrows[-1]['n']:,} "
+                   "transitions (bounded window); the others grow: " + "; ".join(grow) + ".")
     return out
 
 
