@@ -453,7 +453,7 @@ def make_figures(cfg, summary, fig_dir: Path) -> dict:
         plt.close(fig)
     env = "CartPole-v1"
     if env in summary["teacher"] and env in summary["systems"]:
-        fig, ax = plt.subplots(figsize=(7, 3.6))
+        fig, ax = plt.subplots(figsize=(8, 4.8))
         games = np.arange(1, len(summary["teacher"][env]["episode_rewards"]) + 1)
         ax.plot(games, summary["teacher"][env]["episode_rewards"], lw=2.5, label="teacher DQN", color="k", alpha=0.6)
         for system, style in (("qbsp-tree", "-"), ("qbsp-dagger", "-"), ("qbsp-dagger-best", "-"), ("viper", ":")):
@@ -464,7 +464,7 @@ def make_figures(cfg, summary, fig_dir: Path) -> dict:
         ax.set_xlabel("game (episode seed 100000 + k)")
         ax.set_ylabel("reward")
         ax.set_title("Fig. 6: reward per game, CartPole-v1")
-        ax.legend(fontsize=7, loc="best")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)
         fig.tight_layout()
         made["fig6"] = fig_dir / "fig6_reward_per_game.png"
         fig.savefig(made["fig6"], dpi=110)
