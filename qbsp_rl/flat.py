@@ -148,6 +148,39 @@ class FlatForest:
         """Rows of tree ``t`` in the concatenated arrays."""
         return slice(int(self.tree_offset[t]), int(self.tree_offset[t + 1]))
 
+    @property
+    def n_features_in_(self) -> int:
+        """Number of state features (the same name as on :class:`~qbsp_rl.QBSPForest`)."""
+        return int(self.n_features)
+
+    @property
+    def n_leaves(self) -> np.ndarray:
+        """Leaves of the tree(s) regressing each action, shape (n_actions,), as
+        :attr:`QBSPForest.n_leaves <qbsp_rl.QBSPForest.n_leaves>`: the mean over an action's trees,
+        shared trees counted for every action, value trees left out (they never change ``act``)."""
+        m = self.n_actions
+        per = np.zeros(m)
+        cnt = np.zeros(m)
+        leaves = self.n_leaves_per_tree()
+        for t, kind in enumerate(self.tree_kind or ("q",) * self.n_trees):
+            if kind == "value":
+                continue
+            acts = range(m) if (kind == "shared" or self.tree_action.size == 0 or self.tree_action[t] < 0) \
+                else [int(self.tree_action[t])]
+            for a in acts:
+                per[a] += leaves[t]
+                cnt[a] += 1
+        return per / np.maximum(cnt, 1)
+
+    @property
+    def n_leaves_total(self) -> int:
+        """Leaves summed over every tree (value trees included)."""
+        return int(np.sum(self.left < 0))
+
+    def flat(self) -> "FlatForest":
+        """The frozen view of a frozen view is itself (so a consumer can call ``.flat()`` on either)."""
+        return self
+
     def n_leaves_per_tree(self) -> np.ndarray:
         """Leaf count of every tree, shape (T,)."""
         is_leaf = (self.left < 0).astype(np.int64)

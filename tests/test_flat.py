@@ -85,3 +85,20 @@ def test_flat_forest_validation():
         flat.predict(np.zeros((3, 5)))
     with pytest.raises(ValueError, match="finite"):
         flat.act(np.array([np.nan, 0.0]))
+
+
+def test_flat_view_reads_like_the_forest():
+    """FlatForest offers the read-only policy interface of QBSPForest (n_leaves, n_features_in_, flat)."""
+    from qbsp_rl import QBSPForest
+
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1, 1, (300, 3))
+    Q = np.stack([X[:, 0], -X[:, 1], X[:, 2] * X[:, 0]], axis=1)
+    for target in ("q", "advantage", "shared"):
+        f = QBSPForest(3, target=target, max_leaves=8, n_particles=3, n_stages=3, seed=1).partial_fit(X, Q)
+        flat = f.flat()
+        np.testing.assert_array_equal(flat.n_leaves, f.n_leaves)
+        assert flat.n_leaves_total == f.n_leaves_total
+        assert flat.n_features_in_ == 3
+        assert flat.flat() is flat
+        np.testing.assert_array_equal(flat.act(X), f.act(X))
