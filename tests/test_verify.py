@@ -142,14 +142,16 @@ def test_linearization_exact_rounds_to_float():
 
 
 # ------------------------------------------------------------------------------------------ verdicts vs simulation
-def test_always_left_gives_replayable_counterexample():
+@pytest.mark.parametrize("strategy", ["smt", "auto"])
+def test_always_left_gives_replayable_counterexample(strategy):
     forest = constant_forest(4, 2, 0)
-    res = verify_cartpole(forest, horizon=8, max_angle_deg=10)
+    res = verify_cartpole(forest, horizon=8, max_angle_deg=10, strategy=strategy)
     A, B = cartpole_linearization()
     check_counterexample(res, forest, A, B, THETA_C, np.array([RAD10, RAD10]))
     assert (res.actions == 0).all()
     assert np.all(np.abs(res.counterexample[0]) <= 0.05)
-    assert res.seconds > 0 and res.solver_seconds > 0
+    assert res.seconds > 0
+    assert res.solver_seconds > 0 if strategy == "smt" else res.method == "falsify"
 
 
 def test_always_right_counterexample_leans_the_other_way():
@@ -198,11 +200,16 @@ def random_case(seed):
     return rng, forest, A, B, box, C, dd
 
 
+@pytest.mark.parametrize("strategy", ["smt", "auto", "reach"])
 @pytest.mark.parametrize("seed", range(6))
-def test_random_forests_agree_with_brute_force(seed):
-    """Random oblique forests on random 2-D plants: Z3's verdict agrees with dense simulation."""
+def test_random_forests_agree_with_brute_force(seed, strategy):
+    """Random oblique forests on random 2-D plants: every strategy's verdict agrees with dense simulation."""
     rng, forest, A, B, (lo, hi), C, dd = random_case(seed)
-    res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=4)
+    res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=4, strategy=strategy,
+                        n_samples=0 if strategy == "reach" else 2000)
+    if res.status == "unknown":  # only "reach" may stop short of a decision (no Z3)
+        assert strategy == "reach"
+        return
     found = simulated_violation(forest, A, B, C, dd, sample_box(rng, lo, hi, 4000), 4)
     if res.verified:
         assert found is None
@@ -215,7 +222,7 @@ def test_brute_force_cases_cover_every_verdict_kind():
     kinds = set()
     for seed in range(6):
         _, forest, A, B, (lo, hi), C, dd = random_case(seed)
-        res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=4)
+        res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=4, strategy="smt")
         kinds.add((res.status, res.method))
     assert {("verified", "smt"), ("verified", "interval"), ("counterexample", "smt")} <= kinds
 
@@ -253,7 +260,7 @@ def action_probe(forest, lo, hi, action):
     dirs = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[:m]
     B = 10.0 * dirs.T
     return verify_linear(forest, np.zeros((d, d)), B, init_low=lo, init_high=hi, safe_C=dirs[action][None, :],
-                         safe_d=[5.0], horizon=1)
+                         safe_d=[5.0], horizon=1, strategy="smt")
 
 
 @pytest.mark.parametrize("case", ["two-trees", "one-tree", "three-actions"])
@@ -308,7 +315,7 @@ def test_ties_go_to_the_lowest_action():
 
 def test_interval_pass_proves_easy_properties_without_the_solver():
     forest = one_cut_controller()
-    res = verify_cartpole(forest, horizon=2, max_angle_deg=20)
+    res = verify_cartpole(forest, horizon=2, max_angle_deg=20, strategy="smt")
     assert res.verified and res.method == "interval" and res.solver_seconds == 0.0
 
 
@@ -319,7 +326,8 @@ def test_horizon_zero_checks_only_the_box():
     assert res.status == "counterexample" and res.violation_step == 0
 
 
-def test_boundary_counterexample_that_float64_cannot_reproduce():
+@pytest.mark.parametrize("strategy", ["smt", "auto"])
+def test_boundary_counterexample_that_float64_cannot_reproduce(strategy):
     """Exactly on a cut the exact and the float64 policy differ; the result says so."""
     # 0.1 * 3 is 0.3000000000000000166... exactly but rounds to 0.30000000000000004 (= b) in float64,
     # so at s = 3 the exact policy goes left (action 1) and float64 goes right (action 0).
@@ -331,7 +339,7 @@ def test_boundary_counterexample_that_float64_cannot_reproduce():
     )
     assert forest.act([3.0]) == 0
     res = verify_linear(forest, [[1.0]], [[0.0, 1.0]], init_low=[3.0], init_high=[3.0], safe_C=[[1.0]],
-                        safe_d=[3.5], horizon=1)
+                        safe_d=[3.5], horizon=1, strategy=strategy)
     assert res.status == "counterexample" and not res.verified
     assert res.margin == float("inf") and "exact arithmetic only" in res.reason
     assert res.actions.tolist() == [1]

@@ -1,0 +1,22 @@
+"""Verification of forest policies: bounded safety of the closed loop under linear dynamics
+(falsification, reachable sets, Z3), exact robustness certificates, and linearisation of
+gymnasium environments.
+
+A Q-BSP cut is a linear inequality in two raw features, so the forest's greedy policy is piecewise
+constant over polyhedra; with linear dynamics ``s' = A s + B[:, a]`` the closed loop is a formula of
+linear real arithmetic (paper Sec. V-D). See ``docs/verification.md``.
+
+z3, torch and gymnasium are imported only inside the functions that need them
+(``pip install "qbsp-rl[verify]"``).
+"""
+from ._common import VerificationResult, simulate_linear
+from ._linear import cartpole_linearization, verify_cartpole, verify_horizons, verify_linear
+
+__all__ = [
+    "VerificationResult",
+    "verify_linear",
+    "verify_horizons",
+    "verify_cartpole",
+    "cartpole_linearization",
+    "simulate_linear",
+]

@@ -1,0 +1,420 @@
+"""Falsification and set-based proofs of the closed loop ``s' = A s + B[:, a]`` under a forest policy.
+
+Two cheap procedures run before (and mostly instead of) Z3:
+
+* **Falsification.** The corners of the initial box and uniform samples are simulated in one batch;
+  if none violates, a local search climbs the violation margin ``max_t max_r (C s_t - d)_r`` from the
+  best starts (Gaussian steps in the box, shrinking when they stop helping, plus moves to the box
+  face the margin's sign points to). A start that violates is replayed twice: in float64 through
+  ``forest.act`` (the trajectory returned) and in exact rationals (it must violate there too).
+* **Reachable sets with splitting.** The set of states reachable from a sub-box is propagated as a
+  zonotope ``{c + G e : |e| <= 1}``. While every state of the set takes the same action, the next
+  set is the exact affine image ``A Z + B[:, a]``: the propagation is exact on the forest's cells.
+  Where the set straddles a decision boundary, the successors of the possible actions are joined
+  (one more generator), an over-approximation. A sub-box whose set stays safe to the horizon is
+  proved; one whose set leaves the safe set is either refuted by the box vertex that maximises the
+  violated row (an exact image, so that vertex is a real counterexample when no join happened
+  before) or split in two along the input direction that drives the first join (or the violation),
+  and both halves are propagated again. Sub-boxes still open at the splitting limit go to Z3.
+
+Soundness in floating point. The propagation runs in float64 with an outward padding box added at
+every step (a relative 1e-12 of the magnitudes involved, far above the rounding of the handful of
+operations per entry); a cut counts as decided only if the padded set clears it by a relative
+1e-9, and an action as certain only if it wins every reachable combination of leaves by a relative
+1e-9. So a proof holds for the exact rational system and for its float64 simulation alike.
+"""
+from __future__ import annotations
+
+import time
+from fractions import Fraction
+
+import numpy as np
+
+from ._common import _exact_violation, _first_violation, simulate_linear
+
+_PAD = 1e-12  # relative outward padding per step (rounding)
+_CUT_TOL = 1e-9  # relative clearance for a decided cut or a certain action
+
+
+def _outward(v: Fraction, down: bool) -> float:
+    f = float(v)
+    if down and Fraction(f) > v:
+        f = float(np.nextafter(f, -np.inf))
+    if not down and Fraction(f) < v:
+        f = float(np.nextafter(f, np.inf))
+    return f
+
+
+def _inward(v: Fraction, up: bool) -> float:
+    return _outward(v, down=not up)
+
+
+class FloatPolicy:
+    """The forest's policy trees as dense arrays, for set-based reasoning."""
+
+    def __init__(self, flat):
+        self.flat = flat
+        n, d = flat.left.shape[0], flat.n_features
+        W = np.zeros((n, d))
+        idx = np.flatnonzero(flat.left >= 0)
+        np.add.at(W, (idx, flat.f1[idx]), flat.w1[idx])
+        np.add.at(W, (idx, flat.f2[idx]), flat.w2[idx])
+        self.W, self.absW = W, np.abs(W)
+        self.b, self.absb = flat.b, np.abs(flat.b)
+        self.left = flat.left
+        self.value, self.bias = flat.value, flat.bias
+        self.m = flat.n_actions
+        self.trees = []
+        for t in range(flat.n_trees):
+            sl = flat.tree_nodes(t)
+            rows = flat.value[sl][flat.left[sl] < 0]
+            if not np.all(rows == rows[:, :1]):
+                self.trees.append(int(flat.tree_offset[t]))
+        qmag = float(np.abs(flat.bias).sum()) + sum(
+            float(np.abs(flat.value[flat.tree_nodes(t)]).max()) for t in range(flat.n_trees))
+        self.qtol = _CUT_TOL * max(qmag, 1e-300)
+
+    def sides(self, centre, radius, mag):
+        """Per node: (can go left, can go right) for a set whose cut values lie in centre +- radius."""
+        tol = _CUT_TOL * (self.absW @ mag + self.absb)
+        return centre - radius < self.b + tol, centre + radius >= self.b - tol
+
+    def leaves(self, go_left, go_right):
+        """Per policy tree, the leaves a set can reach, and the undecided cuts on the way."""
+        out, undecided = [], []
+        left = self.left
+        for root in self.trees:
+            stack, leaves = [root], []
+            while stack:
+                k = stack.pop()
+                lk = left[k]
+                if lk < 0:
+                    leaves.append(k)
+                    continue
+                gl, gr = go_left[k], go_right[k]
+                if gl and gr:
+                    undecided.append(k)
+                if gl:
+                    stack.append(lk)
+                if gr:
+                    stack.append(lk + 1)
+            out.append(leaves)
+        return out, undecided
+
+    def actions(self, leaves) -> list:
+        """Actions some combination of the reachable leaves can make greedy (a superset of the true ones)."""
+        m = self.m
+        lo = self.bias[:, None] - self.bias[None, :]
+        hi = lo.copy()
+        for lv in leaves:
+            V = self.value[lv]
+            D = V[:, :, None] - V[:, None, :]
+            lo = lo + D.min(axis=0)
+            hi = hi + D.max(axis=0)
+        possible = [a for a in range(m) if all(hi[a, b] >= -self.qtol for b in range(m) if b != a)]
+        for a in possible:
+            if all(lo[a, b] > self.qtol for b in range(m) if b != a):
+                return [a]
+        return possible
+
+
+class Problem:
+    """Float64 data of a closed-loop problem (built from the exact :class:`_System`)."""
+
+    def __init__(self, flat, sy):
+        self.flat, self.sy = flat, sy
+        self.pol = FloatPolicy(flat)
+        self.A, self.B, self.C, self.dd = sy.Af, sy.Bf, sy.Cf, sy.ddf
+        self.absA, self.absB, self.absC = np.abs(self.A), np.abs(self.B), np.abs(self.C)
+        self.T = sy.horizon
+        self.lo_out = np.array([_outward(v, True) for v in sy.lo])
+        self.hi_out = np.array([_outward(v, False) for v in sy.hi])
+        self.lo_in = np.array([_inward(v, True) for v in sy.lo])
+        self.hi_in = np.array([_inward(v, False) for v in sy.hi])
+        self.lo_in = np.minimum(self.lo_in, self.hi_in)
+
+
+# ---------------------------------------------------------------------------------------- falsification
+def _batch_margins(pb: Problem, X0, horizon):
+    """Per start: max over t <= horizon of the violation margin, and the first violating step (-1)."""
+    X = np.array(X0, dtype=np.float64)
+    n = X.shape[0]
+    best = np.full(n, -np.inf)
+    first = np.full(n, -1)
+    scale = 1.0 + np.abs(pb.dd)
+    for t in range(horizon + 1):
+        marg = ((X @ pb.C.T - pb.dd) / scale).max(axis=1)
+        newly = (marg > 0) & (first < 0)
+        first[newly] = t
+        best = np.maximum(best, marg)
+        if t < horizon:
+            a = pb.flat.act(X)
+            X = X @ pb.A.T + pb.B[:, a].T
+    return best, first
+
+
+def _confirm(pb: Problem, ef, s0):
+    """Replay a start in float64 and in exact rationals; (states, actions, step) if both violate
+    within ``pb.T`` steps."""
+    states, actions = simulate_linear(pb.flat, pb.A, pb.B, s0, pb.T)
+    step = _first_violation(states, pb.C, pb.dd)
+    if step is None:
+        return None
+    sy = pb.sy
+    s = [Fraction(float(v)) for v in s0]
+    ex = [s]
+    for _ in range(step):
+        a = ef.act(s)
+        s = [sum((sy.A[i][j] * s[j] for j in range(sy.d)), Fraction(0)) + sy.B[i][a] for i in range(sy.d)]
+        ex.append(s)
+    if _exact_violation(sy, ex) is None:
+        return None
+    return states, actions, step
+
+
+def falsify(pb: Problem, ef, *, n_samples=20000, n_rounds=40, population=64, seed=0, deadline=None):
+    """Search for a counterexample by simulation; returns ((states, actions, step) or None, stats)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = pb.lo_in, pb.hi_in
+    d = lo.shape[0]
+    starts = []
+    if d <= 12:
+        corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")).reshape(d, -1).T
+        starts.append(corners)
+    starts.append(rng.uniform(lo, hi, (int(n_samples), d)))
+    X = np.vstack(starts)
+    score, first = _batch_margins(pb, X, pb.T)
+    stats = {"falsify_starts": int(X.shape[0]), "falsify_sampled_violations": int(np.sum(first >= 0))}
+    tried = 0
+    for i in np.argsort(-score):
+        if score[i] <= 0 or tried >= 20:
+            break
+        tried += 1
+        hit = _confirm(pb, ef, X[i])
+        if hit is not None:
+            stats["falsify_phase"] = "sampling"
+            return hit, stats
+    # Local search on the margin from the best starts.
+    k = min(population, X.shape[0])
+    top = np.argsort(-score)[:k]
+    P, ps = X[top].copy(), score[top].copy()
+    sigma = np.full(k, 0.25)
+    width = hi - lo
+    for r in range(int(n_rounds)):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        cand = np.clip(P + rng.normal(0, 1, P.shape) * sigma[:, None] * width, lo, hi)
+        # Every fourth round, also try pushing one coordinate to a face of the box.
+        if r % 4 == 3:
+            j = rng.integers(0, d, k)
+            face = np.where(rng.random(k) < 0.5, lo[j], hi[j])
+            cand[np.arange(k), j] = face
+        cs, cf = _batch_margins(pb, cand, pb.T)
+        better = cs > ps
+        P[better], ps[better] = cand[better], cs[better]
+        sigma = np.where(better, np.minimum(sigma * 1.5, 0.5), np.maximum(sigma * 0.7, 1e-6))
+        for i in np.flatnonzero(cf >= 0)[:5]:
+            hit = _confirm(pb, ef, cand[i])
+            if hit is not None:
+                stats["falsify_phase"] = f"local search, round {r + 1}"
+                return hit, stats
+    stats["falsify_best_margin"] = float(ps.max()) if ps.size else float("-inf")
+    return None, stats
+
+
+# ---------------------------------------------------------------------------------------- reachable sets
+def _clip(V, act, g, beta):
+    """The polytope conv(V) cut by ``g . x <= beta``, in vertex form.
+
+    ``act[i, j]`` says vertex ``i`` lies on facet ``j``. Kept: the vertices inside; added: the
+    crossing of every edge with the hyperplane, an edge being two vertices on opposite sides that
+    share at least ``d - 1`` facets (a superset of the true edges, and every such segment lies in the
+    polytope, so the hull is exact). Returns (V, act) with the new facet as the last column, or
+    None if nothing is left.
+    """
+    d = V.shape[1]
+    val = V @ g - beta
+    scale = _CUT_TOL * (np.abs(V) @ np.abs(g) + abs(beta) + 1e-300)
+    inside = val <= scale
+    if not inside.any():
+        return None
+    on = np.abs(val) <= scale
+    out = ~inside
+    newV, newA = [V[inside]], [np.hstack([act[inside], on[inside][:, None]])]
+    if out.any():
+        ii, oo = np.flatnonzero(inside & ~on), np.flatnonzero(out)
+        if ii.size:
+            common = act[ii].astype(np.int32) @ act[oo].T.astype(np.int32)
+            pi, po = np.nonzero(common >= d - 1)
+            if pi.size:
+                u, w = V[ii[pi]], V[oo[po]]
+                lam = val[ii[pi]] / (val[ii[pi]] - val[oo[po]])
+                X = u + lam[:, None] * (w - u)
+                A = act[ii[pi]] & act[oo[po]]
+                newV.append(X)
+                newA.append(np.hstack([A, np.ones((X.shape[0], 1), dtype=bool)]))
+    V2, A2 = np.vstack(newV), np.vstack(newA)
+    # Merge duplicates (a vertex reached from several edges).
+    key = np.round(V2 / (np.abs(V2).max(axis=0) + 1e-300), 12)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inv = np.asarray(inv).ravel()
+    merged = np.zeros((first.size, A2.shape[1]), dtype=bool)
+    np.logical_or.at(merged, inv, A2)
+    return V2[first], merged
+
+
+class _Node:
+    """Initial states ``conv(V)`` (a polytope inside the box) whose trajectories share one action
+    prefix; their state at step ``t`` is ``M s0 + v``, up to ``err`` (a bound on float64 rounding)."""
+
+    __slots__ = ("V", "act", "M", "v", "err", "t", "forced")
+
+    def __init__(self, V, act, M, v, err, t, forced=None):
+        self.V, self.act, self.M, self.v, self.err, self.t = V, act, M, v, err, t
+        # Cuts this node was split by at step t, and the side each half stands for: points in the
+        # overlap belong to both halves, and each half follows its own side.
+        self.forced = forced or {}
+
+
+class Reach:
+    """Cell-exact propagation of the initial box; :meth:`advance` extends to longer horizons.
+
+    A node is a polytope of initial states whose closed-loop trajectories took the same actions so
+    far, so its states at step ``t`` are an affine image of it: no over-approximation. Its vertices
+    give the exact range of every cut and safety row at once. Where a node's states straddle a cut
+    that matters for the action, the node is cut in two by that cut's preimage (the halves overlap
+    by a relative 1e-9, so that both the exact and the float64 semantics are covered).
+    """
+
+    def __init__(self, pb: Problem, *, max_nodes=200_000, seed=0):
+        self.pb = pb
+        self.max_nodes = int(max_nodes)
+        d = pb.A.shape[0]
+        lo, hi = pb.lo_out, pb.hi_out
+        V = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")).reshape(d, -1).T
+        act = np.hstack([V == lo, V == hi])
+        self.proved = [_Node(V, act, np.eye(d), np.zeros(d), np.zeros(d), 0)]
+        self.open = []
+        self.n_nodes = 1
+        self.urnd = 1e-15 * max(d, 1)  # rounding of one float64 matrix-vector step, relative
+
+    def _states(self, nd):
+        return nd.V @ nd.M.T + nd.v
+
+    def _unsafe(self, nd, X):
+        pb = self.pb
+        Y = X @ pb.C.T
+        top = Y.max(axis=0) + pb.absC @ nd.err
+        mag = np.abs(X).max(axis=0) + nd.err
+        top = top + _PAD * (pb.absC @ mag)
+        bad = np.flatnonzero(top > pb.dd)
+        if not bad.size:
+            return None
+        row = int(bad[np.argmax(top[bad] - pb.dd[bad])])
+        return row, nd.V[int(np.argmax(Y[:, row]))]
+
+    def _decide(self, nd, X):
+        """The node's single action, or the cut to split it by (None: a tie left to Z3)."""
+        pol = self.pb.pol
+        E = X @ pol.W.T
+        e_err = pol.absW @ nd.err
+        mag = np.abs(X).max(axis=0) + nd.err
+        lo = E.min(axis=0) - e_err
+        hi = E.max(axis=0) + e_err
+        gl, gr = pol.sides((lo + hi) / 2, (hi - lo) / 2, mag)
+        for k, left in nd.forced.items():
+            gl[k], gr[k] = left, not left
+        leaves, undecided = pol.leaves(gl, gr)
+        acts = pol.actions(leaves)
+        tol = _CUT_TOL * (pol.absW @ mag + pol.absb)
+        if len(acts) == 1:
+            return acts[0], None, tol
+        if not undecided:
+            return None, None, tol
+        # Split by the undecided cut nearest a root: it decides the most below it.
+        return None, min(undecided, key=lambda k: self._depth(k)), tol
+
+    def _depth(self, k):
+        cache = self.__dict__.setdefault("_depths", {})
+        if not cache:
+            flat = self.pb.flat
+            for t in range(flat.n_trees):
+                root = int(flat.tree_offset[t])
+                stack = [(root, 0)]
+                while stack:
+                    n, dd = stack.pop()
+                    cache[n] = dd
+                    if flat.left[n] >= 0:
+                        stack += [(int(flat.left[n]), dd + 1), (int(flat.left[n]) + 1, dd + 1)]
+        return cache[k]
+
+    def _step(self, nd, X, a):
+        pb = self.pb
+        mag = np.abs(X).max(axis=0) + nd.err
+        err = pb.absA @ nd.err + self.urnd * (pb.absA @ mag + np.abs(pb.B[:, a]))
+        return _Node(nd.V, nd.act, pb.A @ nd.M, pb.A @ nd.v + pb.B[:, a], err, nd.t + 1)
+
+    def _split(self, nd, k, tol):
+        pol = self.pb.pol
+        g = pol.W[k] @ nd.M
+        beta = float(pol.b[k] - pol.W[k] @ nd.v)
+        slack = float(pol.absW[k] @ nd.err) + float(tol[k])
+        out = []
+        for gg, bb, left in ((g, beta + slack, True), (-g, -beta + slack, False)):
+            cut = _clip(nd.V, nd.act, gg, bb)
+            if cut is not None:
+                out.append(_Node(cut[0], cut[1], nd.M, nd.v, nd.err, nd.t, {**nd.forced, int(k): left}))
+        self.n_nodes += len(out)
+        return out
+
+    def advance(self, horizon, ef, deadline=None):
+        """Prove every node safe up to ``horizon``.
+
+        Returns ``("verified" | "counterexample" | "open" | "timeout" | "budget", trajectory or
+        None)``; ``"open"`` means a node may be unsafe but the vertex that violates most does not
+        replay (a boundary case, left to Z3).
+        """
+        work, self.proved = self.proved, []
+        self.pb.T = horizon
+        while work:
+            if deadline is not None and time.perf_counter() > deadline:
+                self.proved += work
+                return "timeout", None
+            if self.n_nodes > self.max_nodes:
+                self.proved += work
+                return "budget", None
+            nd = work.pop()
+            X = self._states(nd)
+            if nd.t == 0:
+                bad = self._unsafe(nd, X)
+                if bad is not None:
+                    hit = self._replay(bad[1], ef)
+                    if hit is not None:
+                        return "counterexample", hit
+                    self.open.append(nd)
+                    continue
+            while nd is not None and nd.t < horizon:
+                a, k, tol = self._decide(nd, X)
+                if a is None:
+                    if k is None:  # several actions tie within tolerance: a boundary left to Z3
+                        self.open.append(nd)
+                    else:
+                        work += self._split(nd, k, tol)
+                    nd = None
+                    break
+                nd = self._step(nd, X, a)
+                X = self._states(nd)
+                bad = self._unsafe(nd, X)
+                if bad is not None:
+                    hit = self._replay(bad[1], ef)
+                    if hit is not None:
+                        return "counterexample", hit
+                    self.open.append(nd)
+                    nd = None
+            if nd is not None:
+                self.proved.append(nd)
+        return ("open" if self.open else "verified"), None
+
+    def _replay(self, s0, ef):
+        s0 = np.clip(np.asarray(s0, dtype=np.float64), self.pb.lo_in, self.pb.hi_in)
+        return _confirm(self.pb, ef, s0)
