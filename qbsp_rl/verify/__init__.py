@@ -11,6 +11,7 @@ z3, torch and gymnasium are imported only inside the functions that need them
 """
 from ._common import VerificationResult, simulate_linear
 from ._linear import cartpole_linearization, verify_cartpole, verify_horizons, verify_linear
+from .robustness import AttackResult, RobustnessResult, certify_ball, pgd_attack, robustness
 
 __all__ = [
     "VerificationResult",
@@ -19,4 +20,9 @@ __all__ = [
     "verify_cartpole",
     "cartpole_linearization",
     "simulate_linear",
+    "robustness",
+    "certify_ball",
+    "RobustnessResult",
+    "pgd_attack",
+    "AttackResult",
 ]
