@@ -11,6 +11,7 @@ z3, torch and gymnasium are imported only inside the functions that need them
 """
 from ._common import VerificationResult, simulate_linear
 from ._linear import cartpole_linearization, verify_cartpole, verify_horizons, verify_linear
+from .linearize import LinearizationError, env_step, linearization_error, linearize_env
 from .robustness import AttackResult, RobustnessResult, certify_ball, pgd_attack, robustness
 
 __all__ = [
@@ -25,4 +26,8 @@ __all__ = [
     "RobustnessResult",
     "pgd_attack",
     "AttackResult",
+    "linearize_env",
+    "linearization_error",
+    "LinearizationError",
+    "env_step",
 ]
