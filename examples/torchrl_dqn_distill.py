@@ -232,7 +232,7 @@ def run(args) -> dict:
                     best = (row["teacher"], frames, copy.deepcopy(teacher.state_dict()))
                 last = recorder.last_metrics
                 print(f"[train] frames {frames:>7d}  teacher {row['teacher']:6.1f}  forest {row.get('forest', float('nan')):6.1f}"
-                      f"  agreement {last.get('agreement', float('nan')):.3f}  leaves {last.get('n_leaves', 0)}", flush=True)
+                      f"  agreement {last.get('agreement', float('nan')):.3f}  leaves {last.get('n_leaves', 0):.1f}", flush=True)
     finally:
         collector.shutdown()
     recorder.flush()

@@ -1,8 +1,13 @@
 """The ``qbsp-rl`` command.
 
 Each sub-command lives in its own module under :mod:`qbsp_rl._cli` and exposes
-``add_parser(subparsers)``, which registers the sub-command and sets ``func`` on its parser.
+``add_parser(subparsers)``, which registers the sub-command and sets ``func`` on its parser; the parts they
+share (FOREST, ``--teacher``, the distill options, tables, atomic JSON) are in :mod:`qbsp_rl._cli._common`.
 Heavy imports (torch, SB3, z3) happen inside the command functions, so ``--help`` is instant.
+
+Errors: a user's mistake (a bad argument, a missing or unreadable file; see
+:func:`qbsp_rl._cli._common.is_user_error`) is printed as one line ``qbsp-rl COMMAND: error: ...`` with exit
+status 2, the status argparse uses for usage errors. Anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
@@ -32,10 +37,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from ._cli._common import is_user_error
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
+    except Exception as exc:
+        if not is_user_error(exc):
+            raise
+        print(f"qbsp-rl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .export import _as_flat
+from ._validation import check_int, check_option
 
 __all__ = [
     "gini_importance",
@@ -158,9 +158,8 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
     >>> gini_importance(flat).tolist()
     [0.75, 0.0, 0.25]
     """
-    flat = _as_flat(forest)
-    if trees not in ("all", "policy"):
-        raise ValueError(f"'trees' must be 'all' or 'policy'. Got {trees!r} instead.")
+    flat = forest.flat()  # QBSPForest and FlatForest alike
+    trees = check_option(trees, "trees", "gini_importance", ("all", "policy"))
     imp = np.zeros(flat.n_features)
     for t in range(flat.n_trees):
         sl = flat.tree_nodes(t)
@@ -257,10 +256,9 @@ def permutation_importance(forest, states, teacher, *, n_repeats: int = 5, seed=
     >>> pi.baseline_agreement, bool(pi.agreement_drop[0] > 0.3), float(pi.agreement_drop[1])
     (1.0, True, 0.0)
     """
-    flat = _as_flat(forest)
+    flat = forest.flat()  # QBSPForest and FlatForest alike
     X = _states(states, flat.n_features)
-    if isinstance(n_repeats, bool) or not isinstance(n_repeats, (int, np.integer)) or n_repeats < 1:
-        raise ValueError(f"'n_repeats' must be an int >= 1. Got {n_repeats!r} instead.")
+    n_repeats = check_int(n_repeats, "n_repeats", "permutation_importance", low=1)
     Q = _teacher_q(teacher, X, flat.n_actions)
     labels = np.argmax(Q, axis=1)
 
@@ -377,8 +375,7 @@ def integrated_gradients(teacher, states, *, baseline="mean", n_steps: int = 50,
     X = np.asarray(states, dtype=np.float64)
     if X.ndim != 2 or X.shape[0] < 1 or not np.all(np.isfinite(X)):
         raise ValueError(f"Expected finite states of shape (n, d). Got {X.shape} instead.")
-    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 2:
-        raise ValueError(f"'n_steps' must be an int >= 2. Got {n_steps!r} instead.")
+    n_steps = check_int(n_steps, "n_steps", "integrated_gradients", low=2)
     if isinstance(baseline, str):
         if baseline == "mean":
             base = X.mean(axis=0)
@@ -519,7 +516,7 @@ def feature_influence(
     FeatureInfluence
         ``print(result)`` shows the paper's table layout.
     """
-    flat = _as_flat(forest)
+    flat = forest.flat()  # QBSPForest and FlatForest alike
     X = _states(states, flat.n_features)
     if feature_names is None:
         names = [f"x[{j}]" for j in range(flat.n_features)]

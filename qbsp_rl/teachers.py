@@ -7,8 +7,8 @@ The distillation loop only ever asks a teacher one question, ``q_values(states) 
   ``quantile_net`` of sb3-contrib's ``QRDQN``, whose Q-value is the mean over quantiles);
 * :class:`TorchTeacher` -- a plain ``torch.nn.Module`` that returns ``(n, m)`` Q-values;
 * :class:`CallableTeacher` -- any Python function of a ``(n, d)`` NumPy array;
-* ``TorchRLTeacher`` -- a TorchRL Q-value actor (lives in :mod:`qbsp_rl.wrappers.torchrl`, re-exported
-  here lazily).
+* :class:`TorchRLTeacher` -- a TorchRL / tensordict module that writes ``action_value`` (a ``QValueActor``);
+  torch, tensordict and TorchRL are imported when one is built, so this module needs none of them.
 
 :func:`as_teacher` wraps whatever it is given in the right adapter; every public entry point of qbsp-rl
 (``distill``, ``evaluate``, ``RecordTeacher``) calls it, so users can pass an SB3 model directly.
@@ -21,14 +21,14 @@ environment's own units, and is evaluated on an un-normalised environment.
 """
 from __future__ import annotations
 
-import importlib
 from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-# TorchRLTeacher is also importable from here (lazily, see __getattr__) but stays out of __all__ so that
-# ``from qbsp_rl.teachers import *`` never needs TorchRL.
-__all__ = ["Teacher", "SB3Teacher", "TorchTeacher", "CallableTeacher", "as_teacher"]
+from ._validation import check_callable, check_int, check_key, param_message
+
+__all__ = ["Teacher", "SB3Teacher", "TorchTeacher", "TorchRLTeacher", "CallableTeacher", "as_teacher",
+           "is_sb3_q_model"]
 
 
 @runtime_checkable
@@ -93,9 +93,8 @@ class _TeacherBase:
 
 
 def _check_n_actions(n_actions, owner: str) -> int:
-    if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)) or n_actions < 1:
-        raise ValueError(f"The 'n_actions' parameter of {owner} must be an int >= 1. Got {n_actions!r} instead.")
-    return int(n_actions)
+    # a missing n_actions is a wrong type (None), like any other required parameter left out
+    return check_int(n_actions, "n_actions", owner, low=1)
 
 
 def _space_n_features(space) -> int | None:
@@ -234,9 +233,7 @@ class TorchTeacher(_TeacherBase):
     """
 
     def __init__(self, module, n_actions: int, *, observation_space=None, device=None, dtype=None):
-        if not callable(module):
-            raise TypeError(f"TorchTeacher expects a torch module (callable). Got {type(module).__name__} instead.")
-        self.module = module
+        self.module = check_callable(module, "module", "TorchTeacher")
         self.n_actions = _check_n_actions(n_actions, "TorchTeacher")
         self.observation_space = observation_space
         self.n_features = _space_n_features(observation_space)
@@ -299,9 +296,7 @@ class CallableTeacher(_TeacherBase):
     """
 
     def __init__(self, fn: Callable, n_actions: int, *, observation_space=None):
-        if not callable(fn):
-            raise TypeError(f"CallableTeacher expects a callable. Got {type(fn).__name__} instead.")
-        self.fn = fn
+        self.fn = check_callable(fn, "fn", "CallableTeacher")
         self.n_actions = _check_n_actions(n_actions, "CallableTeacher")
         self.observation_space = observation_space
         self.n_features = _space_n_features(observation_space)
@@ -315,9 +310,108 @@ class CallableTeacher(_TeacherBase):
         return f"CallableTeacher({getattr(self.fn, '__name__', type(self.fn).__name__)}, n_actions={self.n_actions})"
 
 
-def _is_sb3_q_model(obj) -> bool:
+def _spec_n_actions(spec, action_key="action"):
+    """Actions of a discrete (one-hot or categorical) TorchRL action spec, ``None`` if it is not one."""
+    if spec is None:
+        return None
+    try:
+        from torchrl.data import Categorical, Composite, OneHot
+    except ImportError:  # pragma: no cover - a spec exists only if TorchRL does
+        return None
+    if isinstance(spec, Composite):
+        if action_key not in spec.keys(True, True):
+            return None
+        spec = spec[action_key]
+    # exact types: MultiOneHot subclasses OneHot, MultiCategorical and Binary subclass Categorical
+    if type(spec) in (OneHot, Categorical):
+        return int(spec.space.n)
+    return None
+
+
+class TorchRLTeacher(_TeacherBase):
+    """A teacher backed by a TorchRL / tensordict module that writes ``action_value``.
+
+    Parameters
+    ----------
+    module : TensorDictModuleBase
+        For instance a ``QValueActor``, a ``TensorDictSequential(QValueActor, EGreedyModule)`` (labels are
+        read from ``action_value``, which exploration leaves untouched), or any module mapping a
+        tensordict with ``observation_key`` to one with ``action_value_key``.
+    n_actions : int, optional
+        Width of the Q-vector. Inferred from ``module.spec`` (a ``QValueActor`` built with ``spec=`` has it).
+    observation_key, action_value_key : str or tuple of str
+        Keys read and written by ``module``.
+    observation_space : object, optional
+        Reported as ``observation_space`` (the Teacher protocol's optional field); not used here.
+
+    Examples
+    --------
+    >>> import numpy as np, torch
+    >>> from tensordict.nn import TensorDictModule
+    >>> net = TensorDictModule(lambda o: torch.stack([o[..., 0], -o[..., 0]], -1),
+    ...                        in_keys=["observation"], out_keys=["action_value"])
+    >>> teacher = TorchRLTeacher(net, n_actions=2)
+    >>> teacher.q_values(np.array([[1.0, 0.0], [-2.0, 5.0]])).tolist()
+    [[1.0, -1.0], [-2.0, 2.0]]
+    """
+
+    def __init__(self, module, *, n_actions: int | None = None, observation_key="observation",
+                 action_value_key="action_value", observation_space=None):
+        try:
+            import torch
+            import tensordict  # noqa: F401
+        except ImportError as exc:  # pragma: no cover - exercised only without the extra
+            raise ImportError('TorchRLTeacher needs TorchRL and tensordict: pip install "qbsp-rl[torchrl]"') from exc
+        owner = "TorchRLTeacher"
+        self.module = check_callable(module, "module", owner)
+        self.observation_key = check_key(observation_key, "observation_key", owner)
+        self.action_value_key = check_key(action_value_key, "action_value_key", owner)
+        self.observation_space = observation_space
+        self.n_features = None
+        inferred = _spec_n_actions(getattr(module, "spec", None))
+        if n_actions is None and inferred is None:
+            raise TypeError(
+                "TorchRLTeacher could not infer the number of actions from module.spec (it has no discrete "
+                "action spec): pass n_actions=."
+            )
+        self.n_actions = check_int(inferred if n_actions is None else n_actions, "n_actions", owner, low=1)
+        if inferred is not None and inferred != self.n_actions:
+            raise ValueError(f"n_actions={self.n_actions} but the module's action spec has {inferred} actions.")
+        params = next(iter(module.parameters()), None) if hasattr(module, "parameters") else None
+        self._dtype = params.dtype if params is not None and params.is_floating_point() else torch.float32
+        self._device = params.device if params is not None else torch.device("cpu")
+
+    def q_values(self, states) -> np.ndarray:
+        """Teacher Q-vectors, shape (n, n_actions) float64; a single state (d,) gives (n_actions,)."""
+        import torch
+        from tensordict import TensorDict
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        single = np.ndim(states) == 1
+        x = self._states(states).astype(np.float64, copy=False)
+        obs = torch.as_tensor(x, dtype=self._dtype, device=self._device)
+        td = TensorDict({self.observation_key: obs}, batch_size=[x.shape[0]], device=self._device)
+        # labels are the greedy network's values whatever exploration the module wraps
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = self.module(td)
+        out = td if out is None else out
+        q = out.get(self.action_value_key, None)
+        if q is None:
+            raise KeyError(f"The teacher module wrote no {self.action_value_key!r} entry.")
+        q = self._check_q(q.detach().cpu().numpy(), x.shape[0])
+        return q[0] if single else q
+
+    def __repr__(self):
+        return f"TorchRLTeacher({type(self.module).__name__}, n_actions={self.n_actions})"
+
+
+def is_sb3_q_model(obj) -> bool:
+    """Whether ``obj`` is an SB3 Q-learning model or policy (``q_net`` or ``quantile_net`` plus ``obs_to_tensor``)."""
     policy = getattr(obj, "policy", obj)
     return hasattr(policy, "obs_to_tensor") and (hasattr(policy, "q_net") or hasattr(policy, "quantile_net"))
+
+
+_is_sb3_q_model = is_sb3_q_model  # the name importance and older code use
 
 
 def _is_torchrl_module(obj) -> bool:
@@ -346,13 +440,12 @@ def as_teacher(obj, n_actions: int | None = None, *, observation_space=None):
     >>> type(t).__name__, as_teacher(t) is t
     ('CallableTeacher', True)
     """
-    if isinstance(obj, Teacher) and not _is_sb3_q_model(obj):
+    if isinstance(obj, Teacher) and not is_sb3_q_model(obj):
         return obj
-    if _is_sb3_q_model(obj):
+    if is_sb3_q_model(obj):
         return SB3Teacher(obj)
     if _is_torchrl_module(obj):
-        cls = importlib.import_module("qbsp_rl.wrappers.torchrl").TorchRLTeacher
-        return cls(obj) if n_actions is None else cls(obj, n_actions=n_actions)
+        return TorchRLTeacher(obj, n_actions=n_actions, observation_space=observation_space)
     try:
         import torch
 
@@ -372,9 +465,3 @@ def as_teacher(obj, n_actions: int | None = None, *, observation_space=None):
         f"a torch module or a callable. Got {type(obj).__name__} instead."
     )
 
-
-def __getattr__(name):
-    # TorchRL is optional: resolve its adapter only when asked for.
-    if name == "TorchRLTeacher":
-        return getattr(importlib.import_module("qbsp_rl.wrappers.torchrl"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

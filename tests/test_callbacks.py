@@ -64,10 +64,11 @@ def test_metrics_reach_tensorboard(tmp_path):
     tags = set(acc.Tags()["scalars"])
     assert {"distill/mae", "distill/rmse", "distill/agreement", "distill/n_leaves", "train/loss"} <= tags
     assert [e.step for e in acc.Scalars("distill/n_leaves")] == [200, 400, 600]  # one point per fit, none lost
-    for step, metrics in cb.history:
-        for tag, value in metrics.items():
-            logged = {e.step: e.value for e in acc.Scalars(tag)}
-            assert logged[step] == pytest.approx(value, rel=1e-6), tag
+    for entry in cb.history:
+        for name, value in entry.items():
+            if name != "step":
+                logged = {e.step: e.value for e in acc.Scalars(f"distill/{name}")}
+                assert logged[entry["step"]] == pytest.approx(value, rel=1e-6), name
     assert "hparams/text_summary" in acc.Tags()["tensors"]
 
 
@@ -85,7 +86,7 @@ def test_composes_with_eval_callback():
         acc.Reload()
         tags = set(acc.Tags()["scalars"])
     assert {"eval/mean_reward", "distill/reward", "distill/mae"} <= tags
-    assert [t for t, m in distill_cb.history if "distill/reward" in m] == [400]
+    assert [h["step"] for h in distill_cb.history if "reward" in h] == [400]
     assert eval_cb.n_calls == 600
 
 
@@ -125,8 +126,9 @@ def test_freeze_teacher_distills_an_already_trained_model_without_changing_it():
 
 
 def test_parameter_errors():
-    with pytest.raises(ValueError, match="needs both eval_env and eval_every"):
-        QBSPDistillCallback(eval_env="CartPole-v1")
+    with pytest.raises(ValueError, match="'eval_every' parameter of QBSPDistillCallback needs eval_env"):
+        QBSPDistillCallback(eval_every=100)
+    assert QBSPDistillCallback(eval_env="CartPole-v1").eval_every == 2_000  # distill's default evaluation cadence
     with pytest.raises(ValueError, match="'epsilon' parameter of QBSPDistillCallback only applies"):
         QBSPDistillCallback(epsilon=0.1)
     with pytest.raises(ValueError, match="'batch_size' parameter of QBSPDistillCallback must be an int >= 1"):

@@ -12,7 +12,7 @@ from stable_baselines3 import DQN  # noqa: E402
 from qbsp_rl import zoo  # noqa: E402
 from qbsp_rl.cli import main  # noqa: E402
 from qbsp_rl.forest import QBSPForest  # noqa: E402
-from qbsp_rl.metrics import evaluate  # noqa: E402
+from qbsp_rl import evaluate  # noqa: E402
 
 TINY = ["--max-leaves", "8", "--n-particles", "4", "--n-stages", "3", "--window", "600"]
 
@@ -51,7 +51,7 @@ def test_distill_then_evaluate(teacher_zip, tmp_path, capsys):
 
     rc = main(["evaluate", str(out), "CartPole-v1", "--episodes", "4", "--seed", "7", "--json", str(report)])
     assert rc == 0
-    want = evaluate(forest, "CartPole-v1", n_episodes=4, seed=7)
+    want = evaluate(forest, "CartPole-v1", n_episodes=4, seed=100_007)  # the final protocol of a run seeded 7
     assert re.search(rf"forest \(Q-BSP\)\s+{want[0]:.1f} ± {want[1]:.1f}", capsys.readouterr().out)
     assert json.loads(report.read_text())["forest_reward"] == list(want)
 
@@ -89,12 +89,15 @@ def test_demo_small(teacher_zip, tmp_path, capsys):
                "--no-progress", *TINY])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "forest (Q-BSP)" in text and "tree 0" in text  # the table and the rules
+    assert "tree 0" not in text  # the rules go to the file; the screen gets a summary
+    assert text.rstrip().splitlines()[-1].startswith("forest (Q-BSP)")  # the results table comes last
     forest = QBSPForest.load(out / "forest.qbsp")
     rules = (out / "rules.txt").read_text()
     assert sum("(n=" in line for line in rules.splitlines()) == forest.n_leaves_total  # one line per leaf
-    if forest.n_leaves_total > len(forest.flat().tree_kind):  # some tree has a cut: named features appear
-        assert re.search(r"Cart Position|Cart Velocity|Pole Angle|Pole Velocity", rules)
+    has_cuts = forest.n_leaves_total > len(forest.flat().tree_kind)
+    # named features appear exactly when some tree has a cut
+    assert bool(re.search(r"Cart Position|Cart Velocity|Pole Angle|Pole Velocity", rules)) == has_cuts
+    assert f"{forest.n_leaves_total} leaves" in text
     res = json.loads((out / "results.json").read_text())
     assert res["leaves_total"] == forest.n_leaves_total
     assert res["select_best"] is True  # on by default when there are evaluations
@@ -103,11 +106,65 @@ def test_demo_small(teacher_zip, tmp_path, capsys):
     assert [e.step for e in acc.Scalars("distill/reward")] == [300, 600]
 
 
-@pytest.mark.skipif("CartPole-v1" not in zoo.available(), reason="the bundled CartPole teacher is not there yet")
 def test_demo_with_the_bundled_teacher(tmp_path, capsys):
     rc = main(["demo", "--out", str(tmp_path), "--n-transitions", "600", "--batch-size", "300", "--eval-every", "0",
-               "--episodes", "2", "--holdout", "100", "--no-progress", "--no-rules", *TINY])
+               "--episodes", "2", "--holdout", "100", "--no-progress", *TINY])
     assert rc == 0
     res = json.loads((tmp_path / "results.json").read_text())
     assert res["teacher_reward"][0] >= 475  # the bundled teacher plays CartPole
     assert np.isfinite(res["rmse"])
+
+
+def test_demo_re_evaluate_line_reports_the_same_numbers(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--n-transitions", "400", "--batch-size", "200", "--eval-every", "0",
+                 "--episodes", "3", "--holdout", "150", "--seed", "5", "--no-progress", *TINY]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if ln.startswith("Re-evaluate:"))
+    argv = line.split("qbsp-rl ", 1)[1].split()
+    demo = json.loads((out / "results.json").read_text())
+    assert main(argv + ["--json", str(tmp_path / "again.json")]) == 0
+    again = json.loads((tmp_path / "again.json").read_text())
+    for key in ("teacher_reward", "forest_reward", "mae", "rmse", "agreement", "eval_seed", "holdout_seed"):
+        assert again[key] == demo[key], key
+
+
+def test_cli_and_library_give_the_same_forest(tmp_path):
+    import qbsp_rl
+
+    out = tmp_path / "cli.qbsp"
+    small = ["--n-transitions", "400", "--batch-size", "200", "--eval-every", "200", "--eval-episodes", "2",
+             "--eval-holdout", "50"]
+    assert main(["distill", "CartPole-v1", "--seed", "3", "--out", str(out), "--episodes", "0", "--holdout", "0",
+                 "--no-progress", *small, *TINY]) == 0
+    lib = qbsp_rl.distill(zoo.load_teacher("CartPole-v1"), "CartPole-v1", seed=3, n_transitions=400,
+                          batch_size=200, eval_every=200, eval_episodes=2, holdout=50, progress=False,
+                          forest_params=dict(max_leaves=8, n_particles=4, n_stages=3, window=600))
+    cli = QBSPForest.load(out)
+    assert cli.get_params() == lib.get_params()
+    X = np.random.default_rng(0).normal(size=(300, 4)) * [1, 1, 0.1, 0.5]
+    np.testing.assert_array_equal(cli.predict(X), lib.predict(X))
+    assert cli.n_batches_ == lib.n_batches_
+
+
+@pytest.mark.parametrize("command", ["demo", "train-teacher", "distill", "evaluate", "importance"])
+def test_help_shows_each_default_once_and_never_none(command, capsys):
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "(default: None)" not in text
+    assert not re.search(r"\(default: [^)]*\)\s*\(default:", text)
+
+
+def test_user_mistakes_exit_2_with_one_line_and_bugs_keep_their_traceback(monkeypatch, capsys):
+    assert main(["train-teacher", "CartPole-v1", "--steps", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "'steps' parameter of train_teacher must be an int >= 1. Got 0" in err
+    import qbsp_rl._cli.evaluate as ev
+
+    def broken(path):
+        raise ValueError("an internal inconsistency")  # not a user's mistake: no parameter, no file
+
+    monkeypatch.setattr(ev, "load_forest", broken)
+    with pytest.raises(ValueError, match="internal inconsistency"):
+        main(["evaluate", "whatever.qbsp", "CartPole-v1"])

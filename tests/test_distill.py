@@ -5,9 +5,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from qbsp_rl.distill import collect_states, distill
+from qbsp_rl import collect_states, distill
 from qbsp_rl.forest import QBSPForest
-from qbsp_rl.metrics import evaluate
+from qbsp_rl import evaluate
 from qbsp_rl.teachers import CallableTeacher
 
 TINY = dict(max_leaves=8, n_particles=4, n_stages=3, window=1000)
@@ -43,7 +43,7 @@ class SpyForest(QBSPForest):
 def test_teacher_mode_the_teacher_plays_and_every_state_is_labelled():
     t = CountingTeacher()
     f = distill(t, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=1300, batch_size=500,
-                mode="teacher", seed=0, progress=False)
+                mode="teacher", seed=0, progress=False, eval_every=None)
     assert [len(x) for x, _ in f.batches] == [500, 500, 300]  # the last, partial batch is learned too
     assert t.acting_calls == 1299  # every step but the last is a teacher decision
     for x, q in f.batches:
@@ -54,7 +54,7 @@ def test_teacher_mode_the_teacher_plays_and_every_state_is_labelled():
 def test_dagger_beta_one_hands_over_after_the_first_batch():
     t = CountingTeacher()
     f = distill(t, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=1500, batch_size=500,
-                mode="dagger", seed=0, progress=False)
+                mode="dagger", seed=0, progress=False, eval_every=None)
     assert t.acting_calls == 499  # only the first batch is teacher-played
     for x, q in f.batches:  # the forest's own states are still labelled by the teacher
         np.testing.assert_array_equal(q, _pd(x))
@@ -63,11 +63,11 @@ def test_dagger_beta_one_hands_over_after_the_first_batch():
 def test_dagger_beta_mixes_per_step():
     t = CountingTeacher()
     distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=1500, batch_size=500, mode="dagger",
-            beta=0.5, seed=0, progress=False)
+            beta=0.5, seed=0, progress=False, eval_every=None)
     assert 499 + 400 < t.acting_calls < 499 + 600  # about half of the 1000 later steps
     t = CountingTeacher()
     distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=1500, batch_size=500, mode="dagger",
-            beta=lambda i: 0.0 if i < 2 else 1.0, seed=0, progress=False)
+            beta=lambda i: 0.0 if i < 2 else 1.0, seed=0, progress=False, eval_every=None)
     assert t.acting_calls == 999  # teacher through batch 1, forest from batch 2
 
 
@@ -79,13 +79,14 @@ def test_same_seed_same_forest():
     np.testing.assert_array_equal(a.predict(X), b.predict(X))
 
 
+@pytest.mark.slow
 def test_dagger_distillation_plays_cartpole():
     # A seeded end-to-end floor: random play scores ~22; a label/action mix-up stays far below 100.
     rewards = []
     for seed in range(3):
         forest = QBSPForest(2, seed=seed, max_leaves=16, n_particles=6, n_stages=4, window=2000, ranking_weight=0.9)
         forest = distill(CallableTeacher(_pd, 2), "CartPole-v1", forest, n_transitions=2000, batch_size=500,
-                         mode="dagger", seed=seed, progress=False)
+                         mode="dagger", seed=seed, progress=False, eval_every=None)
         rewards.append(evaluate(forest, "CartPole-v1", n_episodes=20, seed=0)[0])
     assert np.mean(rewards) >= 150  # measured 195, 214, 310 (the teacher: 492)
 
@@ -105,9 +106,9 @@ def test_tensorboard_logs_read_back(tmp_path):
     assert [e.step for e in acc.Scalars("distill/mae")] == [1000, 1500]  # prequential: from the 2nd batch
     assert [e.step for e in acc.Scalars("distill/reward")] == [1000, 1500]  # every 1000 and at the end
     for step, metrics in seen:
-        for tag, value in metrics.items():
-            logged = {e.step: e.value for e in acc.Scalars(tag)}
-            assert logged[step] == pytest.approx(value, rel=1e-6), tag
+        for name, value in metrics.items():
+            logged = {e.step: e.value for e in acc.Scalars(f"distill/{name}")}
+            assert logged[step] == pytest.approx(value, rel=1e-6), name
     text = acc.Tensors("hparams/text_summary")[0].tensor_proto.string_val[0].decode()
     assert "| mode | dagger |" in text and "| forest.max_leaves | 8 |" in text
 
@@ -116,7 +117,7 @@ def test_select_best_returns_the_best_evaluated_iterate():
     log = []
     f = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=2000,
                 batch_size=250, eval_every=250, eval_episodes=3, holdout=0, select_best=True, seed=1,
-                progress=False, callback=lambda i: log.append((i["metrics"]["distill/reward"], i["batch"])))
+                progress=False, callback=lambda i: log.append((i["metrics"]["reward"], i["batch"])))
     rewards = [r for r, _ in log]
     assert len(set(rewards)) > 1  # otherwise the test could not tell selection from "last"
     best_batch = log[int(np.argmax(rewards))][1]  # first maximum
@@ -125,7 +126,7 @@ def test_select_best_returns_the_best_evaluated_iterate():
 
 def test_callback_false_stops_and_keyboard_interrupt_returns_the_last_fitted_forest():
     f = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=5000,
-                batch_size=250, seed=0, progress=False, callback=lambda info: False)
+                batch_size=250, seed=0, progress=False, eval_every=None, callback=lambda info: False)
     assert f.n_batches_ == 1
 
     def interrupt(info):
@@ -134,7 +135,7 @@ def test_callback_false_stops_and_keyboard_interrupt_returns_the_last_fitted_for
 
     with pytest.warns(RuntimeWarning, match="interrupted after 500 transitions"):
         f = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=5000,
-                    batch_size=250, seed=0, progress=False, callback=interrupt)
+                    batch_size=250, seed=0, progress=False, eval_every=None, callback=interrupt)
     assert f.n_batches_ == 2
 
 
@@ -157,14 +158,14 @@ def test_ctrl_c_inside_a_fit_keeps_the_previous_forest():
 
     with pytest.warns(RuntimeWarning, match="interrupted"):
         f = distill(CallableTeacher(_pd, 2), "CartPole-v1", InterruptedForest(2, seed=0, **TINY),
-                    n_transitions=5000, batch_size=250, seed=0, progress=False, callback=remember)
+                    n_transitions=5000, batch_size=250, seed=0, progress=False, eval_every=None, callback=remember)
     assert f.n_batches_ == 2
     np.testing.assert_array_equal(f.predict(np.zeros((3, 4))), seen["pred"])
     first = InterruptedForest(2, seed=0, **TINY)
     first.interrupt_at = 0
     with pytest.raises(KeyboardInterrupt, match="before the first batch was learned"):  # nothing to return
         distill(CallableTeacher(_pd, 2), "CartPole-v1", first, n_transitions=100, batch_size=50, seed=0,
-                progress=False)
+                progress=False, eval_every=None)
 
 
 def test_gym_env_objects_and_vec_envs():
@@ -172,11 +173,12 @@ def test_gym_env_objects_and_vec_envs():
     from stable_baselines3.common.env_util import make_vec_env
 
     f = distill(CallableTeacher(_pd, 2), gym.make("CartPole-v1"), SpyForest(2, seed=0, **TINY), n_transitions=600,
-                batch_size=300, eval_every=300, eval_episodes=2, holdout=100, seed=0, progress=False)
+                batch_size=300, eval_every=300, eval_episodes=2, holdout=100, select_best=False, seed=0,
+                progress=False)
     assert sum(len(x) for x, _ in f.batches) == 600
     venv = make_vec_env("CartPole-v1", n_envs=3, seed=0)
     f = distill(CallableTeacher(_pd, 2), venv, SpyForest(2, seed=0, **TINY), n_transitions=700, batch_size=300,
-                seed=0, progress=False)
+                seed=0, progress=False, eval_every=None)
     assert [len(x) for x, _ in f.batches] == [300, 300, 100]  # 3 states per step, cut to exactly 700
 
 
@@ -207,7 +209,7 @@ def test_sb3_models_are_wrapped_automatically():
 
     model = DQN("MlpPolicy", "CartPole-v1", seed=0, device="cpu")
     f = distill(model, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=400, batch_size=200,
-                mode="teacher", seed=0, progress=False)
+                mode="teacher", seed=0, progress=False, eval_every=None)
     from qbsp_rl.teachers import SB3Teacher
 
     x, q = f.batches[0]
@@ -231,19 +233,19 @@ def test_parameter_errors():
     with pytest.raises(ValueError, match="'beta' parameter of distill must be a float in \\[0, 1\\]. Got 2"):
         distill(t, "CartPole-v1", beta=2)
     with pytest.raises(ValueError, match="select_best=True needs eval_every"):
-        distill(t, "CartPole-v1", select_best=True)
+        distill(t, "CartPole-v1", select_best=True, eval_every=None)
     with pytest.raises(ValueError, match="'batch_size' parameter of distill must be an int >= 1. Got 0"):
         distill(t, "CartPole-v1", batch_size=0)
     with pytest.raises(ValueError, match="forest has 3 actions but the teacher has 2"):
         distill(t, "CartPole-v1", QBSPForest(3))
     with pytest.raises(ValueError, match="beta schedule must return a float in \\[0, 1\\]. Got 3 at batch 1"):
         distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=200, batch_size=100,
-                beta=lambda i: 3, progress=False)
-    with pytest.raises(TypeError, match="'logger' parameter must be"):
+                beta=lambda i: 3, progress=False, eval_every=None)
+    with pytest.raises(TypeError, match="'logger' parameter of distill must be"):
         distill(t, "CartPole-v1", logger=42)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a valid call emits nothing
-        distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=100, batch_size=100, progress=False)
+        distill(t, "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=100, batch_size=100, progress=False, eval_every=None)
 
 
 @pytest.mark.parametrize("kind", ["summary_writer", "sb3_logger", "torchrl_logger"])
@@ -265,7 +267,7 @@ def test_every_logger_kind_writes_the_same_tags(kind, tmp_path):
         logger = TensorboardLogger(exp_name="run", log_dir=str(tmp_path))
         logdir = tmp_path / "run"
     distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=600,
-            batch_size=300, seed=0, progress=False, logger=logger)
+            batch_size=300, seed=0, progress=False, eval_every=None, logger=logger)
     if hasattr(logger, "flush"):
         logger.flush()
     acc = ea.EventAccumulator(str(logdir))

@@ -97,7 +97,7 @@ def test_gini_sums_trees_and_skips_value_trees_on_request():
     flat = forest_of(policy, value)  # value tree: gain 12 to feature 2
     np.testing.assert_allclose(gini_importance(flat, normalize=False), [3.0, 0.0, 12.0])
     np.testing.assert_allclose(gini_importance(flat, trees="policy"), [1.0, 0.0, 0.0])
-    with pytest.raises(ValueError, match="'trees' must be 'all' or 'policy'"):
+    with pytest.raises(ValueError, match="'trees' parameter of gini_importance must be one of \\('all', 'policy'\\)"):
         gini_importance(flat, trees="value")
 
 
@@ -128,7 +128,7 @@ def test_permutation_importance_errors():
     X = np.zeros((10, 3))
     with pytest.raises(ValueError, match=r"Q-values must have shape \(10, 2\)"):
         permutation_importance(flat, X, np.zeros((10, 3)))
-    with pytest.raises(ValueError, match="'n_repeats' must be an int >= 1"):
+    with pytest.raises(ValueError, match="'n_repeats' parameter of permutation_importance must be an int >= 1"):
         permutation_importance(flat, X, np.zeros((10, 2)), n_repeats=0)
     with pytest.raises(ValueError, match=r"Expected states of shape \(n, 3\)"):
         permutation_importance(flat, np.zeros((10, 2)), np.zeros((10, 2)))

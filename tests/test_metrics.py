@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from qbsp_rl import FlatForest
-from qbsp_rl.metrics import agreement, evaluate, fidelity, mae, rmse
+from qbsp_rl.metrics import agreement, fidelity, mae, rmse
+from qbsp_rl.rollout import evaluate
 from qbsp_rl.teachers import CallableTeacher
 
 

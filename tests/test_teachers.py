@@ -41,7 +41,7 @@ def test_callable_teacher_rejects_bad_output_and_parameters():
         bad.q_values(STATES)
     with pytest.raises(ValueError, match="'n_actions' parameter of CallableTeacher must be an int >= 1"):
         CallableTeacher(lambda s: s, n_actions=0)
-    with pytest.raises(TypeError, match="expects a callable"):
+    with pytest.raises(TypeError, match="'fn' parameter of CallableTeacher must be a callable. Got 3"):
         CallableTeacher(3, n_actions=2)
     t = CallableTeacher(lambda s: s[:, :2], 2, observation_space=spaces.Box(-1, 1, (4,)))
     with pytest.raises(ValueError, match="expects states with 4 features. Got 3"):
@@ -194,3 +194,23 @@ def test_as_teacher_wraps_tensordict_modules():
     with torch.no_grad():
         expected = net.module(torch.as_tensor(STATES, dtype=torch.float32)).numpy()
     np.testing.assert_allclose(t.q_values(STATES), expected, atol=1e-6)
+
+
+def test_a_missing_n_actions_is_the_same_type_error_in_every_adapter():
+    # one rule (qbsp_rl._validation): a required parameter left out is a wrong type, whichever adapter
+    with pytest.raises(TypeError, match="'n_actions' parameter of CallableTeacher must be an int >= 1. Got None"):
+        CallableTeacher(lambda s: s, n_actions=None)
+    with pytest.raises(TypeError, match="'n_actions' parameter of TorchTeacher must be an int >= 1. Got None"):
+        TorchTeacher(torch.nn.Linear(2, 2), n_actions=None)
+    with pytest.raises(TypeError, match="as_teacher needs n_actions"):
+        as_teacher(lambda s: s)
+    pytest.importorskip("torchrl")
+    from tensordict.nn import TensorDictModule
+
+    from qbsp_rl.teachers import TorchRLTeacher
+
+    module = TensorDictModule(torch.nn.Linear(2, 2), in_keys=["observation"], out_keys=["action_value"])
+    with pytest.raises(TypeError, match="pass n_actions="):
+        TorchRLTeacher(module)
+    with pytest.raises(ValueError, match="'n_actions' parameter of TorchRLTeacher must be an int >= 1. Got 0"):
+        TorchRLTeacher(module, n_actions=0)

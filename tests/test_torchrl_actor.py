@@ -153,7 +153,7 @@ def test_refresh_copies_and_state_dict(cartpole_forest):
     # weight synchronisation is a state_dict copy: the worker copy now plays the new trees
     copy.load_state_dict(actor.state_dict())
     np.testing.assert_allclose(copy(td())["action_value"].numpy(), after, atol=1e-5)
-    with pytest.raises(ValueError, match="no live forest"):
+    with pytest.raises(ValueError, match="copy made by pickling"):
         copy.refresh()
     assert actor.flat().n_trees == forest.flat().n_trees
 

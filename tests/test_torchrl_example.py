@@ -17,6 +17,7 @@ def load_example():
     return mod
 
 
+@pytest.mark.slow
 def test_example_smoke_run(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

@@ -18,6 +18,7 @@ def make_env():  # module level: worker processes must be able to import it
     return GymEnv("CartPole-v1")
 
 
+@pytest.mark.slow
 def test_two_worker_dagger_collection():
     torch.manual_seed(0)
     env = make_env()
@@ -50,5 +51,5 @@ def test_two_worker_dagger_collection():
             sent.append(forest.flat())
     finally:
         col.shutdown()
-    assert [h["frames"] for h in rec.history] == [100, 200, 300, 400]
+    assert [h["step"] for h in rec.history] == [100, 200, 300, 400]
     assert rec.n_recorded == 400 and rec.n_skipped == 0

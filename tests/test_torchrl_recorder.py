@@ -54,7 +54,7 @@ def test_env_transform_records_the_rollout_rows_and_declares_its_key(categorical
     pred = ro["next", "qbsp_action_value"]
     assert torch.isnan(ro["qbsp_action_value"][0]).all()
     np.testing.assert_allclose(pred[-1].numpy(), rec.forest.predict(ro["next", "observation"][-1].numpy()), atol=1e-5)
-    assert [h["frames"] for h in rec.history][1] - [h["frames"] for h in rec.history][0] == 50
+    assert [h["step"] for h in rec.history][1] - [h["step"] for h in rec.history][0] == 50
     assert "mae" not in rec.history[0] and 0.0 <= rec.history[1]["agreement"] <= 1.0
     rec.flush()
     assert rec.n_fits == 3 and rec.n_pending == 0 and rec.history[-1]["rows"] == 20
@@ -137,7 +137,7 @@ def test_torchrl_teacher_adapter():
     from tensordict.nn import TensorDictModule
 
     bare = TensorDictModule(lambda o: o[..., :3], in_keys=["observation"], out_keys=["action_value"])
-    with pytest.raises(ValueError, match="pass n_actions="):
+    with pytest.raises(TypeError, match="pass n_actions="):
         TorchRLTeacher(bare)
     with pytest.raises(ValueError, match=r"shape \(6, 2\). Got \(6, 3\)"):
         TorchRLTeacher(bare, n_actions=2).q_values(X)
@@ -166,10 +166,10 @@ def test_tensorboard_logger_read_back(tmp_path):
     tags = set(acc.Tags()["scalars"])
     assert {"distill/mae", "distill/rmse", "distill/agreement", "distill/n_leaves", "distill/fit_seconds"} <= tags
     mae = acc.Scalars("distill/mae")
-    assert [e.step for e in mae] == [h["frames"] for h in rec.history[1:]] == [100, 150]
+    assert [e.step for e in mae] == [h["step"] for h in rec.history[1:]] == [100, 150]
     np.testing.assert_allclose([e.value for e in mae], [h["mae"] for h in rec.history[1:]], rtol=1e-6)
     leaves = acc.Scalars("distill/n_leaves")
-    assert [e.value for e in leaves] == [h["n_leaves"] for h in rec.history]
+    assert [e.value for e in leaves] == pytest.approx([h["n_leaves"] for h in rec.history], rel=1e-6)
 
 
 def _call_in_child(rec, td, queue):
@@ -187,7 +187,7 @@ def test_recorder_rejects_bad_input_and_misplacement():
         QBSPRecorder(QBSPForest(2), n_actions=3)
     with pytest.raises(ValueError, match="prediction_key needs the number of actions"):
         QBSPRecorder(prediction_key="q")
-    with pytest.raises(TypeError, match="log_scalar"):
+    with pytest.raises(TypeError, match="'logger' parameter of QBSPRecorder must be a log directory"):
         QBSPRecorder(n_actions=2, logger=object())
     rec = QBSPRecorder(QBSPForest(2, seed=0, **TINY), batch_size=10)
     bad = TensorDict(observation=torch.ones(4, 3), action_value=torch.tensor([[1.0, float("nan")]] * 4),
@@ -210,3 +210,19 @@ def test_recorder_rejects_bad_input_and_misplacement():
     msg = queue.get(timeout=60)
     child.join(timeout=60)
     assert "was created in process" in msg
+
+
+@pytest.mark.parametrize("prediction_key", [None, "qbsp_action_value"])
+def test_check_env_specs_passes_in_every_configuration(prediction_key):
+    # TorchRL's own checker, with the recorder labelling by itself (so its rollout is recorded and fitted on)
+    env = TransformedEnv(GymEnv("CartPole-v1"), Compose(StepCounter()))
+    teacher = make_teacher(env.action_spec)
+    rec = QBSPRecorder(QBSPForest(2, seed=0, **TINY), batch_size=2, teacher=teacher, prediction_key=prediction_key)
+    env = TransformedEnv(GymEnv("CartPole-v1"), Compose(StepCounter(), rec))
+    env.set_seed(0)
+    check_env_specs(env)
+    assert rec.n_recorded > 0 and rec.n_fits >= 1
+    check_env_specs(env)  # again with a fitted forest: the written predictions are real numbers now
+    if prediction_key is not None:
+        td = env.reset()
+        assert torch.isfinite(td[prediction_key]).all()

@@ -147,3 +147,31 @@ def test_record_teacher_parameter_errors():
         RecordTeacher(gym.make("CartPole-v1"), PD_TEACHER, 3)
     with pytest.raises(TypeError, match="needs n_actions"):
         RecordTeacher(gym.make("CartPole-v1"), lambda s: s, TransitionBuffer(10))
+
+
+@pytest.mark.parametrize("sink", ["buffer", "forest"])
+def test_record_teacher_is_recreated_from_its_spec_and_passes_both_env_checkers(sink):
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    from qbsp_rl import QBSPForest
+
+    teacher = CallableTeacher(lambda s: np.stack([-s[:, 2], s[:, 2]], axis=1), n_actions=2)
+    target = TransitionBuffer(1000) if sink == "buffer" else QBSPForest(2, max_leaves=4, n_particles=2, n_stages=2,
+                                                                          seed=0)
+    env = RecordTeacher(gym.make("CartPole-v1"), teacher, target, batch_size=4)
+    spec = env.spec
+    assert spec.additional_wrappers[-1].name == "RecordTeacher"
+    assert spec.additional_wrappers[-1].kwargs["batch_size"] == 4
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        again = gym.make(spec)
+        gym_check_env(again)
+    # gymnasium's own notes about CartPole's unbounded Box are expected; nothing about our wrapper is
+    assert not [w for w in caught if "RecordTeacher" in str(w.message) and "unwrapped" not in str(w.message)]
+    assert not [w for w in caught if "recreated" in str(w.message) or "RecordConstructorArgs" in str(w.message)]
+    assert isinstance(again, RecordTeacher) and again.batch_size == 4 and again.n_recorded > 0
+    sb3_check_env(again)
+    again.close()

@@ -171,9 +171,9 @@ def test_unknown_env_lists_available():
 
 
 def test_bad_training_arguments():
-    with pytest.raises(ValueError, match="'steps' parameter must be an int >= 1. Got 0"):
+    with pytest.raises(ValueError, match="'steps' parameter of train_teacher must be an int >= 1. Got 0"):
         zoo.train_teacher("CartPole-v1", steps=0)
-    with pytest.raises(ValueError, match="'seed' parameter must be an int >= 0. Got -1"):
+    with pytest.raises(ValueError, match="'seed' parameter of train_teacher must be an int >= 0. Got -1"):
         zoo.train_teacher("CartPole-v1", seed=-1)
     with pytest.raises(ValueError, match=r"overrides \['lr'\] are not recipe hyper-parameters"):
         zoo.train_teacher("CartPole-v1", overrides={"lr": 1e-3})

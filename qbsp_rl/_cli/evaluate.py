@@ -1,65 +1,52 @@
 """``qbsp-rl evaluate FOREST ENV``: reward of a saved forest, optionally next to its teacher."""
 from __future__ import annotations
 
-import argparse
-import json
-import sys
+from .. import _defaults
+from ._common import (HelpFormatter, add_forest_arg, add_teacher_arg, compare, comparison_table, format_table,
+                      load_forest, resolve_teacher, write_json)
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate",
         help="play a saved forest and report its reward (and fidelity to a teacher)",
-        description="Play a saved forest greedily for N episodes with fixed seeds (episode k uses SEED + k). "
-                    "With --teacher, also play the teacher on the same seeds and score the forest's Q-values "
-                    "on held-out teacher states.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Play a saved forest greedily on the final-comparison protocol of a run seeded with --seed "
+                    "(the episodes and held-out states `qbsp-rl distill --seed SEED` and `qbsp-rl demo --seed SEED` "
+                    "report). With --teacher, also play the teacher on the same episodes and score the forest's "
+                    "Q-values on held-out teacher states.",
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("forest", metavar="FOREST", help="a file written by QBSPForest.save (or export's JSON)")
+    add_forest_arg(p)
     p.add_argument("env", metavar="ENV", help="gymnasium environment id")
-    p.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
-    p.add_argument("--seed", type=int, default=100_000, help="seed of the first episode")
-    p.add_argument("--teacher", metavar="PATH", default=None,
-                   help="compare with a teacher: 'zoo' for the bundled one, an SB3 .zip, or a teacher checkpoint")
-    p.add_argument("--holdout", type=int, default=10_000, help="held-out teacher states (with --teacher)")
+    p.add_argument("--episodes", type=int, default=_defaults.FINAL_EPISODES, help="evaluation episodes")
+    p.add_argument("--seed", type=int, default=_defaults.SEED,
+                   help="the run's seed: episode k is seeded 100000 + SEED + k, the held-out states 200000 + SEED "
+                        f"(default: {_defaults.SEED})")
+    add_teacher_arg(p, default=None)
+    p.add_argument("--holdout", type=int, default=_defaults.FINAL_HOLDOUT, help="held-out teacher states (with --teacher)")
     p.add_argument("--json", metavar="PATH", default=None, help="also write the result as JSON")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    try:
-        return _run(args)
-    except (ValueError, TypeError, FileNotFoundError) as exc:
-        print(f"qbsp-rl evaluate: error: {exc}", file=sys.stderr)
-        return 2
-
-
-def _run(args) -> int:
-    from ..export import load_forest
-    from ..metrics import evaluate
-    from .distill import compare, comparison_table, format_table, load_teacher
+    from ..rollout import evaluate
 
     forest = load_forest(args.forest)
     if args.teacher is not None:
         import torch
 
         torch.set_num_threads(1)
-        teacher = load_teacher(args.teacher, args.env)
-        if not hasattr(forest, "flat"):  # a FlatForest read from JSON is already the flat view
-            raise ValueError("--teacher comparison needs a QBSPForest file (the JSON export has no n_leaves).")
-        res = compare(teacher, forest, args.env, episodes=args.episodes, seed=args.seed, holdout=args.holdout,
-                      holdout_seed=args.seed + 1_000_000)
+        teacher = resolve_teacher(args.teacher, args.env)
+        res = compare(teacher, forest, args.env, episodes=args.episodes, holdout=args.holdout, seed=args.seed)
         print(comparison_table(res))
     else:
-        mean, std = evaluate(forest, args.env, n_episodes=args.episodes, seed=args.seed)
-        leaves = getattr(forest, "n_leaves", None)
-        if leaves is None:
-            leaves = forest.n_leaves_per_tree()
-        res = {"env": args.env, "episodes": args.episodes, "eval_seed": args.seed, "forest_reward": (mean, std),
-               "leaves": [float(v) for v in leaves]}
-        print(format_table([args.env, f"reward ({args.episodes} ep.)", "leaves"],
+        episode_seed, _ = _defaults.final_seeds(args.seed)
+        mean, std = evaluate(forest, args.env, n_episodes=args.episodes, seed=episode_seed)
+        leaves = [float(v) for v in forest.n_leaves]
+        res = {"env": args.env, "episodes": args.episodes, "eval_seed": episode_seed, "seed": args.seed,
+               "forest_reward": (mean, std), "leaves_per_action": leaves, "leaves_total": int(forest.n_leaves_total)}
+        print(format_table([args.env, f"reward ({args.episodes} ep.)", "leaves per action"],
                            [["forest (Q-BSP)", f"{mean:.1f} ± {std:.1f}", " / ".join(f"{v:g}" for v in leaves)]]))
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=2)
+        write_json(args.json, res)
     return 0

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import os
 
+from ._common import HelpFormatter
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     from .. import zoo
@@ -18,13 +20,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "<OUT>.npz (Q-network weights) + <OUT>.json (recipe, reward, versions). With the default --steps "
             "and --seed this reproduces the bundled teacher exactly."
         ),
+        formatter_class=HelpFormatter,
     )
     p.add_argument("env", metavar="ENV", choices=zoo.recipes(), help=f"environment id, one of: {known}")
     p.add_argument("--steps", type=int, default=None, help="environment steps (default: the recipe's)")
     p.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's)")
     p.add_argument("--out", default=None, help="checkpoint stem to write (default: ./ENV -> ENV.npz, ENV.json)")
     p.add_argument(
-        "--eval-episodes", type=int, default=None, help="evaluation episodes after training (default 100; 0 skips)"
+        "--eval-episodes", type=int, default=None, help="evaluation episodes after training (default: 100; 0 skips)"
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)

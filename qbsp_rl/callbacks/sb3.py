@@ -1,8 +1,6 @@
 """Distill while (or after) a Stable-Baselines3 DQN trains: :class:`QBSPDistillCallback`."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 try:
@@ -10,9 +8,10 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError('QBSPDistillCallback needs Stable-Baselines3: pip install "qbsp-rl[sb3]"') from exc
 
-from ..buffer import TransitionBuffer
-from ..distill import _actor_view, _leaf_metrics, _sb3_tb_writer, hparams_text
-from ..metrics import evaluate, fidelity
+from .. import _defaults
+from .._validation import ParameterValueError, check_bool, check_int, check_probability
+from ..online import MetricLogger, OnlineStep, default_forest, forest_hparams, hparams_text
+from ..rollout import evaluate
 from ..teachers import SB3Teacher
 
 __all__ = ["QBSPDistillCallback"]
@@ -30,17 +29,20 @@ class QBSPDistillCallback(BaseCallback):
     Parameters
     ----------
     forest : QBSPForest, optional
-        The forest to train; a ``QBSPForest(n_actions, seed=model.seed)`` with library defaults if omitted.
-        Available as :attr:`forest` once training starts.
+        The forest to train. Default: ``QBSPForest(n_actions, seed=seed)`` with the forest's own defaults,
+        created in ``_init_callback``. Available as :attr:`forest` once training starts.
     batch_size : int, default=1000
         States per ``partial_fit`` (counted in transitions, i.e. ``n_envs`` per step).
     eval_env : str, gymnasium.Env or VecEnv, optional
-        An *un-normalised* env on which the forest is evaluated with :func:`qbsp_rl.metrics.evaluate`.
+        An *un-normalised* env on which the forest is evaluated with :func:`qbsp_rl.evaluate`.
     eval_every : int, optional
-        Evaluate after the first fit past every multiple of this many timesteps (needs ``eval_env``).
+        Evaluate after the first fit past every multiple of this many timesteps. Default: 2,000 (as
+        :func:`qbsp_rl.distill`) when ``eval_env`` is given; needs ``eval_env``.
     eval_episodes : int, default=10
     eval_seed : int, default=0
         The evaluation episodes' seeds (the same at each evaluation, so the curve compares like with like).
+    seed : int, optional
+        Seed of the default forest; default: the model's ``seed``, or 0 if it has none.
     freeze_teacher : bool, default=False
         Distill from an already-trained model without changing it: for the duration of ``learn`` the model
         takes no gradient steps, acts ε-greedily with a constant ``epsilon`` from the first step (no random
@@ -56,17 +58,18 @@ class QBSPDistillCallback(BaseCallback):
         Built on ``self.model`` in ``_init_callback``; it always reads the current weights.
     n_fits, n_distilled : int
         ``partial_fit`` calls and states learned so far.
-    history : list of (int, dict)
-        ``(num_timesteps, metrics)`` after every fit, the same values that were logged.
+    history : list of dict
+        ``{"step": num_timesteps, **metrics}`` after every fit, the same values that were logged.
 
     Notes
     -----
-    Logged through ``self.logger`` (so they land in the model's TensorBoard run) at every fit, with
-    ``logger.dump(num_timesteps)`` so no point is lost: ``distill/mae``, ``distill/rmse``,
-    ``distill/agreement`` (from the second fit on), ``distill/n_leaves`` (mean per action),
-    ``distill/n_leaves_max``, ``distill/n_leaves_total``,
-    ``distill/fit_seconds``, and at evaluations ``distill/reward``, ``distill/reward_std``. The
-    hyper-parameters are written once as text (``hparams``) when the logger has a TensorBoard output.
+    Every fit goes through :class:`qbsp_rl.online.OnlineStep`, so the tags and their meanings are those of
+    :func:`qbsp_rl.distill` (``distill/mae``, ``distill/rmse``, ``distill/agreement`` from the second fit on,
+    ``distill/n_leaves`` per action, ``distill/n_leaves_max``, ``distill/n_leaves_total``, ``distill/rows``,
+    ``distill/fit_seconds``, and at evaluations ``distill/reward``, ``distill/reward_std``; see
+    :mod:`qbsp_rl.online`). They go through ``self.logger``, so they land in the model's TensorBoard run,
+    with ``logger.dump(num_timesteps)`` after each fit so no point is lost. The hyper-parameters are
+    written once as text (``hparams``) when the logger has a TensorBoard output.
 
     It is an ordinary ``BaseCallback``: pass it in a list or a ``CallbackList`` next to an
     ``EvalCallback`` (which evaluates the DQN; this callback evaluates the forest).
@@ -86,53 +89,65 @@ class QBSPDistillCallback(BaseCallback):
     >>> model.learn(30_000, callback=(cb := QBSPDistillCallback(freeze_teacher=True)))  # doctest: +SKIP
     """
 
-    def __init__(self, forest=None, *, batch_size: int = 1000, eval_env=None, eval_every: int | None = None,
-                 eval_episodes: int = 10, eval_seed: int = 0, freeze_teacher: bool = False,
-                 epsilon: float | None = None, verbose: int = 0):
+    def __init__(self, forest=None, *, batch_size: int = _defaults.BATCH_SIZE, eval_env=None,
+                 eval_every: int | None = None, eval_episodes: int = _defaults.DISTILL["eval_episodes"],
+                 eval_seed: int = _defaults.SEED, freeze_teacher: bool = False, epsilon: float | None = None,
+                 seed: int | None = None, verbose: int = 0):
         super().__init__(verbose)
-        for name, val, lo in (("batch_size", batch_size, 1), ("eval_episodes", eval_episodes, 1)):
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
-                raise ValueError(
-                    f"The '{name}' parameter of QBSPDistillCallback must be an int >= {lo}. Got {val!r} instead.")
-        if eval_every is not None and (isinstance(eval_every, bool) or not isinstance(eval_every, (int, np.integer))
-                                       or eval_every < 1):
-            raise ValueError(
-                f"The 'eval_every' parameter of QBSPDistillCallback must be None or an int >= 1. Got {eval_every!r}.")
-        if (eval_every is None) != (eval_env is None):
-            raise ValueError("QBSPDistillCallback needs both eval_env and eval_every to evaluate the forest, or neither.")
-        if epsilon is not None:
-            if not freeze_teacher:
-                raise ValueError("The 'epsilon' parameter of QBSPDistillCallback only applies with freeze_teacher=True.")
-            if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
-                raise ValueError(f"The 'epsilon' parameter must be a float in [0, 1]. Got {epsilon!r} instead.")
+        owner = "QBSPDistillCallback"
+        self.batch_size = check_int(batch_size, "batch_size", owner, low=1)
+        self.eval_episodes = check_int(eval_episodes, "eval_episodes", owner, low=1)
+        self.eval_seed = check_int(eval_seed, "eval_seed", owner, low=0)
+        eval_every = check_int(eval_every, "eval_every", owner, low=1, allow_none=True)
+        if eval_every is not None and eval_env is None:
+            raise ParameterValueError("The 'eval_every' parameter of QBSPDistillCallback needs eval_env (the env the forest "
+                             "is evaluated on). Got eval_env=None.")
+        if eval_env is not None and eval_every is None:
+            eval_every = _defaults.DISTILL["eval_every"]
+        self.freeze_teacher = check_bool(freeze_teacher, "freeze_teacher", owner)
+        if epsilon is not None and not self.freeze_teacher:
+            raise ParameterValueError("The 'epsilon' parameter of QBSPDistillCallback only applies with freeze_teacher=True.")
+        self.epsilon = check_probability(epsilon, "epsilon", owner, allow_none=True)
+        self.seed = check_int(seed, "seed", owner, low=0, allow_none=True)
         self.forest = forest
-        self.batch_size = int(batch_size)
         self.eval_env = eval_env
-        self.eval_every = None if eval_every is None else int(eval_every)
-        self.eval_episodes = int(eval_episodes)
-        self.eval_seed = int(eval_seed)
-        self.freeze_teacher = bool(freeze_teacher)
-        self.epsilon = epsilon
+        self.eval_every = eval_every
         self.teacher = None
-        self.n_fits = 0
         self.n_distilled = 0
-        self.last_metrics: dict = {}
-        self.history: list = []
+        self._step: OnlineStep | None = None
         self._pending: list[np.ndarray] = []
         self._n_pending = 0
         self._last_eval = 0
         self._saved = None
 
+    @property
+    def n_fits(self) -> int:
+        return 0 if self._step is None else self._step.n_fits
+
+    @property
+    def history(self) -> list:
+        return [] if self._step is None else self._step.history
+
+    @property
+    def last_metrics(self) -> dict:
+        return {} if self._step is None else self._step.last_metrics
+
     # --------------------------------------------------------------------------------- SB3 hooks
     def _init_callback(self) -> None:
         self.teacher = SB3Teacher(self.model)
         if self.forest is None:
-            from ..forest import QBSPForest
-
-            self.forest = QBSPForest(self.teacher.n_actions, seed=getattr(self.model, "seed", None))
+            seed = self.seed if self.seed is not None else getattr(self.model, "seed", None)
+            self.forest = default_forest(self.teacher.n_actions, _defaults.SEED if seed is None else int(seed))
         elif int(getattr(self.forest, "n_actions", self.teacher.n_actions)) != self.teacher.n_actions:
             raise ValueError(
                 f"The forest has {self.forest.n_actions} actions but the model has {self.teacher.n_actions}.")
+        # learn() configures the model's logger before it initialises callbacks; a second learn() may bring
+        # a new logger, while the history carries on
+        logger = MetricLogger(self.logger, "QBSPDistillCallback")
+        if self._step is None:
+            self._step = OnlineStep(self.forest, logger=logger, owner="QBSPDistillCallback")
+        else:
+            self._step.forest, self._step.logger = self.forest, logger
 
     def _on_training_start(self) -> None:
         if self.freeze_teacher:
@@ -151,15 +166,10 @@ class QBSPDistillCallback(BaseCallback):
             m.exploration_rate = eps
             if vn is not None:
                 vn.training = False
-        writer = _sb3_tb_writer(self.logger)
-        if writer is not None:
-            params = {"teacher": repr(self.teacher), "batch_size": self.batch_size, "eval_every": self.eval_every,
-                      "eval_episodes": self.eval_episodes, "freeze_teacher": self.freeze_teacher,
-                      "epsilon": self.epsilon}
-            get_params = getattr(self.forest, "get_params", None)
-            if callable(get_params):
-                params.update({f"forest.{k}": v for k, v in get_params().items()})
-            writer.add_text("hparams", hparams_text(params), global_step=self.num_timesteps)
+        self._step.logger.text("hparams", hparams_text({
+            "teacher": repr(self.teacher), "batch_size": self.batch_size, "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes, "freeze_teacher": self.freeze_teacher, "epsilon": self.epsilon,
+            **forest_hparams(self.forest)}), step=self.num_timesteps)
 
     def _raw_obs(self) -> np.ndarray:
         vn = self.model.get_vec_normalize_env()
@@ -198,29 +208,17 @@ class QBSPDistillCallback(BaseCallback):
     def _fit(self) -> None:
         X = np.concatenate(self._pending)
         Q = self.teacher.q_values(X)  # the current network and statistics: no stale (x, Q) pairs
-        buf = TransitionBuffer(X.shape[0])
-        buf.add(X, Q)
-        metrics = {}
-        if self.n_fits:
-            metrics.update({f"distill/{k}": v for k, v in fidelity(Q, self.forest.predict(X)).items()})
-        t0 = time.perf_counter()
-        self.forest.partial_fit(buf.states, buf.q_values)
-        metrics["distill/fit_seconds"] = time.perf_counter() - t0
+        due = self.eval_every is not None and (
+            self.num_timesteps // self.eval_every > self._last_eval // self.eval_every)
+        metrics = self._step(X, Q, step=self.num_timesteps, after=self._evaluate if due else None)
         self._pending.clear()
         self._n_pending = 0
-        self.n_fits += 1
         self.n_distilled += X.shape[0]
-        metrics.update(_leaf_metrics(self.forest))
-        if self.eval_every is not None and self.num_timesteps // self.eval_every > self._last_eval // self.eval_every:
-            mean, std = evaluate(_actor_view(self.forest), self.eval_env, n_episodes=self.eval_episodes,
-                                 seed=self.eval_seed)
-            metrics["distill/reward"], metrics["distill/reward_std"] = mean, std
-            self._last_eval = self.num_timesteps
-        for k, v in metrics.items():
-            self.logger.record(k, float(v))  # Python floats: tensors and arrays would become histograms
-        self.logger.dump(self.num_timesteps)
-        self.last_metrics = metrics
-        self.history.append((int(self.num_timesteps), dict(metrics)))
         if self.verbose:
-            shown = ", ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in metrics.items())
+            shown = ", ".join(f"{k}={v:.3g}" for k, v in metrics.items())
             print(f"[QBSPDistillCallback] t={self.num_timesteps} {shown}")
+
+    def _evaluate(self, forest) -> dict:
+        mean, std = evaluate(forest.flat(), self.eval_env, n_episodes=self.eval_episodes, seed=self.eval_seed)
+        self._last_eval = self.num_timesteps
+        return {"reward": mean, "reward_std": std}

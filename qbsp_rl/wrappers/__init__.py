@@ -2,7 +2,8 @@
 
 Names are resolved lazily so that importing one integration never imports the other's framework:
 ``QBSPPolicy`` and ``RecordTeacher`` live in :mod:`qbsp_rl.wrappers.sb3` (SB3 / gymnasium),
-``QBSPRecorder`` and ``QBSPActor`` in :mod:`qbsp_rl.wrappers.torchrl` (TorchRL).
+``QBSPRecorder`` and ``QBSPActor`` in :mod:`qbsp_rl.wrappers.torchrl` (TorchRL), which also re-exports
+``TorchRLTeacher`` from :mod:`qbsp_rl.teachers`.
 """
 import importlib
 
@@ -11,6 +12,7 @@ _LAZY = {
     "RecordTeacher": "sb3",
     "QBSPRecorder": "torchrl",
     "QBSPActor": "torchrl",
+    "TorchRLTeacher": "torchrl",
 }
 __all__ = list(_LAZY)
 

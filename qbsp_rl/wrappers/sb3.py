@@ -7,7 +7,9 @@
   extractor: the forest reads the raw observation vector.
 * :class:`RecordTeacher` is a ``gymnasium.Wrapper`` that records every state the wrapped env hands to
   the agent, labels them with a teacher's Q-vectors and feeds a :class:`~qbsp_rl.buffer.TransitionBuffer`
-  or a forest, so a hand-written training loop distills without SB3 or TorchRL.
+  or a forest (through the shared :class:`~qbsp_rl.online.OnlineStep`, with the same metrics and tags as
+  :func:`qbsp_rl.distill`), so a hand-written training loop distills without SB3 or TorchRL. It records its
+  constructor arguments (``gymnasium.utils.RecordConstructorArgs``), so it can be recreated from ``env.spec``.
 """
 from __future__ import annotations
 
@@ -18,18 +20,13 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError('qbsp_rl.wrappers.sb3 needs gymnasium: pip install "qbsp-rl[sb3]"') from exc
 
+from .. import _defaults
+from .._validation import ParameterValueError, check_int, check_probability
 from ..buffer import TransitionBuffer
+from ..online import OnlineStep
 from ..teachers import as_teacher
 
 __all__ = ["QBSPPolicy", "RecordTeacher"]
-
-
-def _n_features(forest):
-    for name in ("n_features_in_", "n_features"):
-        d = getattr(forest, name, None)
-        if d is not None:
-            return int(d)
-    return None
 
 
 def _check_forest(forest, owner):
@@ -76,8 +73,7 @@ class QBSPPolicy:
 
     def __init__(self, forest, observation_space=None, action_space=None, *, epsilon: float = 0.0, seed=None):
         _check_forest(forest, "QBSPPolicy")
-        if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
-            raise ValueError(f"The 'epsilon' parameter of QBSPPolicy must be a float in [0, 1]. Got {epsilon!r} instead.")
+        epsilon = check_probability(epsilon, "epsilon", "QBSPPolicy")
         n_actions = getattr(forest, "n_actions", None)
         if action_space is not None:
             if type(action_space).__name__ != "Discrete":
@@ -119,7 +115,7 @@ class QBSPPolicy:
         else:
             vectorized = obs.ndim >= 2
         X = obs.reshape(len(obs), -1) if vectorized else obs.reshape(1, -1)
-        d = _n_features(self.forest)
+        d = getattr(self.forest, "n_features_in_", None)  # None until a QBSPForest has learned
         if d is not None and X.shape[1] != d:
             raise ValueError(f"The forest reads {d} features per observation. Got {X.shape[1]} instead.")
         return np.asarray(X, dtype=np.float64), vectorized
@@ -143,7 +139,7 @@ class QBSPPolicy:
         return f"QBSPPolicy({type(self.forest).__name__}, n_actions={self.forest.n_actions})"
 
 
-class RecordTeacher(gym.Wrapper):
+class RecordTeacher(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Label every state the env hands to the agent with a teacher's Q-vector, and feed a buffer or forest.
 
     Recorded states are the observations returned by ``reset`` and by every ``step`` that does not end the
@@ -157,15 +153,21 @@ class RecordTeacher(gym.Wrapper):
     teacher : Teacher, SB3 model, ...
         Anything :func:`~qbsp_rl.teachers.as_teacher` accepts.
     sink : TransitionBuffer, QBSPForest, or callable ``(states, q_values) -> None``
-        A buffer receives ``add(states, q)``; a forest (anything with ``partial_fit``) learns the batch.
+        A buffer receives ``add(states, q)``; a forest (anything with ``partial_fit``) learns the batch through
+        :class:`~qbsp_rl.online.OnlineStep` (prequential fidelity, ``partial_fit``, leaf counts, logging).
     batch_size : int, default=1000
     n_actions : int, optional
         Needed only when ``teacher`` is a plain callable or torch module.
+    logger : str, SummaryWriter, TorchRL logger or SB3 Logger, optional
+        With a forest sink: receives the metrics of :mod:`qbsp_rl.online` (``distill/mae``, ...) after each fit,
+        at step = states recorded so far.
 
     Attributes
     ----------
     n_recorded : int
         States recorded so far; ``n_pending`` of them still wait for the next batch.
+    history : list of dict
+        With a forest sink: ``{"step": n_recorded, **metrics}`` for every fit (empty otherwise).
 
     Examples
     --------
@@ -182,10 +184,12 @@ class RecordTeacher(gym.Wrapper):
     (4, 2)
     """
 
-    def __init__(self, env, teacher, sink, *, batch_size: int = 1000, n_actions: int | None = None):
-        super().__init__(env)
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ValueError(f"The 'batch_size' parameter of RecordTeacher must be an int >= 1. Got {batch_size!r} instead.")
+    def __init__(self, env, teacher, sink, *, batch_size: int = _defaults.BATCH_SIZE, n_actions: int | None = None,
+                 logger=None):
+        gym.utils.RecordConstructorArgs.__init__(self, teacher=teacher, sink=sink, batch_size=batch_size,
+                                                 n_actions=n_actions, logger=logger)
+        gym.Wrapper.__init__(self, env)
+        batch_size = check_int(batch_size, "batch_size", "RecordTeacher", low=1)
         if not (isinstance(sink, TransitionBuffer) or callable(getattr(sink, "partial_fit", None)) or callable(sink)):
             raise TypeError(
                 "The 'sink' of RecordTeacher must be a TransitionBuffer, a forest with partial_fit, or a callable "
@@ -193,13 +197,22 @@ class RecordTeacher(gym.Wrapper):
             )
         self.teacher = as_teacher(teacher, n_actions)
         self.sink = sink
-        self.batch_size = int(batch_size)
+        self.batch_size = batch_size
         self.n_recorded = 0
         self._pending: list[np.ndarray] = []
+        learns = not isinstance(sink, TransitionBuffer) and callable(getattr(sink, "partial_fit", None))
+        if logger is not None and not learns:
+            raise ParameterValueError("The 'logger' parameter of RecordTeacher needs a forest sink (the metrics are those of "
+                             f"its fits). Got a {type(sink).__name__} sink.")
+        self._online = OnlineStep(sink, logger=logger, owner="RecordTeacher") if learns else None
 
     @property
     def n_pending(self) -> int:
         return len(self._pending)
+
+    @property
+    def history(self) -> list:
+        return [] if self._online is None else self._online.history
 
     def _record(self, obs):
         self._pending.append(np.array(obs, dtype=np.float64).reshape(-1))
@@ -215,8 +228,8 @@ class RecordTeacher(gym.Wrapper):
         Q = self.teacher.q_values(X)
         if isinstance(self.sink, TransitionBuffer):
             self.sink.add(X, Q)
-        elif callable(getattr(self.sink, "partial_fit", None)):
-            self.sink.partial_fit(X, Q)
+        elif self._online is not None:
+            self._online(X, Q, step=self.n_recorded)
         else:
             self.sink(X, Q)
         # Cleared only once the sink accepted them: a failing sink loses no states.
@@ -236,4 +249,6 @@ class RecordTeacher(gym.Wrapper):
 
     def close(self):
         self.flush()
+        if self._online is not None:
+            self._online.close()
         return super().close()

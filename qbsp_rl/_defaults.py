@@ -1,0 +1,52 @@
+"""The one source of defaults for the online loop: the library, the CLI, the SB3 callback and the recorder.
+
+Only the loop's own settings live here (who acts, budgets, evaluation, iterate selection, seeds, the
+held-out protocol). The forest's hyper-parameters are *not* repeated anywhere outside ``QBSPForest``: every
+entry point builds its default forest as ``QBSPForest(n_actions, seed=...)`` and passes user overrides
+through unchanged.
+
+Why these values: DAgger with best-iterate selection on 10-episode evaluations every 2,000 transitions is
+what measured best on the bundled CartPole teacher (``docs/distillation.md``: the last forest of a fixed
+budget scored 233, 262, 424 on seeds 0-2, the selected one 477, 500, 491).
+"""
+from __future__ import annotations
+
+#: ``distill()``'s defaults; ``qbsp-rl distill`` and ``qbsp-rl demo`` expose exactly these.
+DISTILL = {
+    "mode": "dagger",
+    "n_transitions": 30_000,
+    "batch_size": 1_000,
+    "epsilon": 0.0,
+    "eval_every": 2_000,
+    "eval_episodes": 10,
+    "holdout": 2_000,
+    "select_best": True,
+}
+
+#: The seed every entry point uses when none is given (so the default forest is always seeded).
+SEED = 0
+
+#: Rows per ``partial_fit`` for the callback, the recorder and ``RecordTeacher``.
+BATCH_SIZE = DISTILL["batch_size"]
+
+#: The final teacher-vs-forest comparison (``qbsp-rl distill``, ``demo``, ``evaluate --teacher``).
+FINAL_EPISODES = 100
+FINAL_HOLDOUT = 10_000
+_EPISODE_SEED_OFFSET = 100_000
+_HOLDOUT_SEED_OFFSET = 200_000
+
+
+def final_seeds(seed: int) -> tuple[int, int]:
+    """``(first episode seed, holdout seed)`` of the final comparison for a run seeded with ``seed``.
+
+    They differ from the seeds the periodic evaluations use (those derive from ``seed`` through a
+    ``SeedSequence``), so the final score is not measured on the episodes a forest was selected on; and
+    ``qbsp-rl evaluate --seed S`` uses the same pair as ``qbsp-rl distill --seed S``, so re-evaluating a
+    saved forest reports the same numbers.
+
+    Examples
+    --------
+    >>> final_seeds(0)
+    (100000, 200000)
+    """
+    return _EPISODE_SEED_OFFSET + int(seed), _HOLDOUT_SEED_OFFSET + int(seed)

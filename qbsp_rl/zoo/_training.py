@@ -1,0 +1,232 @@
+"""Training and evaluating zoo teachers from their recipes (``qbsp-rl train-teacher``).
+
+Part of :mod:`qbsp_rl.zoo`; import the public names from there.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from .._validation import check_int
+from ._checkpoint import _INSTALL_HINT, _policy_kwargs_from_json, save_teacher
+from ._recipes import recipe
+
+__all__ = ["evaluate_teacher", "train_teacher"]
+
+
+
+# --------------------------------------------------------------------------------------------------
+# Training and evaluation
+# --------------------------------------------------------------------------------------------------
+
+
+def evaluate_teacher(model, env_id: str, *, n_episodes: int = 100, seed: int = 100_000) -> dict:
+    """Mean and standard deviation of a teacher's episode reward, with fixed seeds.
+
+    The evaluation environment is ``make_vec_env(env_id, n_envs=1, seed=seed)`` (one ``Monitor``-wrapped
+    env in a ``DummyVecEnv``): the first reset uses ``seed`` and later episodes continue that environment's
+    random stream, so the ``n_episodes`` start states are fixed by ``seed``. The episodes are run by
+    ``stable_baselines3.common.evaluation.evaluate_policy(model, env, n_eval_episodes=n_episodes,
+    deterministic=True)``.
+
+    Parameters
+    ----------
+    model : stable_baselines3.DQN
+    env_id : str
+    n_episodes : int, default 100
+    seed : int, default 100000
+
+    Returns
+    -------
+    dict
+        ``mean_reward``, ``std_reward`` (population std), ``n_episodes``, ``seed``, ``deterministic``,
+        ``episode_rewards`` (in episode order) and ``protocol`` (the call above, recorded in checkpoints).
+    """
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    _check_int("n_episodes", n_episodes, 1, "evaluate_teacher")
+    _check_int("seed", seed, 0, "evaluate_teacher")
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    try:
+        rewards, _ = evaluate_policy(
+            model, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True
+        )
+    finally:
+        env.close()
+    rewards = np.asarray(rewards, dtype=float)
+    return {
+        "mean_reward": float(rewards.mean()),
+        "std_reward": float(rewards.std()),
+        "n_episodes": int(n_episodes),
+        "seed": int(seed),
+        "deterministic": True,
+        "episode_rewards": [float(r) for r in rewards],
+        "protocol": (
+            f"stable_baselines3.common.evaluation.evaluate_policy(model, make_vec_env({env_id!r}, n_envs=1, "
+            f"seed={seed}), n_eval_episodes={n_episodes}, deterministic=True)"
+        ),
+    }
+
+
+def _check_int(name: str, value: Any, low: int, owner: str = "train_teacher") -> int:
+    return check_int(value, name, owner, low=low)
+
+
+def _progress_callback(total: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class _TqdmCallback(BaseCallback):
+        """Progress bar over environment steps (tqdm, so no dependency on ``rich``)."""
+
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, unit="step", desc="train-teacher", dynamic_ncols=True, file=sys.stderr)
+
+        def _on_step(self) -> bool:
+            # tqdm throttles redraws itself; batching updates keeps its per-call cost off the hot loop.
+            if self.n_calls % 256 == 0:
+                self.bar.update(self.num_timesteps - self.bar.n)
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.update(self.num_timesteps - self.bar.n)
+            self.bar.close()
+
+    return _TqdmCallback()
+
+
+def _train(
+    env_id: str,
+    *,
+    steps: int | None = None,
+    seed: int | None = None,
+    out: str | os.PathLike | None = None,
+    progress: bool = True,
+    eval_episodes: int | None = None,
+    overrides: dict | None = None,
+):
+    """:func:`train_teacher`, also returning the metadata it records (used by the CLI)."""
+    rec = recipe(env_id)
+    steps = rec["steps"] if steps is None else _check_int("steps", steps, 1)
+    seed = rec["seed"] if seed is None else _check_int("seed", seed, 0)
+    if seed >= 2**32:
+        raise ValueError(f"The 'seed' parameter must be an int < 2**32. Got {seed} instead.")
+    eval_episodes = (
+        rec["evaluation"]["n_episodes"] if eval_episodes is None else _check_int("eval_episodes", eval_episodes, 0)
+    )
+    if overrides is not None:
+        if not isinstance(overrides, dict):
+            raise TypeError(f"overrides must be a dict of DQN keyword arguments. Got {type(overrides).__name__}.")
+        unknown = sorted(set(overrides) - set(rec["hyperparams"]))
+        if unknown:
+            raise ValueError(f"overrides {unknown} are not recipe hyper-parameters {sorted(rec['hyperparams'])}.")
+    try:
+        import torch
+        from stable_baselines3 import DQN
+        from stable_baselines3.common.env_util import make_vec_env
+    except ImportError as exc:  # pragma: no cover
+        raise ImportError(f"Training a teacher needs stable-baselines3 and torch; {_INSTALL_HINT}.") from exc
+
+    hyper = copy.deepcopy(rec["hyperparams"])
+    hyper.update(copy.deepcopy(overrides or {}))
+    rec["hyperparams"] = copy.deepcopy(hyper)
+    rec["overrides"] = copy.deepcopy(overrides or {})
+    hyper["policy_kwargs"] = _policy_kwargs_from_json(hyper.get("policy_kwargs", {}))
+
+    # Multi-threaded CPU kernels may sum in a different order with a different thread count, which changes
+    # the weights bit for bit; one thread makes a recipe reproduce exactly on any machine.
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        env = make_vec_env(env_id, n_envs=1, seed=seed)
+        model = DQN(rec["policy"], env, seed=seed, device="cpu", verbose=0, **hyper)
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=steps, callback=_progress_callback(steps) if progress else None)
+        wall = time.perf_counter() - t0
+        model.policy.set_training_mode(False)
+        evaluation = None
+        if eval_episodes > 0:
+            evaluation = evaluate_teacher(
+                model, env_id, n_episodes=eval_episodes, seed=rec["evaluation"]["seed"]
+            )
+    finally:
+        torch.set_num_threads(prev_threads)
+    training = {
+        "steps": steps,
+        "seed": seed,
+        "wall_time_s": round(wall, 1),
+        "torch_num_threads": 1,
+        "device": "cpu",
+        "env": f"make_vec_env({env_id!r}, n_envs=1, seed={seed})",
+        "matches_recipe": steps == recipe(env_id)["steps"] and seed == recipe(env_id)["seed"] and not overrides,
+    }
+    rec["steps"], rec["seed"] = steps, seed
+    meta = {"recipe": rec, "seed": seed, "training": training, "evaluation": evaluation}
+    if out is not None:
+        save_teacher(model, out, env_id=env_id, recipe=rec, seed=seed, training=training, evaluation=evaluation)
+    return model, meta
+
+
+def train_teacher(
+    env_id: str,
+    *,
+    steps: int | None = None,
+    seed: int | None = None,
+    out: str | os.PathLike | None = None,
+    progress: bool = True,
+    eval_episodes: int | None = None,
+    overrides: dict | None = None,
+):
+    """Train a DQN teacher from the zoo recipe of ``env_id``.
+
+    With the default ``steps`` and ``seed`` this reproduces the bundled teacher: same hyper-parameters,
+    environment ``make_vec_env(env_id, n_envs=1, seed=seed)``, ``DQN(..., seed=seed, device="cpu")`` and
+    one torch thread during training (the previous thread count is restored afterwards).
+
+    Parameters
+    ----------
+    env_id : str
+        One of :func:`recipes`.
+    steps : int, optional
+        Environment steps; default the recipe's. The exploration schedule is a fraction of this number, so
+        a shorter run is not a prefix of a longer one.
+    seed : int, optional
+        Seed of SB3, the environment and torch; default the recipe's.
+    out : str or os.PathLike, optional
+        If given, the checkpoint stem to write (``<out>.npz`` + ``<out>.json``, see :func:`save_teacher`).
+    progress : bool, default True
+        Show a tqdm progress bar on stderr.
+    eval_episodes : int, optional
+        Episodes of the final evaluation recorded in the checkpoint (:func:`evaluate_teacher`, with the
+        recipe's evaluation seed); default 100, 0 skips it.
+    overrides : dict, optional
+        Replace some recipe hyper-parameters (recorded in the checkpoint as ``recipe["overrides"]``), e.g.
+        ``{"learning_starts": 50}`` for a quick experiment. Only keys of the recipe are accepted.
+
+    Returns
+    -------
+    stable_baselines3.DQN
+        The trained model, policy in evaluation mode.
+
+    Raises
+    ------
+    ValueError
+        Unknown ``env_id`` (the message lists the known ones) or an invalid ``steps``/``seed``/``overrides``.
+
+    Examples
+    --------
+    >>> from qbsp_rl import zoo
+    >>> model = zoo.train_teacher("CartPole-v1", steps=300, eval_episodes=0, progress=False)  # doctest: +SKIP
+    >>> model.num_timesteps  # doctest: +SKIP
+    300
+    """
+    model, _ = _train(
+        env_id, steps=steps, seed=seed, out=out, progress=progress, eval_episodes=eval_episodes, overrides=overrides
+    )
+    return model

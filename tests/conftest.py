@@ -1,0 +1,18 @@
+"""Shared test configuration: the ``slow`` tier.
+
+Tests in this project's own files carry ``@pytest.mark.slow`` where they are defined. The few slow tests in
+files whose owners mark them later are listed here by node id, so ``python -m pytest -m "not slow"`` stays
+under 3 minutes on 2 cores today.
+"""
+import pytest
+
+_SLOW_ELSEWHERE = {
+    "tests/test_benchmarks_paper.py::test_quick_run_completes_every_job",
+    "tests/test_benchmark_core_speed.py::test_core_speed_quick",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid in _SLOW_ELSEWHERE:
+            item.add_marker(pytest.mark.slow)
