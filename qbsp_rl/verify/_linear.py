@@ -47,7 +47,7 @@ class _Session:
         self.ef = _ExactForest(flat)
         self.pb = Problem(flat, sy)
         self.seed, self.n_samples = seed, n_samples
-        self.reach = Reach(self.pb, max_nodes=max_nodes, seed=seed)
+        self.reach = Reach(self.pb, max_nodes=max_nodes)
         self.stats = {}
 
     def falsify(self, horizon, deadline=None):
@@ -130,7 +130,8 @@ def verify_linear(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizon:
         budget of the whole call. On expiry the status is ``"unknown"``.
     strategy : {"auto", "smt", "reach", "falsify"}
     n_samples : int, default 20000
-        Random starts the falsifier simulates.
+        Random starts the falsifier simulates (besides the box corners and its local search);
+        0 skips falsification.
     seed : int, default 0
         Seed of the falsifier's samples and local search.
 
@@ -184,7 +185,7 @@ def _decide(ses: _Session, horizon, t_start, deadline, strategy, skip_falsify=Fa
         return VerificationResult(status == "verified", status, states, actions, step, time.perf_counter() - t_start,
                                   solver_s, horizon, margin, reason, method, dict(ses.stats))
 
-    if not skip_falsify:
+    if not skip_falsify and ses.n_samples > 0:
         hit = ses.falsify(horizon, deadline)
         if hit is not None:
             return result("counterexample", hit, "falsify")
@@ -244,7 +245,7 @@ def verify_horizons(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizo
     _check_samples(n_samples)
     deadline = None if timeout is None else t_start + timeout
     ses = _Session(flat, sy, seed=seed, n_samples=n_samples)
-    hit = ses.falsify(hs[-1], deadline)
+    hit = ses.falsify(hs[-1], deadline) if n_samples > 0 else None
     t_refuted = hit[2] if hit is not None else math.inf
     out = []
     stopped = False

@@ -1,27 +1,30 @@
-"""Falsification and set-based proofs of the closed loop ``s' = A s + B[:, a]`` under a forest policy.
+"""Falsification and cell-exact reachable sets of the closed loop ``s' = A s + B[:, a]`` under a forest.
 
-Two cheap procedures run before (and mostly instead of) Z3:
+Two procedures run before (and mostly instead of) Z3:
 
 * **Falsification.** The corners of the initial box and uniform samples are simulated in one batch;
-  if none violates, a local search climbs the violation margin ``max_t max_r (C s_t - d)_r`` from the
-  best starts (Gaussian steps in the box, shrinking when they stop helping, plus moves to the box
-  face the margin's sign points to). A start that violates is replayed twice: in float64 through
-  ``forest.act`` (the trajectory returned) and in exact rationals (it must violate there too).
-* **Reachable sets with splitting.** The set of states reachable from a sub-box is propagated as a
-  zonotope ``{c + G e : |e| <= 1}``. While every state of the set takes the same action, the next
-  set is the exact affine image ``A Z + B[:, a]``: the propagation is exact on the forest's cells.
-  Where the set straddles a decision boundary, the successors of the possible actions are joined
-  (one more generator), an over-approximation. A sub-box whose set stays safe to the horizon is
-  proved; one whose set leaves the safe set is either refuted by the box vertex that maximises the
-  violated row (an exact image, so that vertex is a real counterexample when no join happened
-  before) or split in two along the input direction that drives the first join (or the violation),
-  and both halves are propagated again. Sub-boxes still open at the splitting limit go to Z3.
+  if none violates, a local search climbs the violation margin ``max_t max_r (C s_t - d)_r / (1 + |d_r|)``
+  from the best starts (Gaussian steps in the box that grow while they help and shrink when they do
+  not, and moves of one coordinate to a face of the box). A start that violates is replayed in
+  float64 through ``forest.act`` (the trajectory returned) and in exact rationals (it must violate
+  there too).
+* **Cell-exact reachable sets.** A node is a polytope of initial states, kept as its vertices,
+  whose trajectories took the same actions so far; its states at step ``t`` are the affine image
+  ``M s0 + v`` of it, so the vertices give the exact range of every cut and safety row at once.
+  When every state of a node takes one action (all reachable leaf combinations agree), the node
+  moves one step. When they do not, the node is cut in two by the preimage of the undecided cut
+  nearest a root (clipping the vertex polytope), and each half goes on with that cut's side
+  fixed. A node that reaches the horizon is proved safe; a node whose range crosses the safety
+  boundary is refuted by its most violating vertex, which is a real initial state (replayed). The
+  proved nodes are kept, so a longer horizon extends them instead of starting again.
 
-Soundness in floating point. The propagation runs in float64 with an outward padding box added at
-every step (a relative 1e-12 of the magnitudes involved, far above the rounding of the handful of
-operations per entry); a cut counts as decided only if the padded set clears it by a relative
-1e-9, and an action as certain only if it wins every reachable combination of leaves by a relative
-1e-9. So a proof holds for the exact rational system and for its float64 simulation alike.
+Soundness in floating point. The rounding of ``M``, ``v`` and the states is bounded by an error
+vector propagated with the dynamics (a relative 1e-15 per step, several times float64's rounding of
+the few operations per entry) and added to every range; a cut counts as decided only if the range
+clears it by a relative 1e-9, an action as certain only if it wins every reachable combination of
+leaves by a relative 1e-9, and the two halves of a split overlap by that margin. A proof therefore
+covers the exact rational system and its float64 simulation alike. Vertices are computed in
+float64; a vertex misplaced by rounding moves a range by far less than the 1e-9 margins.
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ import numpy as np
 
 from ._common import _exact_violation, _first_violation, simulate_linear
 
-_PAD = 1e-12  # relative outward padding per step (rounding)
+_PAD = 1e-12  # relative outward padding of a range (rounding of the range itself)
 _CUT_TOL = 1e-9  # relative clearance for a decided cut or a certain action
 
 
@@ -286,7 +289,7 @@ class Reach:
     by a relative 1e-9, so that both the exact and the float64 semantics are covered).
     """
 
-    def __init__(self, pb: Problem, *, max_nodes=200_000, seed=0):
+    def __init__(self, pb: Problem, *, max_nodes=200_000):
         self.pb = pb
         self.max_nodes = int(max_nodes)
         d = pb.A.shape[0]
@@ -297,6 +300,15 @@ class Reach:
         self.open = []
         self.n_nodes = 1
         self.urnd = 1e-15 * max(d, 1)  # rounding of one float64 matrix-vector step, relative
+        flat = pb.flat
+        self._depths = {}
+        for t in range(flat.n_trees):
+            stack = [(int(flat.tree_offset[t]), 0)]
+            while stack:
+                n, dd = stack.pop()
+                self._depths[n] = dd
+                if flat.left[n] >= 0:
+                    stack += [(int(flat.left[n]), dd + 1), (int(flat.left[n]) + 1, dd + 1)]
 
     def _states(self, nd):
         return nd.V @ nd.M.T + nd.v
@@ -332,21 +344,7 @@ class Reach:
         if not undecided:
             return None, None, tol
         # Split by the undecided cut nearest a root: it decides the most below it.
-        return None, min(undecided, key=lambda k: self._depth(k)), tol
-
-    def _depth(self, k):
-        cache = self.__dict__.setdefault("_depths", {})
-        if not cache:
-            flat = self.pb.flat
-            for t in range(flat.n_trees):
-                root = int(flat.tree_offset[t])
-                stack = [(root, 0)]
-                while stack:
-                    n, dd = stack.pop()
-                    cache[n] = dd
-                    if flat.left[n] >= 0:
-                        stack += [(int(flat.left[n]), dd + 1), (int(flat.left[n]) + 1, dd + 1)]
-        return cache[k]
+        return None, min(undecided, key=self._depths.__getitem__), tol
 
     def _step(self, nd, X, a):
         pb = self.pb
