@@ -9,6 +9,8 @@ import pytest
 _SLOW_ELSEWHERE = {
     "tests/test_benchmarks_paper.py::test_quick_run_completes_every_job",
     "tests/test_benchmark_core_speed.py::test_core_speed_quick",
+    "tests/test_process.py::test_online_expansion_equals_batch_in_law[2]",
+    "tests/test_process.py::test_online_expansion_equals_batch_in_law[3]",
 }
 
 

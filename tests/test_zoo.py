@@ -240,6 +240,7 @@ def test_env_with_other_spaces_is_refused():
 # ------------------------------------------------------------------------------- training round trip
 
 
+@pytest.mark.slow
 def test_tiny_training_round_trip_and_reproducibility(tmp_path):
     kw = dict(steps=300, seed=3, progress=False, eval_episodes=0, overrides=TINY)
     model = zoo.train_teacher("CartPole-v1", out=tmp_path / "a", **kw)
