@@ -33,6 +33,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=None, help="wall-clock budget in seconds")
     p.add_argument("--strategy", default="auto", choices=("auto", "smt", "reach", "falsify"),
                    help="auto: falsify, then reachable sets, then Z3; smt: Z3 alone (the paper's way)")
+    p.add_argument("--certificate", metavar="OUT", default=None,
+                   help="write the result as a JSON certificate (forest hash, dynamics, property, verdict, tools)")
+    p.add_argument("--check", metavar="CERT", default=None,
+                   help="re-check a certificate against FOREST instead (exit 0 if it holds, 1 if not)")
     r = p.add_argument_group("robustness")
     r.add_argument("--robustness", action="store_true", help="certify robustness instead of the horizon property")
     r.add_argument("--eps", default="0.001,0.01,0.05", help="comma-separated L-infinity radii (raw units)")
@@ -111,6 +115,7 @@ def _run_robustness(args, forest) -> int:
 
 
 def _run(args) -> int:
+    import math
     from fractions import Fraction
 
     import numpy as np
@@ -120,6 +125,12 @@ def _run(args) -> int:
 
     if args.robustness:
         return _run_robustness(args, load_forest(args.forest))
+    if args.check:
+        from ..verify import check_certificate
+
+        chk = check_certificate(args.check, load_forest(args.forest), timeout=args.timeout, strategy=args.strategy)
+        print(f"certificate {'holds' if chk.ok else 'FAILS'}: {chk.message}")
+        return 0 if chk.ok else 1
 
     if args.env not in _CARTPOLE_IDS:
         raise ValueError(f"--env {args.env!r} has no bundled linearisation; supported: {', '.join(_CARTPOLE_IDS)}. "
@@ -129,6 +140,17 @@ def _run(args) -> int:
     lo, hi = Fraction(repr(args.init_low)), Fraction(repr(args.init_high))
     res = verify_cartpole(forest, horizon=args.horizon, max_angle_deg=args.max_angle_deg, init_low=lo,
                           init_high=hi, timeout=args.timeout, strategy=args.strategy)
+    if args.certificate:
+        import json
+
+        from ..verify import cartpole_linearization, make_certificate
+
+        A, B = cartpole_linearization(exact=True)
+        rad = math.radians(float(args.max_angle_deg))
+        cert = make_certificate(res, forest, A, B, init_low=lo, init_high=hi, safe_C=[[0, 0, 1, 0], [0, 0, -1, 0]],
+                                safe_d=[rad, rad])
+        with open(args.certificate, "w", encoding="utf-8") as fh:
+            json.dump(cert, fh, indent=1)
     print(f"property: |pole angle| <= {args.max_angle_deg:g} deg for t = 0..{args.horizon}, "
           f"start box [{args.init_low:g}, {args.init_high:g}]^4, linearised {args.env}")
     print(f"result: {res.status} (method: {res.method}; solver {res.solver_seconds:.2f} s, total {res.seconds:.2f} s)")

@@ -11,6 +11,7 @@ z3, torch and gymnasium are imported only inside the functions that need them
 """
 from ._common import VerificationResult, simulate_linear
 from ._linear import cartpole_linearization, verify_cartpole, verify_horizons, verify_linear
+from .certificate import CertificateCheck, check_certificate, forest_hash, make_certificate
 from .linearize import LinearizationError, env_step, linearization_error, linearize_env
 from .robustness import AttackResult, RobustnessResult, certify_ball, pgd_attack, robustness
 
@@ -30,4 +31,8 @@ __all__ = [
     "linearization_error",
     "LinearizationError",
     "env_step",
+    "make_certificate",
+    "check_certificate",
+    "CertificateCheck",
+    "forest_hash",
 ]
