@@ -24,12 +24,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "Export a forest saved by QBSPForest.save (or a JSON file written by this command). "
             "text: nested if/else rules, each cut a linear inequality in raw units, each leaf what it adds to "
             "the Q-vector. json: the versioned flat forest (qbsp_rl.export.from_json reads it back). dot: "
-            "Graphviz source. png: a 2-D slice of the partition coloured by the greedy action (needs --out)."
+            "Graphviz source. png: a 2-D slice of the partition coloured by the greedy action (needs --out). "
+            "policy: the regions of the training range where each action wins, as exact polytopes (value tree "
+            "left out, redundant cuts dropped), with their number."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("forest", metavar="FOREST", help="a QBSPForest.save file or a FlatForest JSON file")
-    p.add_argument("--format", choices=("text", "json", "dot", "png"), default="text")
+    p.add_argument("--format", choices=("text", "json", "dot", "png", "policy"), default="text")
     p.add_argument("--out", metavar="PATH", default=None, help="write here instead of stdout (required for png)")
     p.add_argument("--env", default=None, help="environment id whose feature and action names to print "
                    "(CartPole-v1, MountainCar-v0, LunarLander-v3)")
@@ -87,6 +89,10 @@ def _run(args) -> int:
         text = export.to_json(forest)
     elif args.format == "dot":
         text = export.export_graphviz(forest, feature_names=fnames, action_names=anames, precision=precision)
+    elif args.format == "policy":
+        from ..verify.regions import export_policy_text
+
+        text = export_policy_text(forest, feature_names=fnames, action_names=anames, precision=precision)
     else:
         text = export.export_text(forest, feature_names=fnames, action_names=anames, precision=precision)
     if args.out is None:

@@ -1,0 +1,80 @@
+"""The policy view: regions that cover the box, each with one action, equal to forest.act on 1e5 states."""
+import numpy as np
+import pytest
+
+from qbsp_rl.flat import FlatForest
+from qbsp_rl.verify import export_policy_text, policy_regions
+
+
+def random_forest(seed, d=3, m=3, depth=3):
+    """One advantage tree per action plus a value tree, random oblique cuts."""
+    rng = np.random.default_rng(seed)
+    parts = {k: [] for k in ("left", "f1", "f2", "w1", "w2", "b", "value")}
+    off, kinds, tacts = [0], [], []
+    for t in range(m + 1):
+        n_int = 2**depth - 1
+        n = 2 * n_int + 1
+        left = np.full(n, -1)
+        left[:n_int] = 2 * np.arange(n_int) + 1 + off[-1]
+        f1 = rng.integers(0, d, n)
+        f2 = (f1 + rng.integers(1, d, n)) % d
+        th = rng.uniform(0, np.pi, n)
+        value = np.zeros((n, m))
+        leaves = left < 0
+        if t < m:
+            value[leaves, t] = rng.normal(0, 1, leaves.sum())
+        else:
+            value[leaves] = rng.normal(0, 1, leaves.sum())[:, None]  # value tree: same for every action
+        for k, v in zip(parts, (left, f1, f2, np.cos(th), np.sin(th), rng.normal(0, 0.3, n), value)):
+            parts[k].append(v)
+        off.append(off[-1] + n)
+        kinds.append("advantage" if t < m else "value")
+        tacts.append(t if t < m else -1)
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    N = off[-1]
+    return FlatForest(n_features=d, n_actions=m, tree_offset=off, bias=np.zeros(m), n_samples=np.ones(N),
+                      sse=np.zeros(N), lo=np.full(d, -1.0), scale=np.full(d, 2.0), tree_kind=tuple(kinds),
+                      tree_action=tacts, **cat)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_regions_reproduce_act_on_1e5_states(seed):
+    forest = random_forest(seed)
+    regions = policy_regions(forest)
+    X = np.random.default_rng(seed).uniform(-1, 1, (100_000, 3))
+    acts = forest.act(X)
+    hits = np.zeros(len(X), dtype=int)
+    for r in regions:
+        inside = r.contains(X)
+        hits += inside
+        assert np.all(acts[inside] == r.action)
+        assert np.all(forest.act(r.vertices.mean(axis=0)[None]) == r.action)
+    assert np.all(hits >= 1)  # the regions cover the box
+    assert len({r.action for r in regions}) >= 2
+
+
+def test_value_tree_and_redundant_cuts_are_left_out():
+    """A shared tree whose inner cut (x < 0 under x < 0.5) does not change the action, plus a value tree:
+    two regions, one facet each; the inner cut and the value tree do not appear."""
+    forest = FlatForest(
+        n_features=1, n_actions=2, tree_offset=[0, 5, 6], left=[1, 3, -1, -1, -1, -1], f1=[0] * 6, f2=[0] * 6,
+        w1=[1.0, 1.0, 0, 0, 0, 0], w2=[0.0] * 6, b=[0.5, 0.0, 0, 0, 0, 0],
+        value=[[0, 0], [0, 0], [0, 1.0], [1.0, 0], [1.0, 0], [3.0, 3.0]], bias=[0.0, 0.0], n_samples=np.ones(6),
+        sse=np.zeros(6), lo=[-1.0], scale=[2.0], tree_kind=("shared", "value"), tree_action=[-1, -1],
+    )
+    text = export_policy_text(forest, feature_names=["x"], action_names=["L", "R"])
+    assert text.splitlines()[0].endswith("2 regions (L: 1, R: 1)")
+    assert text.splitlines()[1:] == ["L if x < 0.5", "R if x >= 0.5"]
+    with pytest.raises(ValueError, match=r"'bounds' must have shape \(1, 2\)"):
+        policy_regions(forest, bounds=[[1.0, 0.0]])
+
+
+def test_cli_policy_format(tmp_path, capsys):
+    from qbsp_rl.cli import main
+    from qbsp_rl.export import to_json
+
+    path = tmp_path / "f.json"
+    to_json(random_forest(0), path)
+    assert main(["export", str(path), "--format", "policy"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("policy on the box ") and " regions (" in out and " if " in out
