@@ -188,9 +188,11 @@ def falsify(pb: Problem, ef, *, n_samples=20000, n_rounds=40, population=64, see
     X = np.vstack(starts)
     score, first = _batch_margins(pb, X, pb.T)
     stats = {"falsify_starts": int(X.shape[0]), "falsify_sampled_violations": int(np.sum(first >= 0))}
+    # Earliest violations first: they refute the shortest horizon, and their exact replays are short.
+    order = np.lexsort((-score, np.where(first >= 0, first, np.iinfo(np.int64).max)))
     tried = 0
-    for i in np.argsort(-score):
-        if score[i] <= 0 or tried >= 20:
+    for i in order:
+        if first[i] < 0 or tried >= 20:
             break
         tried += 1
         hit = _confirm(pb, ef, X[i])
