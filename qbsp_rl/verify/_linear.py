@@ -14,6 +14,8 @@ from ._reach import Problem, Reach, falsify
 from ._smt import smt_decide
 
 _STRATEGIES = ("auto", "smt", "reach", "falsify")
+# Above this many open sub-boxes, Z3 gets the whole initial box instead.
+_MAX_SMT_BOXES = 32
 
 
 def _check_timeout(timeout):
@@ -48,6 +50,7 @@ class _Session:
         self.pb = Problem(flat, sy)
         self.seed, self.n_samples = seed, n_samples
         self.reach = Reach(self.pb, max_nodes=max_nodes)
+        self.smt_boxes = []  # sub-boxes whose proof is Z3's, re-checked at every longer horizon
         self.stats = {}
 
     def falsify(self, horizon, deadline=None):
@@ -65,14 +68,20 @@ class _Session:
         self.stats["reach_seconds"] = self.stats.get("reach_seconds", 0.0) + time.perf_counter() - t0
         self.stats["nodes"] = self.reach.n_nodes
         self.stats["open_cells"] = len(self.reach.open)
-        if status in ("verified", "counterexample"):
+        if status == "counterexample" or (status == "verified" and not self.smt_boxes):
             return status, hit, "reach", 0.0, ""
         if status == "timeout":
             return "unknown", None, "reach", 0.0, "timeout"
         if not use_smt:
             return "unknown", None, "reach", 0.0, f"set propagation stopped ({status}; {len(self.reach.open)} open cells)"
-        # Z3 on the whole box: open nodes are polyhedra, which the Z3 encoding does not take.
-        boxes = [(self.pb.lo_out, self.pb.hi_out)]
+        # Z3 on the bounding box of each open node (a sub-box of the initial box: proving it proves the
+        # node, and a counterexample in it is a real one), or on the whole box if there are too many.
+        # Boxes Z3 closed at a shorter horizon are checked again: set propagation does not extend them.
+        new = [(nd.V.min(axis=0), nd.V.max(axis=0)) for nd in self.reach.open] if status == "open" else []
+        if status == "budget" or len(new) + len(self.smt_boxes) > _MAX_SMT_BOXES:
+            boxes = [(self.pb.lo_out, self.pb.hi_out)]
+        else:
+            boxes = self.smt_boxes + new
         self.stats["smt_boxes"] = len(boxes)
         solver_s = 0.0
         for lo, hi in boxes:
@@ -87,8 +96,8 @@ class _Session:
             if r["status"] == "unknown":
                 return "unknown", None, "reach+smt", solver_s, r["reason"]
         self.reach.open = []
-        # The boxes Z3 closed are proved up to this horizon only; a longer horizon re-splits them.
-        return "verified", None, "reach+smt", solver_s, ""
+        self.smt_boxes = boxes
+        return "verified", None, ("reach+smt" if boxes else "reach"), solver_s, ""
 
 
 def verify_linear(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizon: int, timeout=None,

@@ -388,7 +388,7 @@ class Reach:
             if nd.t == 0:
                 bad = self._unsafe(nd, X)
                 if bad is not None:
-                    hit = self._replay(bad[1], ef)
+                    hit = self._replay(bad[1], ef, nd)
                     if hit is not None:
                         return "counterexample", hit
                     self.open.append(nd)
@@ -406,7 +406,7 @@ class Reach:
                 X = self._states(nd)
                 bad = self._unsafe(nd, X)
                 if bad is not None:
-                    hit = self._replay(bad[1], ef)
+                    hit = self._replay(bad[1], ef, nd)
                     if hit is not None:
                         return "counterexample", hit
                     self.open.append(nd)
@@ -415,6 +415,16 @@ class Reach:
                 self.proved.append(nd)
         return ("open" if self.open else "verified"), None
 
-    def _replay(self, s0, ef):
-        s0 = np.clip(np.asarray(s0, dtype=np.float64), self.pb.lo_in, self.pb.hi_in)
-        return _confirm(self.pb, ef, s0)
+    def _replay(self, s0, ef, nd=None):
+        """Replay the most violating vertex, then points pulled slightly into the node: a vertex on a
+        split's hyperplane belongs, in float64, to the neighbouring node and may not violate."""
+        s0 = np.asarray(s0, dtype=np.float64)
+        tries = [s0]
+        if nd is not None:
+            centre = nd.V.mean(axis=0)
+            tries += [s0 + f * (centre - s0) for f in (1e-9, 1e-7, 1e-5, 1e-3, 1e-2, 0.1)]
+        for x in tries:
+            hit = _confirm(self.pb, ef, np.clip(x, self.pb.lo_in, self.pb.hi_in))
+            if hit is not None:
+                return hit
+        return None
