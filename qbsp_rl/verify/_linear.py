@@ -255,6 +255,7 @@ def verify_horizons(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizo
     deadline = None if timeout is None else t_start + timeout
     ses = _Session(flat, sy, seed=seed, n_samples=n_samples)
     hit = ses.falsify(hs[-1], deadline) if n_samples > 0 else None
+    hit_method = "falsify"
     t_refuted = hit[2] if hit is not None else math.inf
     out = []
     stopped = False
@@ -262,7 +263,7 @@ def verify_horizons(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizo
         if h >= t_refuted:
             states, actions, step = hit
             out.append(VerificationResult(False, "counterexample", states[:h + 1], actions[:h], step,
-                                          time.perf_counter() - t_start, 0.0, h, 0.0, "", "falsify", dict(ses.stats)))
+                                          time.perf_counter() - t_start, 0.0, h, 0.0, "", hit_method, dict(ses.stats)))
             continue
         if stopped:
             out.append(VerificationResult(False, "unknown", None, None, None, time.perf_counter() - t_start, 0.0, h,
@@ -275,7 +276,7 @@ def verify_horizons(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizo
             stopped = True
             if res.status == "counterexample":
                 t_refuted = min(t_refuted, res.violation_step)
-                hit = (res.counterexample, res.actions, res.violation_step)
+                hit, hit_method = (res.counterexample, res.actions, res.violation_step), res.method
     return out
 
 
