@@ -251,12 +251,9 @@ def test_feature_influence_checks_names(synthetic):
 
 def test_cli_importance(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
-    from qbsp_rl import zoo
     from qbsp_rl.cli import main
     from qbsp_rl.forest import QBSPForest
 
-    if "CartPole-v1" not in zoo.available():
-        pytest.skip("no bundled CartPole teacher")
     rng = np.random.default_rng(0)
     X = rng.uniform(-0.2, 0.2, (400, 4))
     pref = X[:, 2] + 0.3 * X[:, 3]
