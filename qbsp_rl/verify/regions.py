@@ -148,7 +148,7 @@ def _term(coef, fnames, precision):
 
 
 def export_policy_text(forest, bounds=None, *, feature_names=None, action_names=None, precision=4) -> str:
-    """The policy as text: per action, its regions as conjunctions of facets.
+    """The policy as text: per action, its regions as conjunctions of facets (fewest facets first).
 
     Examples
     --------
@@ -172,12 +172,14 @@ def export_policy_text(forest, bounds=None, *, feature_names=None, action_names=
     lines = [f"policy on the box {box}: {len(regions)} regions ("
              + ", ".join(f"{anames[a]}: {c}" for a, c in counts.items() if c) + ")"]
     for a in range(flat.n_actions):
+        rows = []
         for r in regions:
             if r.action != a:
                 continue
-            cons = [f"{_term(c, fnames, precision)} {op} {b:.{precision or 17}g}" if precision is not None
-                    else f"{_term(c, fnames, None)} {op} {b!r}" for c, b, op in r.constraints
-                    if not (len(c) == 1 and op in ("<=", ">=") and _on_box(c, b, lo, hi))]
+            rows.append([f"{_term(c, fnames, precision)} {op} {b:.{precision}g}" if precision is not None
+                         else f"{_term(c, fnames, None)} {op} {b!r}" for c, b, op in r.constraints
+                         if not (len(c) == 1 and op in ("<=", ">=") and _on_box(c, b, lo, hi))])
+        for cons in sorted(rows, key=len):  # simplest regions first
             lines.append(f"{anames[a]} if " + (" and ".join(cons) if cons else "anywhere in the box"))
     return "\n".join(lines)
 
