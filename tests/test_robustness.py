@@ -127,6 +127,7 @@ def test_pgd_attack_finds_the_known_flip_and_replays():
         pgd_attack(lambda x: x, X, 0.1)
 
 
+@pytest.mark.slow
 def test_cli_robustness(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("gymnasium")
