@@ -7,10 +7,14 @@ under 3 minutes on 2 cores today.
 import pytest
 
 _SLOW_ELSEWHERE = {
+    # the three tests of the paper benchmark's quick run share one 45-second fixture
     "tests/test_benchmarks_paper.py::test_quick_run_completes_every_job",
+    "tests/test_benchmarks_paper.py::test_quick_run_tables_cover_every_system",
+    "tests/test_benchmarks_paper.py::test_quick_run_figures_and_measurements",
     "tests/test_benchmark_core_speed.py::test_core_speed_quick",
     "tests/test_process.py::test_online_expansion_equals_batch_in_law[2]",
     "tests/test_process.py::test_online_expansion_equals_batch_in_law[3]",
+    "qbsp_rl/verify/_linear.py::qbsp_rl.verify._linear.verify_horizons",
 }
 
 

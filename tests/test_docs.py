@@ -31,6 +31,7 @@ def test_the_api_reference_builds_without_warnings(tmp_path):
     assert (tmp_path / "html" / "toplevel.html").is_file()
 
 
+@pytest.mark.slow
 def test_a_docstring_that_documents_a_missing_parameter_fails_the_build(tmp_path):
     # the reference's own configuration, on a module whose docstring drifted from its signature
     (tmp_path / "drifted.py").write_text(textwrap.dedent('''

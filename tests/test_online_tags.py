@@ -16,6 +16,7 @@ from stable_baselines3 import DQN  # noqa: E402
 from qbsp_rl import QBSPForest, collect_states, distill  # noqa: E402
 from qbsp_rl.teachers import CallableTeacher, SB3Teacher  # noqa: E402
 
+pytestmark = pytest.mark.slow  # four end-to-end runs (about 15 s on 2 cores)
 torch.set_num_threads(1)
 TINY = dict(max_leaves=8, n_particles=4, n_stages=3, window=1000)
 N, BATCH = 600, 200
