@@ -1,5 +1,6 @@
 """Verification of forest policies: bounded safety of the closed loop under linear dynamics
-(falsification, reachable sets, Z3), exact robustness certificates, and linearisation of
+(falsification, cell-exact reachable sets, Z3), certificates that re-check, exact robustness
+certificates (and a PGD attack for the teacher), the policy as exact regions, and linearisation of
 gymnasium environments.
 
 A Q-BSP cut is a linear inequality in two raw features, so the forest's greedy policy is piecewise

@@ -1,10 +1,10 @@
-"""Bounded safety verification of a forest policy under linear dynamics, with Z3.
+"""The Z3 path of bounded safety verification (``strategy="smt"``, and what ``"auto"`` leaves open).
 
 A Q-BSP cut is a linear inequality in two raw features, so the forest's greedy policy is piecewise
 constant over polyhedra, and a closed loop with linear dynamics ``s' = A s + B[:, a]`` is a
 formula of linear real arithmetic: exactly what an SMT solver decides (paper Sec. V-D).
 
-:func:`verify_linear` asks Z3 for an initial state in a box whose closed-loop trajectory leaves the
+:func:`smt_decide` asks Z3 for an initial state in a box whose closed-loop trajectory leaves the
 safe set ``safe_C @ s <= safe_d`` at some step ``t = 0..horizon``. ``unsat`` proves the property;
 ``sat`` yields a counterexample, which is replayed twice before it is returned: once in exact
 rational arithmetic (it must reproduce the solver's trajectory, a self-check of the encoding) and
