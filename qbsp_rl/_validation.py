@@ -39,6 +39,8 @@ from __future__ import annotations
 import math
 from numbers import Integral, Real
 
+import numpy as np
+
 __all__ = ["InvalidParameterError", "ParameterTypeError", "ParameterValueError", "check_int", "check_float", "check_probability", "check_bool", "check_option", "check_callable",
            "check_key", "param_message"]
 
@@ -158,7 +160,7 @@ def check_bool(value, name: str, owner: str) -> bool:
     ...
     qbsp_rl._validation.ParameterTypeError: The 'select_best' parameter of distill must be a bool. Got 1 instead.
     """
-    if isinstance(value, bool) or type(value).__name__ == "bool_":
+    if isinstance(value, (bool, np.bool_)):
         return bool(value)
     raise ParameterTypeError(param_message(name, owner, "a bool", value))
 
