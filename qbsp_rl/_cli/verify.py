@@ -25,7 +25,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("forest", metavar="FOREST", help="a QBSPForest.save file or a FlatForest JSON file")
-    p.add_argument("--env", default="CartPole-v1", help=f"environment; supported: {', '.join(_CARTPOLE_IDS)}")
+    p.add_argument("--env", default="CartPole-v1",
+                   help=f"environment: {', '.join(_CARTPOLE_IDS)} for the horizon property; any bundled zoo "
+                   "teacher's environment with --robustness")
     p.add_argument("--horizon", type=int, default=8, help="steps T (the property is checked at t = 0..T)")
     p.add_argument("--max-angle-deg", type=float, default=10.0, help="bound on |pole angle| in degrees")
     p.add_argument("--init-low", type=float, default=-0.05, help="lower bound of every start-state variable")
