@@ -173,5 +173,21 @@ def test_record_teacher_is_recreated_from_its_spec_and_passes_both_env_checkers(
     assert not [w for w in caught if "RecordTeacher" in str(w.message) and "unwrapped" not in str(w.message)]
     assert not [w for w in caught if "recreated" in str(w.message) or "RecordConstructorArgs" in str(w.message)]
     assert isinstance(again, RecordTeacher) and again.batch_size == 4 and again.n_recorded > 0
+    assert again.sink is target  # recreated feeding the same buffer or forest, not a copy nobody holds
     sb3_check_env(again)
     again.close()
+
+
+def test_record_teacher_takes_an_unpicklable_logger(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    from qbsp_rl import QBSPForest
+
+    writer = SummaryWriter(str(tmp_path))  # holds thread locks: a deep copy of the arguments would fail
+    forest = QBSPForest(2, max_leaves=4, n_particles=2, n_stages=2, seed=0)
+    env = RecordTeacher(gym.make("CartPole-v1"), PD_TEACHER, forest, batch_size=5, logger=writer)
+    env.reset(seed=0)
+    for _ in range(9):
+        env.step(0)
+    assert [h["step"] for h in env.history] == [5, 10] and env.spec.additional_wrappers[-1].kwargs["logger"] is writer
+    env.close()

@@ -9,7 +9,8 @@
   the agent, labels them with a teacher's Q-vectors and feeds a :class:`~qbsp_rl.buffer.TransitionBuffer`
   or a forest (through the shared :class:`~qbsp_rl.online.OnlineStep`, with the same metrics and tags as
   :func:`qbsp_rl.distill`), so a hand-written training loop distills without SB3 or TorchRL. It records its
-  constructor arguments (``gymnasium.utils.RecordConstructorArgs``), so it can be recreated from ``env.spec``.
+  constructor arguments (``gymnasium.utils.RecordConstructorArgs``, by reference), so ``gym.make(env.spec)``
+  recreates it feeding the same sink.
 """
 from __future__ import annotations
 
@@ -186,8 +187,10 @@ class RecordTeacher(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def __init__(self, env, teacher, sink, *, batch_size: int = _defaults.BATCH_SIZE, n_actions: int | None = None,
                  logger=None):
+        # the teacher, sink and logger are recorded as references, not deep copies: a copy would duplicate a
+        # whole DQN per wrapper, fail on a SummaryWriter, and recreate the wrapper feeding a forest nobody holds
         gym.utils.RecordConstructorArgs.__init__(self, teacher=teacher, sink=sink, batch_size=batch_size,
-                                                 n_actions=n_actions, logger=logger)
+                                                 n_actions=n_actions, logger=logger, _disable_deepcopy=True)
         gym.Wrapper.__init__(self, env)
         batch_size = check_int(batch_size, "batch_size", "RecordTeacher", low=1)
         if not (isinstance(sink, TransitionBuffer) or callable(getattr(sink, "partial_fit", None)) or callable(sink)):
