@@ -465,6 +465,7 @@ def plot_partition(
     feature_names=None,
     action_names=None,
     show_cells: bool = True,
+    show_regions: bool = False,
     title=None,
     dpi: int = 120,
 ):
@@ -492,6 +493,10 @@ def plot_partition(
         Draw into this Axes instead of a new figure.
     feature_names, action_names : sequence of str, optional
     show_cells : bool, default True
+        Outline every tree's leaf cells (thin black).
+    show_regions : bool, default False
+        Outline the policy regions of :func:`qbsp_rl.verify.policy_regions` in the slice (thick, in
+        their action's colour): where each action wins, without the cells that do not change it.
     title : str, optional
     dpi : int, default 120
 
@@ -587,6 +592,13 @@ def plot_partition(
                 xs = [p[0] for p in poly] + [poly[0][0]]
                 ys = [p[1] for p in poly] + [poly[0][1]]
                 ax.plot(xs, ys, color="k", linewidth=0.6, alpha=0.7)
+    if show_regions:
+        from .verify.regions import region_polygons
+
+        for a, poly in region_polygons(flat, (i, j), x0, box):
+            xs = [p[0] for p in poly] + [poly[0][0]]
+            ys = [p[1] for p in poly] + [poly[0][1]]
+            ax.plot(xs, ys, color=colours[a], linewidth=2.0)
     ax.set_xlim(u0, u1)
     ax.set_ylim(v0, v1)
     ax.set_xlabel(fnames[i])

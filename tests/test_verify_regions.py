@@ -78,3 +78,29 @@ def test_cli_policy_format(tmp_path, capsys):
     assert main(["export", str(path), "--format", "policy"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("policy on the box ") and " regions (" in out and " if " in out
+
+
+def test_region_polygons_in_a_slice_match_act():
+    """The slice polygons tile the slice, and the action at each polygon's centroid is its region's."""
+    from qbsp_rl.verify.regions import region_polygons
+
+    forest = random_forest(1)
+    x0 = np.array([0.0, 0.0, 0.3])
+    polys = region_polygons(forest, (0, 1), x0, ((-1.0, 1.0), (-1.0, 1.0)))
+    area = 0.0
+    for a, poly in polys:
+        P = np.array(poly)
+        x, y = P[:, 0], P[:, 1]
+        area += 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
+        c = P.mean(axis=0)
+        assert forest.act(np.array([c[0], c[1], x0[2]])) == a
+    assert area == pytest.approx(4.0, rel=1e-6)
+
+
+def test_plot_partition_draws_regions(tmp_path):
+    pytest.importorskip("matplotlib")
+    from qbsp_rl.export import plot_partition
+
+    forest = random_forest(0)
+    fig = plot_partition(forest, dims=(0, 1), show_cells=False, show_regions=True, path=tmp_path / "p.png")
+    assert len(fig.axes[0].lines) >= 2 and (tmp_path / "p.png").stat().st_size > 0

@@ -17,7 +17,7 @@ import numpy as np
 from ..export import _as_flat
 from ._reach import FloatPolicy, _clip
 
-__all__ = ["PolicyRegion", "policy_regions", "export_policy_text"]
+__all__ = ["PolicyRegion", "policy_regions", "export_policy_text", "region_polygons"]
 
 
 @dataclass(frozen=True)
@@ -187,3 +187,37 @@ def export_policy_text(forest, bounds=None, *, feature_names=None, action_names=
 def _on_box(coef, bound, lo, hi):
     (f, c), = coef.items()
     return c == 1.0 and (bound == lo[f] or bound == hi[f])
+
+
+def region_polygons(forest, dims, x0, box) -> list:
+    """(action, polygon) for every policy region in the 2-D slice through ``x0`` spanned by ``dims``.
+
+    ``box`` is ``((umin, umax), (vmin, vmax))`` for the two features; the other features are fixed at
+    ``x0``. Used by :func:`qbsp_rl.export.plot_partition` (``show_regions=True``).
+    """
+    from ..export import _clip as _clip2d
+
+    flat = _as_flat(forest)
+    i, j = (int(v) for v in dims)
+    x0 = np.asarray(x0, dtype=np.float64)
+    b = np.empty((flat.n_features, 2))
+    for k in range(flat.n_features):
+        pad = 1e-9 * (1.0 + abs(x0[k]))
+        b[k] = (x0[k] - pad, x0[k] + pad)
+    b[i], b[j] = box[0], box[1]
+    out = []
+    for r in policy_regions(flat, b):
+        (u0, u1), (v0, v1) = box
+        poly = [(u0, v0), (u1, v0), (u1, v1), (u0, v1)]
+        for coef, bound, op in r.constraints:
+            a = float(coef.get(i, 0.0))
+            c2 = float(coef.get(j, 0.0))
+            rhs = bound - sum(w * x0[f] for f, w in coef.items() if f not in (i, j))
+            if a == 0.0 and c2 == 0.0:
+                continue  # a bound on a fixed feature: x0 satisfies it (the slab is inside it)
+            poly = _clip2d(poly, a, c2, rhs) if op in ("<", "<=") else _clip2d(poly, -a, -c2, -rhs)
+            if len(poly) < 3:
+                break
+        if len(poly) >= 3:
+            out.append((r.action, poly))
+    return out
