@@ -1,137 +1,170 @@
-"""Particles, stored trees and the Ordered SMC stage loop (paper Alg. 3, spec §3).
+"""Particles, stored trees and the Ordered SMC stage loop (paper Alg. 3; docs/algorithm.md §3).
 
-The loop over stages and particles stays in Python (cheap: R + 1 kernel calls per stage) so that
-threads can grow particles side by side (``n_jobs``); the inner work is in :mod:`qbsp_rl._kernels`.
-Every particle draws from its own random stream, keyed by (batch, tree, sweep, stage, particle), so
-the result does not depend on ``n_jobs``.
+The loop over stages and particles stays in Python (R + 1 kernel calls per stage) so that threads can
+grow particles side by side (``n_jobs``); the inner work is in :mod:`qbsp_rl._kernels`. Every particle
+draws from its own random stream, keyed by (batch, tree, sweep, stage, particle), so the result does
+not depend on ``n_jobs``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
 
 import numpy as np
 
 from ._kernels import extend as _ek
 from ._kernels import grow as _gk
+from ._kernels import layout as _lay
 from ._kernels.rng import make_state
 
-_PARTICLE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end",
-                    "S", "Q2", "logm", "pe", "rate")
-_STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit",
-                       "hoff", "hlen", "mu", "cnt", "sse")
+_STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "hx", "hy", "hlen",
+                       "mu", "cnt", "sse")
+_STORED_FILL = {"left": -1, "right": -1, "parent": -1, "pair": -1, "tsplit": np.inf}
+_STORED_DTYPES = {"left": np.int32, "right": np.int32, "parent": np.int32, "pair": np.int32, "hlen": np.int32,
+                  "tst": np.int64}
 
 
-@dataclass
 class TreeData:
-    """What every particle of one tree's SMC reads (shared, read-only)."""
+    """What every particle of one tree's SMC reads (shared, read-only), and its configuration.
 
-    X: np.ndarray        # (N, d) scaled window states
-    Y: np.ndarray        # (N, mo) targets shifted by m0
-    pairs: np.ndarray    # (P, 2) int64
-    m0: np.ndarray       # (mo,)
-    tau2: np.ndarray     # (mo,)
-    sigma2: np.ndarray   # (mo,)
-    min_leaf: int
-    max_leaves: int
-    use_rank: bool
-    base: np.ndarray     # (N, m) other trees' contribution to Q̂ on the window, plus this tree's m0 mapped
-    amapw: np.ndarray    # (mo, m) weighted map from this tree's outputs to actions
-    trank: np.ndarray    # (N, m) teacher ranks
+    ``n_candidates`` K selects the cut proposal: 0 is the paper's prior proposal, K >= 1 the posterior
+    proposal with K prior (pair, θ) candidates per cut. ``min_child`` only matters for K >= 1.
+    """
+
+    def __init__(self, X, Y, pairs, m0, tau2, sigma2, min_leaf, max_leaves, use_rank, base, amapw, trank,
+                 n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE):
+        N = X.shape[0]
+        self.m0 = np.asarray(m0, np.float64)
+        tau2 = np.ascontiguousarray(tau2, np.float64)
+        sigma2 = np.ascontiguousarray(sigma2, np.float64)
+        lgn, qcoef = _gk.count_tables(N, tau2, sigma2)
+        self.win = _lay.Window(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(Y, np.float64),
+                               np.ascontiguousarray(pairs, np.int64), tau2, sigma2,
+                               np.ascontiguousarray(base, np.float64), np.ascontiguousarray(amapw, np.float64),
+                               np.ascontiguousarray(trank, np.float64), lgn, qcoef)
+        self.cfg = _lay.Config(int(min_leaf), int(min_child), int(max_leaves), bool(use_rank), int(n_candidates),
+                               int(subsample))
+        self._const = None
+        self._scratch = threading.local()
+
+    # convenient read-only views
+    X = property(lambda self: self.win.X)
+    Y = property(lambda self: self.win.Y)
+    pairs = property(lambda self: self.win.pairs)
+    tau2 = property(lambda self: self.win.tau2)
+    sigma2 = property(lambda self: self.win.sigma2)
+    base = property(lambda self: self.win.base)
+    max_leaves = property(lambda self: self.cfg.max_leaves)
+    use_rank = property(lambda self: self.cfg.use_rank)
 
     @property
     def N(self) -> int:
-        return self.X.shape[0]
+        return self.win.X.shape[0]
+
+    @property
+    def mo(self) -> int:
+        return self.win.Y.shape[1]
+
+    @property
+    def const(self) -> float:
+        if self._const is None:
+            self._const = float(_gk.window_constant(self.win))
+        return self._const
+
+    def scratch(self, cap: int) -> _lay.Scratch:
+        """This thread's scratch space (re-made when a particle needs a larger node capacity)."""
+        sc = getattr(self._scratch, "sc", None)
+        if sc is None or sc.absr.shape[0] < cap:
+            sc = _lay.make_scratch(self.N, self.pairs.shape[0], self.mo, self.base.shape[1],
+                                   self.cfg.n_candidates, max(cap, 16))
+            self._scratch.sc = sc
+        return sc
 
 
 class Particle:
-    """One SMC particle: node arrays (capacity doubles on demand) plus per-point state."""
+    """One SMC particle: a :class:`~qbsp_rl._kernels.layout.Particle` bundle whose node capacity doubles
+    on demand."""
 
-    def __init__(self, cap: int, N: int, P: int, mo: int, _empty: bool = False):
-        if _empty:
-            return
-        self.left = np.empty(cap, np.int32)
-        self.right = np.empty(cap, np.int32)
-        self.pair = np.empty(cap, np.int32)
-        self.cc = np.empty(cap)
-        self.ss = np.empty(cap)
-        self.uu = np.empty(cap)
-        self.tsplit = np.empty(cap)
-        self.start = np.empty(cap, np.int64)
-        self.end = np.empty(cap, np.int64)
-        self.S = np.empty((cap, mo))
-        self.Q2 = np.empty((cap, mo))
-        self.logm = np.empty(cap)
-        self.pe = np.empty((cap, P))
-        self.rate = np.empty(cap)
-        self.perm = np.empty(N, np.int64)
-        self.pred = np.empty((N, mo))
-        self.rterm = np.zeros(N)
-        self.st = np.zeros(3)
-        self.ist = np.zeros(2, np.int64)
+    __slots__ = ("a",)
 
-    def arrays(self):
-        return tuple(getattr(self, f) for f in _PARTICLE_FIELDS) + (
-            self.perm, self.pred, self.rterm, self.st, self.ist)
+    def __init__(self, arrays: _lay.Particle):
+        self.a = arrays
+
+    def __getattr__(self, name):
+        return getattr(self.a, name)
+
+    @classmethod
+    def empty(cls, data: TreeData, cap: int) -> "Particle":
+        return cls(_lay.empty_particle(cap, data.N, data.pairs.shape[0], data.mo))
 
     def copy(self) -> "Particle":
-        new = Particle(0, 0, 0, 0, _empty=True)
-        for f in _PARTICLE_FIELDS + ("perm", "pred", "rterm", "st", "ist"):
-            setattr(new, f, getattr(self, f).copy())
-        return new
+        return Particle(_lay.Particle(*(f.copy() for f in self.a)))
 
     def enlarge(self) -> None:
-        cap = self.left.shape[0]
-        for f in _PARTICLE_FIELDS:
-            a = getattr(self, f)
+        cap = self.a.left.shape[0]
+        fields = {}
+        for name in _lay.NODE_FIELDS:
+            a = getattr(self.a, name)
             b = np.empty((2 * cap,) + a.shape[1:], a.dtype)
             b[:cap] = a
-            setattr(self, f, b)
+            fields[name] = b
+        self.a = self.a._replace(**fields)
 
     @property
     def loglik(self) -> float:
-        return float(self.st[1])
+        """Log marginal likelihood of the window under this tree (every output, exact)."""
+        return float(self.a.st[1])
 
     @property
     def rank_sum(self) -> float:
-        return float(self.st[2])
+        return float(self.a.st[2])
+
+    @property
+    def stage_logw(self) -> float:
+        return float(self.a.st[3])
 
     @property
     def n_leaves(self) -> int:
-        return int(self.ist[1])
+        return int(self.a.ist[1])
 
     @property
     def n_nodes(self) -> int:
-        return int(self.ist[0])
+        return int(self.a.ist[0])
 
     # ------------------------------------------------------------------ kernels
     @classmethod
     def root(cls, data: TreeData, cap: int) -> "Particle":
-        p = cls(cap, data.N, data.pairs.shape[0], data.Y.shape[1])
-        _gk.init_root(data.X, data.Y, data.pairs, data.tau2, data.sigma2, data.min_leaf, data.use_rank,
-                      data.base, data.amapw, data.trank, *p.arrays())
+        p = cls.empty(data, cap)
+        _gk.init_root(data.win, data.cfg, p.a, data.scratch(cap))
         return p
 
-    def grow(self, data: TreeData, t_end: float, rng_state: np.ndarray) -> None:
+    def grow(self, data: TreeData, t_end: float, rng_state: np.ndarray, quota: int | None = None) -> None:
+        """Grow up to time ``t_end`` with the tree's proposal (the posterior one stops at ``quota`` leaves)."""
+        if data.cfg.n_candidates > 0:
+            q = int(data.max_leaves if quota is None else min(quota, data.max_leaves))
+            while _gk.grow_stage_posterior(data.win, data.cfg, self.a, float(t_end), q, rng_state,
+                                           data.scratch(1)) == 1:
+                self.enlarge()
+            return
         while True:
-            status = _gk.grow_stage(data.X, data.Y, data.pairs, data.tau2, data.sigma2, data.min_leaf,
-                                    data.max_leaves, data.use_rank, data.base, data.amapw, data.trank,
-                                    t_end, rng_state, *self.arrays())
+            status = _gk.grow_stage(data.win, data.cfg, self.a, float(t_end), rng_state,
+                                    data.scratch(self.a.left.shape[0]))
             if status != 1:
                 return
             self.enlarge()
 
     def finish_rates(self, data: TreeData, all_leaves: bool = False) -> None:
         """Exact rates for the leaves that only carry a bound (or for every leaf)."""
-        _gk.finish_rates(data.X, data.pairs, data.min_leaf, self.left, self.start, self.end, self.pe,
-                         self.rate, self.perm, self.ist, all_leaves)
+        _gk.finish_rates(data.win, data.cfg, self.a, all_leaves, data.scratch(self.a.left.shape[0]))
 
 
 class StoredTree:
-    """A tree kept between batches: cuts, split times, per-node hulls and node statistics."""
+    """A tree kept between batches: cuts, split times, per-node hulls (fixed slots of
+    ``HULL_MAX`` vertices, :mod:`qbsp_rl._kernels.extend`) and node statistics."""
 
-    def __init__(self, cap: int, P: int, mo: int, pool_cap: int = 64, _empty: bool = False):
+    def __init__(self, cap: int, P: int, mo: int, _empty: bool = False):
         if _empty:
             return
+        H = _ek.HULL_MAX
         self.left = np.full(cap, -1, np.int32)
         self.right = np.full(cap, -1, np.int32)
         self.parent = np.full(cap, -1, np.int32)
@@ -140,14 +173,13 @@ class StoredTree:
         self.ss = np.zeros(cap)
         self.uu = np.zeros(cap)
         self.tsplit = np.full(cap, np.inf)
-        self.hoff = np.zeros((cap, P), np.int64)
-        self.hlen = np.zeros((cap, P), np.int64)
+        self.hx = np.zeros((cap, P, H))
+        self.hy = np.zeros((cap, P, H))
+        self.hlen = np.zeros((cap, P), np.int32)
         self.mu = np.zeros((cap, mo))
         self.cnt = np.zeros(cap)
         self.sse = np.zeros(cap)
-        self.poolx = np.empty(pool_cap)
-        self.pooly = np.empty(pool_cap)
-        self.tst = np.array([1, 0], np.int64)  # a single empty root leaf
+        self.tst = np.array([1], np.int64)  # a single empty root leaf
 
     @property
     def n_nodes(self) -> int:
@@ -157,10 +189,17 @@ class StoredTree:
     def n_leaves(self) -> int:
         return int(np.sum(self.left[: self.n_nodes] < 0))
 
+    @property
+    def nbytes(self) -> int:
+        return int(sum(getattr(self, f).nbytes for f in _STORED_NODE_FIELDS + ("tst",)))
+
     def copy(self) -> "StoredTree":
+        """A copy of the used nodes only (the slack that online expansion reserved is not kept)."""
         new = StoredTree(0, 0, 0, _empty=True)
-        for f in _STORED_NODE_FIELDS + ("poolx", "pooly", "tst"):
-            setattr(new, f, getattr(self, f).copy())
+        nn = self.n_nodes
+        for f in _STORED_NODE_FIELDS:
+            setattr(new, f, getattr(self, f)[:nn].copy())
+        new.tst = self.tst.copy()
         return new
 
     def ensure_nodes(self, n_more: int) -> None:
@@ -171,40 +210,47 @@ class StoredTree:
         new_cap = max(2 * cap, need)
         for f in _STORED_NODE_FIELDS:
             a = getattr(self, f)
-            fill = {"left": -1, "right": -1, "parent": -1, "pair": -1, "tsplit": np.inf}.get(f, 0)
-            b = np.full((new_cap,) + a.shape[1:], fill, a.dtype)
+            b = np.full((new_cap,) + a.shape[1:], _STORED_FILL.get(f, 0), a.dtype)
             b[:cap] = a
             setattr(self, f, b)
+
+    def compact(self) -> None:
+        """Drop unused node capacity."""
+        nn = self.n_nodes
+        for f in _STORED_NODE_FIELDS:
+            setattr(self, f, np.ascontiguousarray(getattr(self, f)[:nn]))
 
     def extend(self, Xnew: np.ndarray, order: np.ndarray, budget: float, pairs: np.ndarray,
                rng_state: np.ndarray) -> int:
         """Online expansion with the new (scaled) points; returns how many cuts were inserted."""
         self.ensure_nodes(2 * len(order))
-        self.poolx, self.pooly, n_ins = _ek.extend_batch(
+        n_ins = _ek.extend_batch(
             Xnew, order, float(budget), pairs, rng_state, self.left, self.right, self.parent, self.pair,
-            self.cc, self.ss, self.uu, self.tsplit, self.hoff, self.hlen, self.poolx, self.pooly, self.tst)
+            self.cc, self.ss, self.uu, self.tsplit, self.hx, self.hy, self.hlen, self.tst)
+        self.compact()
         return int(n_ins)
 
     @classmethod
     def from_particle(cls, p: Particle, data: TreeData) -> "StoredTree":
         nn = p.n_nodes
         P = data.pairs.shape[0]
-        mo = data.Y.shape[1]
-        t = cls(nn, P, mo, pool_cap=max(64, nn * P * 8))
-        t.poolx, t.pooly = _ek.persist(
-            data.X, data.pairs, data.m0, data.tau2, data.sigma2, data.Y,
-            p.left, p.right, p.pair, p.cc, p.ss, p.uu, p.tsplit, p.start, p.end, p.S, p.Q2, p.perm, nn,
-            t.left, t.right, t.parent, t.pair, t.cc, t.ss, t.uu, t.tsplit, t.hoff, t.hlen, t.mu, t.cnt,
-            t.sse, t.poolx, t.pooly, t.tst)
+        t = cls(nn, P, data.mo)
+        N = data.N
+        _ek.persist(data.X, data.pairs, data.m0, data.tau2, data.sigma2, data.Y,
+                    p.left, p.right, p.pair, p.cc, p.ss, p.uu, p.tsplit, p.start, p.end, p.S, p.perm, nn,
+                    t.left, t.right, t.parent, t.pair, t.cc, t.ss, t.uu, t.tsplit, t.hx, t.hy, t.hlen, t.mu,
+                    t.cnt, t.sse, t.tst, np.empty(N + 2 * _ek.HULL_MAX), np.empty(N + 2 * _ek.HULL_MAX),
+                    np.empty(N + 2 * _ek.HULL_MAX + 1), np.empty(N + 2 * _ek.HULL_MAX + 1),
+                    np.empty(N + 2 * _ek.HULL_MAX, np.int64))
+        t.tsplit[t.left < 0] = np.inf  # particles keep a leaf's settled time there; stored leaves have none
         return t
 
     def materialize(self, data: TreeData) -> Particle:
         """Route the window through this tree: a particle with every node (for reference weights)."""
         nn = self.n_nodes
-        p = Particle(max(nn, 1), data.N, data.pairs.shape[0], data.Y.shape[1])
-        _gk.materialize(data.X, data.Y, data.tau2, data.sigma2, data.use_rank, data.base, data.amapw,
-                        data.trank, self.left[:nn], self.right[:nn], self.pair[:nn], self.cc[:nn],
-                        self.ss[:nn], self.uu[:nn], self.tsplit[:nn], data.pairs, *p.arrays())
+        p = Particle.empty(data, max(nn, 1))
+        _gk.materialize(data.win, self.left[:nn], self.right[:nn], self.pair[:nn], self.cc[:nn], self.ss[:nn],
+                        self.uu[:nn], self.tsplit[:nn], p.a)
         return p
 
     def leaves_of(self, X: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -217,24 +263,39 @@ class StoredTree:
     # ------------------------------------------------------------------ persistence
     def to_arrays(self, prefix: str) -> dict:
         nn = self.n_nodes
-        used = int(self.tst[1])
         out = {f"{prefix}{f}": getattr(self, f)[:nn] for f in _STORED_NODE_FIELDS}
-        out[f"{prefix}poolx"] = self.poolx[:used]
-        out[f"{prefix}pooly"] = self.pooly[:used]
         out[f"{prefix}tst"] = self.tst
         return out
 
     @classmethod
-    def from_arrays(cls, arrays: dict, prefix: str) -> "StoredTree":
+    def from_arrays(cls, arrays: dict, prefix: str, version: int = 2) -> "StoredTree":
         t = cls(0, 0, 0, _empty=True)
-        dtypes = {"left": np.int32, "right": np.int32, "parent": np.int32, "pair": np.int32,
-                  "hoff": np.int64, "hlen": np.int64, "tst": np.int64}
-        for f in _STORED_NODE_FIELDS + ("poolx", "pooly", "tst"):
-            a = np.array(arrays[f"{prefix}{f}"], dtype=dtypes.get(f, np.float64))
-            setattr(t, f, a)
-        if t.poolx.shape[0] == 0:
-            t.poolx = np.empty(64)
-            t.pooly = np.empty(64)
+        if version < 2:
+            return cls._from_v1_arrays(arrays, prefix)
+        for f in _STORED_NODE_FIELDS + ("tst",):
+            setattr(t, f, np.array(arrays[f"{prefix}{f}"], dtype=_STORED_DTYPES.get(f, np.float64)))
+        if t.hx.ndim != 3 or t.hx.shape[2] != _ek.HULL_MAX:
+            raise ValueError(f"stored hull slots must have {_ek.HULL_MAX} vertices. Got shape {t.hx.shape} instead.")
+        return t
+
+    @classmethod
+    def _from_v1_arrays(cls, arrays: dict, prefix: str) -> "StoredTree":
+        """Format 1 kept every hull in one vertex pool (offsets ``hoff``, lengths ``hlen``): move each
+        into its fixed slot (reduced to HULL_MAX vertices if it had more)."""
+        hoff = np.asarray(arrays[f"{prefix}hoff"], np.int64)
+        hlen = np.asarray(arrays[f"{prefix}hlen"], np.int64)
+        poolx = np.asarray(arrays[f"{prefix}poolx"], np.float64)
+        pooly = np.asarray(arrays[f"{prefix}pooly"], np.float64)
+        C, P = hoff.shape
+        mo = np.asarray(arrays[f"{prefix}mu"]).shape[1]
+        t = cls(C, P, mo)
+        for f in ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "mu", "cnt", "sse"):
+            setattr(t, f, np.array(arrays[f"{prefix}{f}"], dtype=_STORED_DTYPES.get(f, np.float64)))
+        for k in range(C):
+            for p in range(P):
+                o, h = hoff[k, p], hlen[k, p]
+                t.hlen[k, p] = _ek.reduce_hull(poolx[o:o + h], pooly[o:o + h], h, t.hx[k, p], t.hy[k, p])
+        t.tst = np.array([np.asarray(arrays[f"{prefix}tst"])[0]], np.int64)
         return t
 
 
@@ -250,33 +311,49 @@ def _softmax(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, n_particles: int,
-                n_stages: int, ranking_weight: float, eta: float, seed_key, entropy, pool=None) -> Particle:
-    """Ordered SMC for one tree (Alg. 3 with the corrections of spec §3.2-3.4, Mode A weights).
+def _stream(entropy, key) -> np.ndarray:
+    return make_state(np.random.SeedSequence(entropy, spawn_key=tuple(int(k) for k in key)))
 
-    Every stage clones the last winner R times, grows each clone on (B_{i-1}, B_i], weighs it by its
-    marginal-likelihood ratio, adds the reference truncated at B_i, mixes the normalised likelihood
-    weights with normalised ranking weights, W = (1 - α) softmax(ℓ) + α softmax(-η N ρ), and draws one
-    winner. Particles over ``data.max_leaves`` leaves get weight 0.
+
+def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, n_particles: int,
+                n_stages: int, ranking_weight: float, eta: float, seed_key, entropy, pool=None,
+                bounds=None, weighting: str = "normaliser") -> Particle:
+    """Ordered SMC for one tree (Alg. 3 with the corrections of docs/algorithm.md §3, Mode A weights).
+
+    ``bounds`` are the stage ends B_1..B_S (default: equal time intervals of ``budget``).
+    ``weighting="normaliser"`` weighs a particle by its incremental importance weight (the SMC of the
+    paper); ``"realised"`` by the gain in log marginal likelihood of its own tree over the stage, which
+    selects the best-fitting clone (docs/algorithm.md §3.5).
+
+    Every stage clones the last winner R times, grows each clone on (B_{i-1}, B_i] and weighs it by the
+    log incremental weights of its new cuts (log ρ under the prior proposal, log Ẑ under the posterior
+    proposal); the reference truncated at B_i is particle R + 1, weighed on the same footing. The
+    normalised likelihood weights are mixed with normalised ranking weights,
+    W = (1 - α) softmax(ℓ) + α softmax(-η N ρ), and one winner is drawn. Particles over
+    ``data.max_leaves`` leaves get weight 0.
     """
     N = data.N
     m = data.base.shape[1]
     cap0 = int(min(max(2 * data.max_leaves + 1, 8), 2 * N + 1, 4096))
     winner = Particle.root(data, cap0)
-    full_ref = reference.materialize(data) if reference is not None else None
+    full_ref = reference.materialize(data) if reference is not None and reference.n_nodes > 1 else None
     ref_prev_ll = winner.loglik
     pick_rng = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=tuple(seed_key) + (1 << 20,)))
-    bounds = budget * np.arange(1, n_stages + 1) / n_stages
+    if bounds is None:
+        bounds = budget * np.arange(1, n_stages + 1) / n_stages  # the paper's equal time intervals
     b_prev = 0.0
     for i, b_i in enumerate(bounds):
+        # the winner is left alone as the stage's no-change candidate would be a clone; clones get
+        # their own arrays (a clone's growth rewrites perm / pred / rterm in place)
         clones = [winner.copy() for _ in range(n_particles)]
-        states = [make_state(np.random.SeedSequence(entropy, spawn_key=tuple(seed_key) + (i, r)))
-                  for r in range(n_particles)]
         for c in clones:
-            c.st[0] = b_prev
+            c.a.st[0] = b_prev
+            c.a.st[3] = 0.0
+
+        quota = int(np.ceil((i + 1) * data.max_leaves / n_stages))
 
         def run(r):
-            clones[r].grow(data, float(b_i), states[r])
+            clones[r].grow(data, float(b_i), _stream(entropy, tuple(seed_key) + (i, r)), quota)
 
         if pool is not None:
             list(pool.map(run, range(n_particles)))
@@ -284,16 +361,20 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             for r in range(n_particles):
                 run(r)
         if full_ref is not None:
-            ref = Particle(max(full_ref.n_nodes, 1), N, data.pairs.shape[0], data.Y.shape[1])
-            fr = full_ref
-            _gk.truncate(float(b_i), data.use_rank, data.base, data.amapw, data.trank, data.tau2, data.sigma2,
-                         fr.left, fr.right, fr.pair, fr.cc, fr.ss, fr.uu, fr.tsplit, fr.start, fr.end, fr.S,
-                         fr.Q2, fr.logm, fr.perm, *ref.arrays())
+            ref = Particle.empty(data, max(full_ref.n_nodes, 1))
+            sc = data.scratch(ref.a.left.shape[0])
+            _gk.truncate(float(b_i), data.win, data.cfg, full_ref.a, ref.a, sc, data.const)
+            ref.a.st[3] = _gk.reference_logw(data.win, data.cfg, full_ref.a, b_prev, float(b_i),
+                                             _stream(entropy, tuple(seed_key) + (i, n_particles)), sc)
         else:
             ref = Particle.root(data, cap0)
-            ref.st[0] = float(b_i)
+            ref.a.st[0] = float(b_i)
         cands = clones + [ref]
-        ell = np.array([c.loglik - winner.loglik for c in clones] + [ref.loglik - ref_prev_ll])
+        if weighting == "realised":
+            # the stage's gain in log marginal likelihood of each particle's own tree
+            ell = np.array([c.loglik - winner.loglik for c in clones] + [ref.loglik - ref_prev_ll])
+        else:
+            ell = np.array([c.stage_logw for c in cands])
         over = np.array([c.n_leaves > data.max_leaves for c in cands])
         ell[over] = -np.inf
         W = _softmax(ell)
@@ -308,26 +389,56 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
         ref_prev_ll = ref.loglik
         winner = cands[w]
         # the winner's leaves get exact rates once here rather than in each of the next R clones
-        winner.finish_rates(data, all_leaves=(w == n_particles and full_ref is not None))
+        if data.cfg.n_candidates <= 0:
+            winner.finish_rates(data, all_leaves=(w == n_particles and full_ref is not None))
         b_prev = float(b_i)
     return winner
 
 
-def calibrate_budget(X: np.ndarray, pairs: np.ndarray, *, target_leaves: float, max_leaves: int,
-                     min_leaf: int, n_replicates: int, rng_state: np.ndarray) -> float:
-    """Budget B whose prior mean leaf count on X is ``target_leaves`` (spec §1.8, findings §3).
+def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf: int, n_replicates: int,
+                   rng_state: np.ndarray, target_leaves: float | None = None, budget: float | None = None,
+                   cap: int = 64) -> tuple[float, np.ndarray]:
+    """(budget B, stage ends B_1 <= ... <= B_S = B) from prior trees grown on X (§1.8).
 
-    One prior growth per replicate gives the whole leaves(B) step function; the mean over replicates
-    is non-decreasing in B, and B is the smallest split time at which it reaches the target (trees
-    capped at ``max_leaves`` count as ``max_leaves`` beyond their last split).
+    Global-clock trees are nested in time, so one prior growth per replicate gives the whole
+    leaves(B) curve; its mean over replicates is non-decreasing. Without a fixed ``budget``, B is the
+    smallest split time at which the mean reaches ``target_leaves``. Stage i ends where the prior mean
+    leaf count reaches 1 + i (leaves(B) - 1) / S, so every stage adds about the same number of cuts (the
+    paper's equal time intervals put most cuts in the last stages, because the total cut rate grows with
+    the number of leaves). Prior trees stop at ``cap`` leaves.
     """
-    cap = int(max(2, min(max_leaves, 2 * target_leaves + 2)))
-    times = _gk.prior_split_times(X, pairs, int(min_leaf), cap, rng_state, int(n_replicates))
+    if target_leaves is not None:
+        cap = int(max(2, 2 * target_leaves + 2))
+    N = X.shape[0]
+    data = TreeData(X, np.zeros((N, 1)), pairs, np.zeros(1), np.ones(1), np.ones(1), min_leaf, cap, False,
+                    np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), n_candidates=0)
+    p = Particle.empty(data, 2 * cap + 1)
+    times = _gk.prior_split_times(data.win, data.cfg, p.a, rng_state, int(n_replicates),
+                                  data.scratch(2 * cap + 1))
     finite = np.sort(times[np.isfinite(times)])
     if finite.size == 0:
-        return 1.0  # nothing can be cut (too few distinct points): any budget gives one leaf
-    for t in finite:
-        mean_leaves = 1.0 + np.mean(np.sum(times <= t, axis=1))
-        if mean_leaves >= target_leaves:
-            return float(t)
-    return float(finite[-1])
+        # nothing can be cut (too few distinct points): any budget gives one leaf
+        B = 1.0 if budget is None else float(budget)
+        return B, B * np.arange(1, n_stages + 1) / n_stages
+    # mean leaf count just after each split time
+    counts = 1.0 + np.arange(1, finite.size + 1) / times.shape[0]
+    if budget is None:
+        hit = np.flatnonzero(counts >= target_leaves)
+        B = float(finite[hit[0]] if hit.size else finite[-1])
+    else:
+        B = float(budget)
+    at_b = 1.0 + np.sum(finite <= B) / times.shape[0]
+    bounds = np.empty(n_stages)
+    for i in range(1, n_stages):
+        goal = 1.0 + i * (at_b - 1.0) / n_stages
+        hit = np.flatnonzero(counts >= goal)
+        bounds[i - 1] = min(float(finite[hit[0]]) if hit.size else B, B)
+    bounds[n_stages - 1] = B
+    return B, np.maximum.accumulate(bounds)
+
+
+def calibrate_budget(X: np.ndarray, pairs: np.ndarray, *, target_leaves: float, max_leaves: int,
+                     min_leaf: int, n_replicates: int, rng_state: np.ndarray) -> float:
+    """Budget B whose prior mean leaf count on X is ``target_leaves`` (§1.8); see :func:`prior_schedule`."""
+    return prior_schedule(X, pairs, n_stages=1, min_leaf=min_leaf, n_replicates=n_replicates,
+                          rng_state=rng_state, target_leaves=target_leaves)[0]

@@ -27,14 +27,18 @@ from .flat import FlatForest
 __all__ = ["QBSPForest", "NotFittedError"]
 
 FORMAT_NAME = "qbsp-rl-forest"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: proposal / n_candidates, fixed-size hull slots (1 is read and converted)
 
 _TARGETS = ("q", "advantage", "shared")
+_PROPOSALS = ("posterior", "prior")
 _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
-# Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves: SMC trees end 1.4-2.8x
-# above the prior mean (prototype-findings §3), and max_leaves is also a hard cap.
-_PRIOR_LEAF_FRACTION = 0.5
+# Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves (max_leaves is also a hard
+# cap and the stage quotas share it out): the posterior proposal fills the leaves the data support.
+_PRIOR_LEAF_FRACTION = 1.0
 _CALIBRATION_REPLICATES = 10
+# SMC selection by the realised gain in log marginal likelihood (docs/algorithm.md §3.5: the
+# normaliser weights picked clones that left their largest leaf whole on 2 of 8 CartPole fits)
+_WEIGHTING = "realised"
 _BART_K = 2.0            # τ = range / (2k)          (spec §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
 _SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
@@ -91,14 +95,24 @@ class QBSPForest:
         on the same targets with full-scale priors (the paper's forest, spec §6 averaging mode).
     max_leaves : int or None, default 32
         Leaf control: the budget is re-calibrated on every window so that the *prior* mean leaf count
-        is ``max_leaves / 2``, and no tree grows past ``max_leaves`` leaves. ``None`` needs ``budget``.
+        is ``max_leaves``, and no tree grows past ``max_leaves`` leaves. ``None`` needs ``budget``.
     budget : float or None, default None
         A fixed budget B (the paper's behaviour). When given, leaf control does not calibrate; a given
         ``max_leaves`` still caps the leaves.
-    n_particles : int, default 20
+    proposal : {"posterior", "prior"}, default "posterior"
+        How a cut is drawn when a leaf splits. ``"prior"`` is the paper: pair ∝ projection perimeter,
+        θ ∝ l(θ), offset uniform, and the SMC weight is the cut's marginal-likelihood ratio.
+        ``"posterior"`` keeps the prior's pairs and angles as candidates but draws the offset from the
+        exact interval posterior, decides split / no split per leaf with the likelihood (largest gain
+        first) and weighs by the normaliser (docs/algorithm.md §3). Measured: Q-RMSE 0.76 x CART's at
+        equal leaves on the CartPole-v1 stream (window 30,000) against 1.4-2.3 x for the prior.
+    n_candidates : int, default 4
+        K: candidate angles per dimension pair for each leaf (``proposal="posterior"``); M = K P in all.
+    n_particles : int, default 4
         Free SMC particles R per stage.
-    n_stages : int, default 10
-        SMC stages S over the budget intervals (B_{i-1}, B_i], B_i = i B / S.
+    n_stages : int, default 8
+        SMC stages S. Stage i ends where the prior mean leaf count reaches 1 + i (L - 1) / S, and
+        with the posterior proposal it may grow the tree to ceil(i max_leaves / S) leaves.
     ranking_weight : float in [0, 1], default 0.9
         α of the Mode-A mixture W = (1 - α) softmax(log-likelihood ratio) + α softmax(-η N ρ), where ρ
         is the ranking loss over all actions (spec §3.3). 0 is pure regression; the default 0.9 played
@@ -110,7 +124,9 @@ class QBSPForest:
         batch size reproduces the paper's literal "the buffer is cleared" reading.
     min_leaf_samples : int, default 6
         A leaf holding fewer points is never cut (its cut rate is 0).
-    n_sweeps : int, default 2
+    min_child_samples : int, default 1
+        With the posterior proposal, cuts leaving a child with fewer points have zero likelihood.
+    n_sweeps : int, default 1
         Gauss-Seidel sweeps over the action trees per batch (the value tree is trained once).
     feature_bounds : tuple (low, high) or None
         Fixes the affine feature scaling x' = (x - low) / (high - low); non-finite entries (and
@@ -134,19 +150,23 @@ class QBSPForest:
     """
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves=32, budget=None,
-                 n_particles=20, n_stages=10, ranking_weight=0.9, ranking_temperature=1.0, window=10_000,
-                 min_leaf_samples=6, n_sweeps=2, feature_bounds=None, seed=None, n_jobs=1):
+                 proposal="posterior", n_candidates=4, n_particles=4, n_stages=8, ranking_weight=0.9,
+                 ranking_temperature=1.0, window=10_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
+                 feature_bounds=None, seed=None, n_jobs=1):
         self.n_actions = n_actions
         self.target = target
         self.trees_per_action = trees_per_action
         self.max_leaves = max_leaves
         self.budget = budget
+        self.proposal = proposal
+        self.n_candidates = n_candidates
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.ranking_weight = ranking_weight
         self.ranking_temperature = ranking_temperature
         self.window = window
         self.min_leaf_samples = min_leaf_samples
+        self.min_child_samples = min_child_samples
         self.n_sweeps = n_sweeps
         self.feature_bounds = feature_bounds
         self.seed = seed
@@ -160,10 +180,12 @@ class QBSPForest:
             fb = [np.asarray(fb[0], dtype=float).tolist(), np.asarray(fb[1], dtype=float).tolist()]
         return {
             "n_actions": self.n_actions, "target": self.target, "trees_per_action": self.trees_per_action,
-            "max_leaves": self.max_leaves, "budget": self.budget, "n_particles": self.n_particles,
+            "max_leaves": self.max_leaves, "budget": self.budget, "proposal": self.proposal,
+            "n_candidates": self.n_candidates, "n_particles": self.n_particles,
             "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
             "ranking_temperature": self.ranking_temperature, "window": self.window,
-            "min_leaf_samples": self.min_leaf_samples, "n_sweeps": self.n_sweeps, "feature_bounds": fb,
+            "min_leaf_samples": self.min_leaf_samples, "min_child_samples": self.min_child_samples,
+            "n_sweeps": self.n_sweeps, "feature_bounds": fb,
             "seed": self.seed, "n_jobs": self.n_jobs,
         }
 
@@ -172,7 +194,10 @@ class QBSPForest:
             raise _param_error("n_actions", "an int >= 1", self.n_actions)
         if self.target not in _TARGETS:
             raise _param_error("target", f"one of {_TARGETS}", self.target)
-        for name in ("trees_per_action", "n_particles", "n_stages", "window", "min_leaf_samples", "n_sweeps"):
+        if self.proposal not in _PROPOSALS:
+            raise _param_error("proposal", f"one of {_PROPOSALS}", self.proposal)
+        for name in ("trees_per_action", "n_candidates", "n_particles", "n_stages", "window", "min_leaf_samples",
+                     "min_child_samples", "n_sweeps"):
             v = getattr(self, name)
             if not _is_int(v) or v < 1:
                 raise _param_error(name, "an int >= 1", v)
@@ -384,18 +409,17 @@ class QBSPForest:
         total = np.sum(contrib, axis=0)
 
         max_leaves = self.max_leaves if self.max_leaves is not None else 2 * N + 1
-        if self.budget is not None:
-            budget = float(self.budget)
-        else:
-            budget = _smc.calibrate_budget(
-                DX, pairs, target_leaves=max(1.0, _PRIOR_LEAF_FRACTION * self.max_leaves),
-                max_leaves=self.max_leaves, min_leaf=self.min_leaf_samples,
-                n_replicates=_CALIBRATION_REPLICATES,
-                rng_state=make_state(np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))))
+        budget, bounds = _smc.prior_schedule(
+            DX, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
+            n_replicates=_CALIBRATION_REPLICATES,
+            rng_state=make_state(np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))),
+            target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * self.max_leaves),
+            budget=None if self.budget is None else float(self.budget),
+            cap=int(min(max_leaves, 256)))
 
         # online expansion of every stored tree (Alg. 2): the references of this batch's SMC
         n_inserted = 0
-        for t, s in enumerate(slots):
+        for t, s in enumerate(slots if not first else ()):  # the first batch has no tree to extend
             ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, 1 << 22))
             order = np.random.default_rng(ss).permutation(X.shape[0]).astype(np.int64)
             n_inserted += s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
@@ -428,9 +452,12 @@ class QBSPForest:
                     data = _smc.TreeData(
                         X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
                         min_leaf=int(self.min_leaf_samples), max_leaves=int(max_leaves), use_rank=use_rank,
-                        base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank)
+                        base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
+                        n_candidates=int(self.n_candidates) if self.proposal == "posterior" else 0,
+                        min_child=int(self.min_child_samples))
                     winner = _smc.ordered_smc(
-                        data, s.tree, budget=budget, n_particles=self.n_particles, n_stages=self.n_stages,
+                        data, s.tree, budget=budget, bounds=bounds, n_particles=self.n_particles,
+                        n_stages=self.n_stages, weighting=_WEIGHTING,
                         ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
                         seed_key=self._seed_key(t, sweep), entropy=entropy, pool=pool)
                     s.tree = _smc.StoredTree.from_particle(winner, data)
@@ -629,6 +656,9 @@ class QBSPForest:
             )
         try:
             params = dict(meta["params"])
+            if version < 2:
+                # format 1 predates the posterior proposal: the forest keeps learning as it was trained
+                params.setdefault("proposal", "prior")
             fb = params.get("feature_bounds")
             if fb is not None:
                 params["feature_bounds"] = (np.asarray(fb[0]), np.asarray(fb[1]))
@@ -647,7 +677,7 @@ class QBSPForest:
             slots = []
             for i, sm in enumerate(meta["slots"]):
                 slots.append(_Slot(sm["kind"], int(sm["action"]), np.asarray(arrays[f"slot{i}/amap"], np.float64),
-                                   float(sm["weight"]), _smc.StoredTree.from_arrays(arrays, f"slot{i}/"),
+                                   float(sm["weight"]), _smc.StoredTree.from_arrays(arrays, f"slot{i}/", version),
                                    np.asarray(arrays[f"slot{i}/sigma2"], np.float64)))
             forest._slots = slots
             forest.budget_ = float(meta["budget"])

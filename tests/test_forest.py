@@ -82,8 +82,14 @@ def test_window_is_bounded_and_batch_window_reproduces_clearing():
         np.testing.assert_array_equal(f._window.states, X[300 * i:300 * (i + 1)])
 
 
+def _with_nan_state(X, Q):
+    X = X.copy()
+    X[0, 0] = np.nan
+    return X, Q
+
+
 @pytest.mark.parametrize("bad,exc,match", [
-    (lambda X, Q: (X.copy().__setitem__((0, 0), np.nan) or X, Q), ValueError, "states must be finite"),
+    (_with_nan_state, ValueError, "states must be finite"),
     (lambda X, Q: (X, np.where(np.arange(Q.size).reshape(Q.shape) == 3, np.inf, Q)), ValueError,
      "q_values must be finite"),
     (lambda X, Q: (X[:, :2], Q), ValueError, "must have 3 features"),
@@ -95,12 +101,7 @@ def test_window_is_bounded_and_batch_window_reproduces_clearing():
 def test_bad_batches_raise_and_change_nothing(fitted, bad, exc, match):
     f, X, Q = fitted
     before = _state(f)
-    Xb, Qb = X[:50].copy(), Q[:50].copy()
-    if "finite" in match and "states" in match:
-        Xb[0, 0] = np.nan
-        args = (Xb, Qb)
-    else:
-        args = bad(Xb, Qb)
+    args = bad(X[:50].copy(), Q[:50].copy())
     with pytest.raises(exc, match=match):
         f.partial_fit(*args)
     assert _same(before, _state(f))
@@ -242,3 +243,20 @@ def test_two_action_ranking_loss_is_the_disagreement_rate():
     disagree = np.mean(np.argmax(qhat, 1) != np.argmax(Q, 1))
     assert p.rank_sum / (500 * 2) == pytest.approx(disagree, abs=1e-12)
     assert 0.0 < disagree < 1.0
+
+
+def test_format_1_files_load_and_predict_as_saved():
+    """A forest saved by qbsp-rl 0.1 (format 1: one hull pool per tree) loads, predicts exactly what it
+    predicted then, keeps the prior proposal it was trained with, and goes on learning."""
+    import pathlib
+
+    data = pathlib.Path(__file__).parent / "data"
+    f = QBSPForest.load(data / "forest_v1.qbsp")
+    want = np.load(data / "forest_v1_expected.npz")
+    np.testing.assert_array_equal(f.predict(want["X"]), want["P"])
+    np.testing.assert_array_equal(f.act(want["X"]), want["A"])
+    assert f.proposal == "prior"
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-1, 1, (100, 3))
+    f.partial_fit(X, np.stack([X[:, 0], -X[:, 0]], 1))
+    assert f.n_batches_ == 2

@@ -81,8 +81,8 @@ def test_partition_invariants():
             assert t.cnt[k] == t.cnt[t.left[k]] + t.cnt[t.right[k]]
             assert t.cnt[t.left[k]] > 0 and t.cnt[t.right[k]] > 0
             p = t.pair[k]
-            off, h = t.hoff[k, p], t.hlen[k, p]
-            proj = t.cc[k] * t.poolx[off:off + h] + t.ss[k] * t.pooly[off:off + h]
+            h = t.hlen[k, p]
+            proj = t.cc[k] * t.hx[k, p, :h] + t.ss[k] * t.hy[k, p, :h]
             assert proj.min() < t.uu[k] <= proj.max()
             assert t.tsplit[k] < t.tsplit[t.left[k]] or t.left[t.left[k]] < 0
     assert sum(t.cnt[k] for k in range(nn) if t.left[k] < 0) == len(X)
@@ -95,3 +95,30 @@ def test_sample_partition_rejects_bad_input():
         process.sample_partition(np.zeros(3), 1.0, seed=0)
     with pytest.raises(ValueError, match="finite"):
         process.sample_partition(np.array([[np.nan, 0.0]]), 1.0, seed=0)
+
+
+def test_stored_hulls_stay_bounded_on_points_of_a_circle():
+    """cos/sin features (Acrobot) put every point on a hull: stored hulls keep at most HULL_MAX vertices,
+    the inscribed polygon's perimeter stays within cos(π / HULL_MAX) of the exact one, and online
+    expansion does not grow the tree's memory with the points it sees."""
+    from scipy.spatial import ConvexHull
+
+    from qbsp_rl._kernels.extend import HULL_MAX
+
+    rng = np.random.default_rng(5)
+    ang = rng.uniform(0, 2 * np.pi, 4000)
+    X = np.stack([np.cos(ang), np.sin(ang), rng.normal(size=4000)], axis=1)
+    tree = process.sample_tree(X[:2000], 0.05, seed=1)
+    t = tree._tree
+    assert t.hlen.max() <= HULL_MAX
+    exact = ConvexHull(X[:2000, :2])
+    v = X[:2000, :2][exact.vertices]
+    pe_exact = np.sum(np.linalg.norm(v - np.roll(v, 1, axis=0), axis=1))
+    h = t.hlen[0, 0]
+    hv = np.stack([t.hx[0, 0, :h], t.hy[0, 0, :h]], axis=1)
+    pe_stored = np.sum(np.linalg.norm(hv - np.roll(hv, 1, axis=0), axis=1))
+    assert np.cos(np.pi / HULL_MAX) * pe_exact <= pe_stored <= pe_exact + 1e-12
+    before = t.nbytes / max(t.n_nodes, 1)
+    tree.extend(X[2000:], seed=2)
+    assert t.hlen.max() <= HULL_MAX
+    assert t.nbytes / t.n_nodes <= before * 1.01  # per-node storage is fixed, whatever the points

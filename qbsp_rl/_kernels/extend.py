@@ -1,47 +1,87 @@
-"""Stored trees with per-node hulls, and their online expansion (Alg. 2 as corrected in spec §4.3).
+"""Stored trees with per-node hulls, and their online expansion (paper Alg. 2 as corrected in
+docs/bsp-process.md §4.3).
 
-A stored tree keeps, per node and per dimension pair, the vertices of the 2-D convex hull of every
-point routed there so far (one flat vertex pool with offsets). ``left, right, parent`` are int32
-(-1 = none), ``pair`` int32, cut ``cc, ss, uu``, split time ``tsplit`` (+inf for leaves),
-``hoff, hlen`` (C, P) int64 offsets/lengths into ``poolx, pooly``; ``tst = [n_nodes, pool_used]``.
+A stored tree keeps, per node and per dimension pair, a convex polygon of at most ``HULL_MAX``
+vertices in a fixed slot: ``hx, hy`` (C, P, HULL_MAX) and ``hlen`` (C, P). It is the 2-D convex hull of
+the points routed to the node when that hull has at most ``HULL_MAX`` vertices, and otherwise the
+polygon of the hull's extreme vertices in ``HULL_MAX`` equally spaced directions (an inscribed polygon
+whose perimeter is within a factor cos(π / HULL_MAX) of the hull's). Fixed slots make online expansion
+update hulls in place: memory per node is bounded whatever the data (points on a circle, such as the
+cos/sin features of Acrobot, have hulls with as many vertices as points), and no garbage accumulates.
+
+``left, right, parent`` int32 (-1 = none), ``pair`` int32, cut ``cc, ss, uu``, split time ``tsplit``
+(+inf for leaves), ``mu`` (C, mo) posterior means in target units, ``cnt`` point counts, ``sse``
+within-node squared deviations; ``tst = [n_nodes]``.
 """
 import numpy as np
 from numba import njit
 
-from .geometry import convex_hull, hull_add_point, perimeter, point_in_hull, sample_exterior_cut
-from .grow import hull_scratch, post_mean
+from .geometry import convex_hull, exterior_pieces, point_in_hull, sample_exterior_cut
+from .grow import post_mean
 from .rng import categorical, exponential
 
+HULL_MAX = 32
 _EPS_PE = 1e-12
 
 
 @njit(cache=True, nogil=True)
-def _room(poolx, pooly, used, need):
-    """The pool arrays, enlarged (doubling) so that ``need`` more vertices fit after ``used``."""
-    if used + need <= poolx.shape[0]:
-        return poolx, pooly
-    cap = max(2 * poolx.shape[0], used + need + 16)
-    nx = np.empty(cap)
-    ny = np.empty(cap)
-    nx[:used] = poolx[:used]
-    ny[:used] = pooly[:used]
-    return nx, ny
+def reduce_hull(vx, vy, h, out_x, out_y):
+    """Write a polygon of at most HULL_MAX vertices for the CCW hull (vx, vy)[:h]; returns its size.
+
+    A hull with more vertices keeps the first vertex of largest projection in each of HULL_MAX
+    directions (2π j / HULL_MAX), which come in CCW order as the direction turns.
+    """
+    if h <= HULL_MAX:
+        for i in range(h):
+            out_x[i] = vx[i]
+            out_y[i] = vy[i]
+        return h
+    m = 0
+    last = -1
+    first = -1
+    for j in range(HULL_MAX):
+        ang = 2.0 * np.pi * j / HULL_MAX
+        c = np.cos(ang)
+        s = np.sin(ang)
+        best = -np.inf
+        arg = 0
+        for i in range(h):
+            v = c * vx[i] + s * vy[i]
+            if v > best:
+                best = v
+                arg = i
+        if arg != last and arg != first:
+            out_x[m] = vx[arg]
+            out_y[m] = vy[arg]
+            m += 1
+            last = arg
+            if first < 0:
+                first = arg
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _store_hull(k, p, vx, vy, h, hx, hy, hlen):
+    m = reduce_hull(vx, vy, h, hx[k, p], hy[k, p])
+    hlen[k, p] = m
 
 
 @njit(cache=True, nogil=True)
 def persist(X, pairs, m0, tau2, sigma2, Y,
-            p_left, p_right, p_pair, p_cc, p_ss, p_uu, p_tsplit, p_start, p_end, p_S, p_Q2, p_perm, n_nodes,
-            left, right, parent, pair, cc, ss, uu, tsplit, hoff, hlen, mu, cnt, sse, poolx, pooly, tst):
+            p_left, p_right, p_pair, p_cc, p_ss, p_uu, p_tsplit, p_start, p_end, p_S, p_perm, n_nodes,
+            left, right, parent, pair, cc, ss, uu, tsplit, hx, hy, hlen, mu, cnt, sse, tst, scx, scy, shx, shy,
+            swork):
     """Copy a particle into a stored tree, with the hulls of every node's points and node statistics.
 
-    ``mu`` gets every node's posterior mean in target units, ``cnt`` its point count and ``sse`` the
-    sum over outputs of its within-node squared deviations. Returns the (possibly enlarged) pool.
+    ``mu`` gets every node's posterior mean in target units, ``cnt`` its point count and ``sse`` the sum
+    over outputs of its within-node squared deviations. Children come after their parent in a particle,
+    so a reverse sweep meets children first: a leaf's hull is built from its points, an internal node's
+    from its two children's polygons (the hull of a union is the hull of the parts' hulls).
+    ``scx, scy`` (N), ``shx, shy`` (N + 1) and ``swork`` (N int64) are scratch space.
     """
     P = pairs.shape[0]
-    N = X.shape[0]
     mo = p_S.shape[1]
-    bufx, bufy, hx, hy, work = hull_scratch(N)
-    used = 0
+    Q = np.zeros((n_nodes, mo))
     for k in range(n_nodes):
         left[k] = p_left[k]
         right[k] = p_right[k]
@@ -55,18 +95,23 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
         if left[k] >= 0:
             parent[left[k]] = k
             parent[right[k]] = k
-    # Children always come after their parent in a particle, so a reverse sweep meets children
-    # first: a leaf's hull is built from its points, an internal node's from its two children's hull
-    # vertices (the hull of a union is the hull of the parts' hulls), N·P work instead of N·depth·P.
     for k in range(n_nodes - 1, -1, -1):
         a = p_start[k]
         b = p_end[k]
         n = b - a
         cnt[k] = n
+        if p_left[k] < 0:
+            for i in range(a, b):
+                j = p_perm[i]
+                for o in range(mo):
+                    Q[k, o] += Y[j, o] * Y[j, o]
+        else:
+            for o in range(mo):
+                Q[k, o] = Q[p_left[k], o] + Q[p_right[k], o]
         tot = 0.0
         for o in range(mo):
             ybar = p_S[k, o] / n if n > 0 else 0.0
-            tot += max(p_Q2[k, o] - p_S[k, o] * ybar, 0.0)
+            tot += max(Q[k, o] - p_S[k, o] * ybar, 0.0)
             mu[k, o] = m0[o] + post_mean(n, p_S[k, o], tau2[o], sigma2[o])
         sse[k] = tot
         for p in range(P):
@@ -74,86 +119,80 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
                 d1 = pairs[p, 0]
                 d2 = pairs[p, 1]
                 for i in range(n):
-                    bufx[i] = X[p_perm[a + i], d1]
-                    bufy[i] = X[p_perm[a + i], d2]
-                h = convex_hull(bufx, bufy, n, hx, hy, work)
+                    scx[i] = X[p_perm[a + i], d1]
+                    scy[i] = X[p_perm[a + i], d2]
+                h = convex_hull(scx, scy, n, shx, shy, swork)
             else:
                 c = 0
                 for child in (p_left[k], p_right[k]):
-                    off = hoff[child, p]
                     for i in range(hlen[child, p]):
-                        bufx[c] = poolx[off + i]
-                        bufy[c] = pooly[off + i]
+                        scx[c] = hx[child, p, i]
+                        scy[c] = hy[child, p, i]
                         c += 1
-                h = convex_hull(bufx, bufy, c, hx, hy, work)
-            poolx, pooly = _room(poolx, pooly, used, h)
-            for i in range(h):
-                poolx[used + i] = hx[i]
-                pooly[used + i] = hy[i]
-            hoff[k, p] = used
-            hlen[k, p] = h
-            used += h
+                h = convex_hull(scx, scy, c, shx, shy, swork)
+            _store_hull(k, p, shx, shy, h, hx, hy, hlen)
     tst[0] = n_nodes
-    tst[1] = used
-    return poolx, pooly
 
 
 @njit(cache=True, nogil=True)
 def extend_batch(Xnew, order, budget, pairs, rng,
-                 left, right, parent, pair, cc, ss, uu, tsplit, hoff, hlen, poolx, pooly, tst):
-    """ExtendBSP (spec §4.3) for the rows of Xnew in the given order, one point at a time.
+                 left, right, parent, pair, cc, ss, uu, tsplit, hx, hy, hlen, tst):
+    """ExtendBSP (§4.3) for the rows of Xnew in the given order, one point at a time.
 
     At each node on a point's path: the hulls grow to include it; with probability
-    1 - exp(-ΔPE (t_k - t_parent)) a new cut is inserted *above* the node (the subtree is kept), the
-    cut separating the point from the old hull of a pair drawn ∝ its perimeter increase (§4.4), with
-    a new leaf for the point. Node arrays need room for 2 * len(order) more nodes (the caller ensures
-    it). Returns (poolx, pooly, number of insertions).
+    1 - exp(-ΔPE (t_k - t_parent)) a new cut is inserted *above* the node (the subtree is kept), the cut
+    separating the point from the old hull of a pair drawn ∝ its perimeter increase (§4.4), with a new
+    leaf for the point. ΔPE is the exact perimeter increase of the stored polygons. Node arrays need room
+    for 2 * len(order) more nodes (the caller ensures it). Returns the number of insertions.
     """
     P = pairs.shape[0]
-    newoff = np.empty(P, np.int64)
-    newlen = np.empty(P, np.int64)
+    H = HULL_MAX
     dpe = np.empty(P)
+    outside = np.zeros(P, np.bool_)
+    cap = 2 * H + 2
+    ks = np.empty(cap, np.int64)
+    pa = np.empty(cap)
+    pb = np.empty(cap)
+    pw = np.empty(cap)
+    bx = np.empty(H + 1)
+    by = np.empty(H + 1)
+    ox = np.empty(H + 3)
+    oy = np.empty(H + 3)
+    work = np.empty(H + 1, np.int64)
     n_inserted = 0
     for oi in range(order.shape[0]):
         x = Xnew[order[oi]]
         k = 0
         t_par = 0.0
         while True:
-            used = tst[1]
             total = 0.0
             for p in range(P):
-                off = hoff[k, p]
                 h = hlen[k, p]
                 px = x[pairs[p, 0]]
                 py = x[pairs[p, 1]]
-                if point_in_hull(poolx[off:off + h], pooly[off:off + h], h, px, py):
-                    newoff[p] = off
-                    newlen[p] = h
+                if h > 0 and point_in_hull(hx[k, p], hy[k, p], h, px, py):
+                    outside[p] = False
                     dpe[p] = 0.0
                     continue
-                # the monotone chain may write one vertex past the hull (h + 1 points -> h + 2 slots)
-                poolx, pooly = _room(poolx, pooly, used, h + 2)
-                nh = hull_add_point(poolx[off:off + h], pooly[off:off + h], h, px, py,
-                                    poolx[used:used + h + 2], pooly[used:used + h + 2])
-                newoff[p] = used
-                newlen[p] = nh
-                d = perimeter(poolx[used:used + nh], pooly[used:used + nh], nh) - perimeter(
-                    poolx[off:off + h], pooly[off:off + h], h)
-                used += nh
+                outside[p] = True
+                if h == 0:
+                    dpe[p] = 0.0
+                    continue
+                npieces = exterior_pieces(hx[k, p], hy[k, p], h, px, py, ks, pa, pb, pw)
+                d = 0.0
+                for i in range(npieces):
+                    d += pw[i]
                 dpe[p] = d if d > _EPS_PE else 0.0
                 total += dpe[p]
-            tst[1] = used
             t_k = tsplit[k] if left[k] >= 0 else budget
             inserted = False
             if total > 0.0:
                 t_new = t_par + exponential(rng) / total
                 if t_new < t_k:
                     q = categorical(rng, dpe, P)
-                    off = hoff[k, q]
-                    h = hlen[k, q]
-                    theta, c, s, u, w = sample_exterior_cut(poolx[off:off + h], pooly[off:off + h], h,
-                                                            x[pairs[q, 0]], x[pairs[q, 1]], rng)
-                    if w > 0.0:
+                    theta, c, s, u, wsum = sample_exterior_cut(hx[k, q], hy[k, q], hlen[k, q],
+                                                               x[pairs[q, 0]], x[pairs[q, 1]], rng)
+                    if wsum > 0.0:
                         inserted = True
                         nn = tst[0]
                         k2 = nn          # the old node k moves here, keeping its subtree
@@ -167,20 +206,18 @@ def extend_batch(Xnew, order, budget, pairs, rng,
                         uu[k2] = uu[k]
                         tsplit[k2] = tsplit[k]
                         for p in range(P):
-                            hoff[k2, p] = hoff[k, p]
-                            hlen[k2, p] = hlen[k, p]
+                            hl = hlen[k, p]
+                            hlen[k2, p] = hl
+                            for i in range(hl):
+                                hx[k2, p, i] = hx[k, p, i]
+                                hy[k2, p, i] = hy[k, p, i]
                         if left[k2] >= 0:
                             parent[left[k2]] = k2
                             parent[right[k2]] = k2
-                        used = tst[1]
-                        poolx, pooly = _room(poolx, pooly, used, P)
                         for p in range(P):
-                            poolx[used] = x[pairs[p, 0]]
-                            pooly[used] = x[pairs[p, 1]]
-                            hoff[lf, p] = used
+                            hx[lf, p, 0] = x[pairs[p, 0]]
+                            hy[lf, p, 0] = x[pairs[p, 1]]
                             hlen[lf, p] = 1
-                            used += 1
-                        tst[1] = used
                         left[lf] = -1
                         right[lf] = -1
                         parent[lf] = k
@@ -191,9 +228,6 @@ def extend_batch(Xnew, order, budget, pairs, rng,
                         ss[k] = s
                         uu[k] = u
                         tsplit[k] = t_new
-                        for p in range(P):
-                            hoff[k, p] = newoff[p]
-                            hlen[k, p] = newlen[p]
                         if c * x[pairs[q, 0]] + s * x[pairs[q, 1]] < u:
                             left[k] = lf
                             right[k] = k2
@@ -202,12 +236,19 @@ def extend_batch(Xnew, order, budget, pairs, rng,
                             right[k] = lf
                         tst[0] = nn + 2
                         n_inserted += 1
-            if inserted:
-                break
+            # the node (the new parent when a cut was inserted) now covers the point: grow its hulls
             for p in range(P):
-                hoff[k, p] = newoff[p]
-                hlen[k, p] = newlen[p]
-            if left[k] < 0:
+                if not outside[p]:
+                    continue
+                h = hlen[k, p]
+                for i in range(h):
+                    bx[i] = hx[k, p, i]
+                    by[i] = hy[k, p, i]
+                bx[h] = x[pairs[p, 0]]
+                by[h] = x[pairs[p, 1]]
+                nh = convex_hull(bx, by, h + 1, ox, oy, work)
+                _store_hull(k, p, ox, oy, nh, hx, hy, hlen)
+            if inserted or left[k] < 0:
                 break
             t_par = tsplit[k]
             pp = pair[k]
@@ -215,4 +256,4 @@ def extend_batch(Xnew, order, budget, pairs, rng,
                 k = left[k]
             else:
                 k = right[k]
-    return poolx, pooly, n_inserted
+    return n_inserted

@@ -30,34 +30,68 @@ def convex_hull(px, py, n, out_x, out_y, work):
         return 0
     k = 0
     if n > 16:
-        # support points in the 8 compass directions, in CCW angular order
-        ext = np.empty(8, np.int64)
-        best = np.full(8, -np.inf)
+        # support points in the 8 compass directions (explicit scalars: indexing a tuple by a loop
+        # variable is slow in numba), in CCW angular order
+        b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = -np.inf
+        e0 = e1 = e2 = e3 = e4 = e5 = e6 = e7 = 0
         for i in range(n):
             x = px[i]
             y = py[i]
-            vals = (x, x + y, y, y - x, -x, -x - y, -y, x - y)
-            for d in range(8):
-                if vals[d] > best[d]:
-                    best[d] = vals[d]
-                    ext[d] = i
+            if x > b0:
+                b0 = x
+                e0 = i
+            if x + y > b1:
+                b1 = x + y
+                e1 = i
+            if y > b2:
+                b2 = y
+                e2 = i
+            if y - x > b3:
+                b3 = y - x
+                e3 = i
+            if -x > b4:
+                b4 = -x
+                e4 = i
+            if -x - y > b5:
+                b5 = -x - y
+                e5 = i
+            if -y > b6:
+                b6 = -y
+                e6 = i
+            if x - y > b7:
+                b7 = x - y
+                e7 = i
+        ext = (e0, e1, e2, e3, e4, e5, e6, e7)
         # dedupe consecutive (cyclic) equal support points
-        poly = np.empty(8, np.int64)
+        polyx = np.empty(8)
+        polyy = np.empty(8)
         npoly = 0
         for d in range(8):
             e = ext[d]
-            if npoly == 0 or (px[e] != px[poly[npoly - 1]] or py[e] != py[poly[npoly - 1]]):
-                poly[npoly] = e
+            if npoly == 0 or (px[e] != polyx[npoly - 1] or py[e] != polyy[npoly - 1]):
+                polyx[npoly] = px[e]
+                polyy[npoly] = py[e]
                 npoly += 1
-        while npoly > 1 and px[poly[npoly - 1]] == px[poly[0]] and py[poly[npoly - 1]] == py[poly[0]]:
+        while npoly > 1 and polyx[npoly - 1] == polyx[0] and polyy[npoly - 1] == polyy[0]:
             npoly -= 1
         if npoly >= 3:
+            # edge j of the octagon as a half-plane: inside iff ex_j * (y - ay_j) - ey_j * (x - ax_j) > 0
+            ax = np.empty(8)
+            ay = np.empty(8)
+            ex = np.empty(8)
+            ey = np.empty(8)
+            for j in range(npoly):
+                jn = (j + 1) % npoly
+                ax[j] = polyx[j]
+                ay[j] = polyy[j]
+                ex[j] = polyx[jn] - polyx[j]
+                ey[j] = polyy[jn] - polyy[j]
             for i in range(n):
+                x = px[i]
+                y = py[i]
                 inside = True
                 for j in range(npoly):
-                    a = poly[j]
-                    b = poly[(j + 1) % npoly]
-                    if _cross(px[a], py[a], px[b], py[b], px[i], py[i]) <= 0.0:
+                    if ex[j] * (y - ay[j]) - ey[j] * (x - ax[j]) <= 0.0:
                         inside = False
                         break
                 if not inside:

@@ -1,26 +1,36 @@
-"""The BSP process on a global clock (Alg. 1, spec §1.3a) over SMC particles, with conjugate-Normal
-marginal likelihoods (spec §2) and the incremental ranking loss (spec §3.2).
+"""The BSP process on a global clock (paper Alg. 1; docs/bsp-process.md §1.3a) over SMC particles,
+with conjugate-Normal marginal likelihoods (§2), the incremental ranking loss (§3.2) and two cut
+proposals: the paper's prior proposal and the posterior ("locally optimal") proposal of
+docs/algorithm.md §3.
 
-A *particle* is a tree whose nodes own contiguous ranges of a point permutation ``perm``; it is a set
-of arrays (see :mod:`qbsp_rl._smc` for the Python-side bundle):
+Particles, windows, configurations and scratch space are the named tuples of :mod:`.layout`.
+Targets are shifted by the tree's prior mean, so the leaf prior is N(0, τ²) in shifted units.
 
-  left, right (int32, -1 = leaf), pair (int32), cc, ss, uu (cut: left iff cc*x[d1] + ss*x[d2] < uu),
-  tsplit (split time, +inf for leaves), start, end (int64 range in perm), S, Q2 (C, mo) sums of the
-  shifted targets and their squares, logm (C,) log marginal likelihood, pe (C, P) projection perimeters,
-  rate (C,) cut rate (0 for internal or ineligible leaves; a negative value -r means "not computed
-  yet, at most r": see the thinning note in :func:`grow_stage`), perm (N,), pred (N, mo) the posterior
-  mean of each point's leaf, rterm (N,) each point's squared rank difference,
-  st = [clock, sum of leaf logm, sum of rterm], ist = [n_nodes, n_leaves].
+The marginal likelihood of a leaf with n points, sums S = Σy and Q = Σy² (per output o) is
 
-Targets are shifted by the prior mean m0, so the leaf prior is N(0, τ²) in shifted units.
+    log m = -n/2 log(2πσ²) - Q/(2σ²) + g(n, S),   g(n, S) = -½ log(1 + nτ²/σ²) + S² τ² / (2σ²(σ² + nτ²)),
+
+and only g depends on the partition (Σ over leaves of the other two terms is the same for every tree
+of the window). Particles store g per leaf (``logm``) and the exact total in ``st[1]``.
 """
 import numpy as np
 from numba import njit
 
-from .geometry import convex_hull, perimeter, sample_cut
-from .rng import categorical, exponential, uniform
+from .geometry import convex_hull, perimeter, projection_range, sample_cut, sample_theta
+from .rng import categorical, exponential, uniform, uniform_pos
+from .sort import argsort_into
 
 _LOG2PI = np.log(2.0 * np.pi)
+
+
+def count_tables(N, tau2, sigma2):
+    """(lgn, qcoef), shape (N + 1, mo): ½ log(1 + nτ²/σ²) and τ² / (2σ²(σ² + nτ²)) for n = 0..N."""
+    n = np.arange(N + 1, dtype=np.float64)[:, None]
+    t2 = np.asarray(tau2, np.float64)[None, :]
+    s2 = np.asarray(sigma2, np.float64)[None, :]
+    lgn = 0.5 * np.log1p(n * t2 / s2)
+    qcoef = t2 / (2.0 * s2 * (s2 + n * t2))
+    return np.ascontiguousarray(lgn), np.ascontiguousarray(qcoef)
 
 
 @njit(cache=True, nogil=True)
@@ -48,7 +58,7 @@ def partition_range(perm, a, b, X, d1, d2, c, s, u):
 
 @njit(cache=True, nogil=True)
 def leaf_logm(n, S, Q2, tau2, sigma2):
-    """Σ over outputs of log m(y) for a Normal leaf, prior μ ~ N(0, τ²), noise σ² (spec §2.2)."""
+    """Σ over outputs of the full log marginal likelihood of a Normal leaf, μ ~ N(0, τ²), noise σ² (§2.2)."""
     if n <= 0:
         return 0.0
     total = 0.0
@@ -63,6 +73,15 @@ def leaf_logm(n, S, Q2, tau2, sigma2):
             - ssw / (2.0 * s2)
             - n * ybar * ybar / (2.0 * (s2 + n * t2))
         )
+    return total
+
+
+@njit(cache=True, nogil=True, inline="always")
+def leaf_g(n, S_row, lgn, qcoef):
+    """The partition-dependent part g(n, S) of a leaf's log marginal likelihood, summed over outputs."""
+    total = 0.0
+    for o in range(S_row.shape[0]):
+        total += -lgn[n, o] + S_row[o] * S_row[o] * qcoef[n, o]
     return total
 
 
@@ -107,196 +126,504 @@ def point_rank_term(i, pred, base, amapw, trank, qbuf, rbuf):
 
 
 @njit(cache=True, nogil=True)
-def node_perimeters(X, perm, a, b, pairs, pe_row, bufx, bufy, hx, hy, work):
-    """Perimeter of the 2-D hull of the points perm[a:b] for every pair; returns their sum."""
+def pair_hull(X, perm, a, b, d1, d2, sc):
+    """Hull of the points perm[a:b] projected on (d1, d2), into sc.hx / sc.hy; returns h."""
     n = b - a
+    for i in range(n):
+        sc.bufx[i] = X[perm[a + i], d1]
+        sc.bufy[i] = X[perm[a + i], d2]
+    return convex_hull(sc.bufx, sc.bufy, n, sc.hx, sc.hy, sc.work)
+
+
+@njit(cache=True, nogil=True)
+def node_perimeters(X, perm, a, b, pairs, pe_row, sc):
+    """Perimeter of the 2-D hull of the points perm[a:b] for every pair; returns their sum."""
     total = 0.0
     for p in range(pairs.shape[0]):
-        d1 = pairs[p, 0]
-        d2 = pairs[p, 1]
-        for i in range(n):
-            bufx[i] = X[perm[a + i], d1]
-            bufy[i] = X[perm[a + i], d2]
-        h = convex_hull(bufx, bufy, n, hx, hy, work)
-        pe = perimeter(hx, hy, h)
+        h = pair_hull(X, perm, a, b, pairs[p, 0], pairs[p, 1], sc)
+        pe = perimeter(sc.hx, sc.hy, h)
         pe_row[p] = pe
         total += pe
     return total
 
 
 @njit(cache=True, nogil=True)
-def set_leaf_stats(k, X, Y, perm, start, end, S, Q2, logm, pred, tau2, sigma2, m0_unused):
-    """Sufficient statistics and log m of node k from its points; writes their leaf prediction."""
-    a = start[k]
-    b = end[k]
-    mo = Y.shape[1]
+def set_leaf(k, w, p):
+    """Sums, g and leaf predictions of node k of particle p from its points."""
+    a = p.start[k]
+    b = p.end[k]
+    mo = w.Y.shape[1]
     for o in range(mo):
-        S[k, o] = 0.0
-        Q2[k, o] = 0.0
+        p.S[k, o] = 0.0
     for i in range(a, b):
-        j = perm[i]
+        j = p.perm[i]
         for o in range(mo):
-            y = Y[j, o]
-            S[k, o] += y
-            Q2[k, o] += y * y
+            p.S[k, o] += w.Y[j, o]
     n = b - a
-    logm[k] = leaf_logm(n, S[k], Q2[k], tau2, sigma2)
+    p.logm[k] = leaf_g(n, p.S[k], w.lgn, w.qcoef)
     for o in range(mo):
-        mu = post_mean(n, S[k, o], tau2[o], sigma2[o])
+        mu = post_mean(n, p.S[k, o], w.tau2[o], w.sigma2[o])
         for i in range(a, b):
-            pred[perm[i], o] = mu
+            p.pred[p.perm[i], o] = mu
 
 
 @njit(cache=True, nogil=True)
-def init_root(X, Y, pairs, tau2, sigma2, min_leaf, use_rank, base, amapw, trank,
-              left, right, pair, cc, ss, uu, tsplit, start, end, S, Q2, logm, pe, rate,
-              perm, pred, rterm, st, ist):
-    """A one-leaf particle holding every point (clock 0)."""
-    N = X.shape[0]
-    for i in range(N):
-        perm[i] = i
-    left[0] = -1
-    right[0] = -1
-    pair[0] = -1
-    tsplit[0] = np.inf
-    start[0] = 0
-    end[0] = N
-    set_leaf_stats(0, X, Y, perm, start, end, S, Q2, logm, pred, tau2, sigma2, 0.0)
-    bufx, bufy, hx, hy, work = hull_scratch(N)
-    tot = node_perimeters(X, perm, 0, N, pairs, pe[0], bufx, bufy, hx, hy, work)
-    rate[0] = tot if N >= min_leaf else 0.0
-    rs = 0.0
-    if use_rank:
-        m = base.shape[1]
-        qbuf = np.empty(m)
-        rbuf = np.empty(m)
+def window_constant(w):
+    """Σ_o [-N/2 log(2πσ²_o) - Σ_i y_io² / (2σ²_o)]: the partition-free part of every tree's log m."""
+    N = w.X.shape[0]
+    total = 0.0
+    for o in range(w.Y.shape[1]):
+        q = 0.0
         for i in range(N):
-            rterm[i] = point_rank_term(i, pred, base, amapw, trank, qbuf, rbuf)
-            rs += rterm[i]
-    st[0] = 0.0
-    st[1] = logm[0]
-    st[2] = rs
-    ist[0] = 1
-    ist[1] = 1
+            q += w.Y[i, o] * w.Y[i, o]
+        s2 = w.sigma2[o]
+        total += -0.5 * N * (_LOG2PI + np.log(s2)) - q / (2.0 * s2)
+    return total
 
 
 @njit(cache=True, nogil=True)
-def grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, use_rank, base, amapw, trank,
-               t_end, rng,
-               left, right, pair, cc, ss, uu, tsplit, start, end, S, Q2, logm, pe, rate,
-               perm, pred, rterm, st, ist):
-    """Grow the particle on the global clock from st[0] up to t_end (spec §1.3a).
+def rank_total(w, p, sc):
+    rs = 0.0
+    for i in range(w.X.shape[0]):
+        p.rterm[i] = point_rank_term(i, p.pred, w.base, w.amapw, w.trank, sc.qbuf, sc.rbuf)
+        rs += p.rterm[i]
+    return rs
+
+
+@njit(cache=True, nogil=True)
+def init_root(w, cfg, p, sc):
+    """A one-leaf particle holding every point (clock 0)."""
+    N = w.X.shape[0]
+    for i in range(N):
+        p.perm[i] = i
+    p.left[0] = -1
+    p.right[0] = -1
+    p.pair[0] = -1
+    p.tsplit[0] = 0.0  # a leaf's tsplit is the time up to which it is known to stay whole (its birth)
+    p.start[0] = 0
+    p.end[0] = N
+    set_leaf(0, w, p)
+    tot = node_perimeters(w.X, p.perm, 0, N, w.pairs, p.pe[0], sc)
+    p.rate[0] = tot if N >= cfg.min_leaf else 0.0
+    p.zhat[0] = np.nan
+    p.st[0] = 0.0
+    p.st[1] = window_constant(w) + p.logm[0]
+    p.st[2] = rank_total(w, p, sc) if cfg.use_rank else 0.0
+    p.st[3] = 0.0
+    p.ist[0] = 1
+    p.ist[1] = 1
+
+
+# ---------------------------------------------------------------------------------- posterior proposal
+@njit(cache=True, nogil=True)
+def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
+    """log Z(p, θ) = log E_u[ρ | p, θ] for the points perm[a:b] (docs/algorithm.md §3.2).
+
+    Projects the points on (cos θ, sin θ) = (c, s), sorts them, and scores every interval between
+    consecutive distinct projections: Z = Σ_j (gap_j / width) ρ_j, where ρ_j = m(L_j) m(R_j) / m(P)
+    (only g changes) and ρ_j = 0 if a child would hold fewer than ``min_child`` points. Leaves sc.zs
+    (sorted projections), sc.order (sorted point ids) and sc.lw (log ρ_j, index j = size of the left
+    child) for :func:`sample_offset`. Returns -inf if the points do not span an interval.
+    """
+    n = b - a
+    if n < 2:
+        return -np.inf
+    X = w.X
+    for i in range(n):
+        q = perm[a + i]
+        sc.z[i] = c * X[q, d1] + s * X[q, d2]
+    argsort_into(sc.z, n, sc.idx, sc.rk1, sc.rk2, sc.ri2, sc.rhist)
+    for i in range(n):
+        oi = sc.idx[i]
+        sc.order[i] = perm[a + oi]
+        sc.zs[i] = sc.z[oi]
+    width = sc.zs[n - 1] - sc.zs[0]
+    if not width > 0.0:
+        return -np.inf
+    mo = S_row.shape[0]
+    for o in range(mo):
+        sc.SL[o] = 0.0
+    lo = max(min_child, 1)
+    # first pass: log ρ_j of every admissible interval and their maximum; second: Σ gap_j e^(log ρ_j - max)
+    best = -np.inf
+    for j in range(1, n):
+        q = sc.order[j - 1]
+        for o in range(mo):
+            sc.SL[o] += w.Y[q, o]
+        if sc.zs[j] <= sc.zs[j - 1] or j < lo or n - j < lo:
+            sc.lw[j] = -np.inf
+            continue
+        for o in range(mo):
+            sc.SR[o] = S_row[o] - sc.SL[o]
+        lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(n - j, sc.SR, w.lgn, w.qcoef) - g_parent
+        sc.lw[j] = lr
+        if lr > best:
+            best = lr
+    if best == -np.inf:
+        return -np.inf
+    acc = 0.0
+    for j in range(1, n):
+        if sc.lw[j] != -np.inf:
+            acc += (sc.zs[j] - sc.zs[j - 1]) * np.exp(sc.lw[j] - best)
+    return best + np.log(acc / width)
+
+
+@njit(cache=True, nogil=True)
+def sample_offset(n, logz, rng, sc):
+    """u from the interval posterior left by :func:`direction_logz`: j ∝ gap_j ρ_j, u uniform inside."""
+    width = sc.zs[n - 1] - sc.zs[0]
+    shift = logz + np.log(width)
+    target = uniform(rng)
+    acc = 0.0
+    j_pick = -1
+    for j in range(1, n):
+        v = sc.lw[j]
+        if v == -np.inf:
+            continue
+        acc += (sc.zs[j] - sc.zs[j - 1]) * np.exp(v - shift)
+        j_pick = j
+        if target < acc:
+            break
+    lo = sc.zs[j_pick - 1]
+    hi = sc.zs[j_pick]
+    u = lo + uniform_pos(rng) * (hi - lo)
+    if u <= lo:
+        u = np.nextafter(lo, np.inf)
+    if u > hi:
+        u = hi
+    return u
+
+
+@njit(cache=True, nogil=True)
+def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, fixed_p, fixed_c, fixed_s, rng, sc):
+    """Draw the leaf's candidate directions, select one, and return (pair, c, s, log Ẑ, log Z).
+
+    Candidates (docs/algorithm.md §3.2): K angles θ ∝ l_p(θ) for every pair p (stratified over pairs,
+    M = K P in all); candidate j carries the prior-to-proposal factor a_j = P PE_p / Σ PE. Each is
+    scored by log Z̃_j on a random subsample of m <= ``cfg.subsample`` points (exact when the leaf has
+    no more points), one is selected with probability π_j ∝ a_j exp((n / m) log Z̃_j), its Z on all n
+    points is computed, and Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the
+    selection rule (multiple-try importance sampling). With ``fixed_p >= 0`` the given direction takes
+    the selected slot (the reference particle's cut: §3.4) and is the one returned.
+    """
+    P = w.pairs.shape[0]
+    K = cfg.n_candidates
+    M = K * P
+    n = b - a
+    tot_pe = 0.0
+    for p in range(P):
+        tot_pe += pe_row[p]
+    if not tot_pe > 0.0 or n < 2:
+        return -1, 0.0, 0.0, -np.inf, -np.inf
+    # the subsample (with replacement) and its sufficient statistics
+    m = n if n <= cfg.subsample else cfg.subsample
+    mo = S_row.shape[0]
+    if m == n:
+        for i in range(n):
+            sc.sub[i] = perm[a + i]
+        for o in range(mo):
+            sc.SS[o] = S_row[o]
+        g_sub = g_parent
+    else:
+        for o in range(mo):
+            sc.SS[o] = 0.0
+        for i in range(m):
+            q = perm[a + int(uniform(rng) * n)]
+            sc.sub[i] = q
+            for o in range(mo):
+                sc.SS[o] += w.Y[q, o]
+        g_sub = leaf_g(m, sc.SS, w.lgn, w.qcoef)
+    beta = n / m
+    j = 0
+    for p in range(P):
+        if pe_row[p] <= 0.0:
+            for i in range(K):
+                sc.cand_lz[j] = -np.inf
+                sc.cand_w[j] = -np.inf
+                sc.cand_p[j] = p
+                j += 1
+            continue
+        d1 = w.pairs[p, 0]
+        d2 = w.pairs[p, 1]
+        h = pair_hull(w.X, perm, a, b, d1, d2, sc)
+        la = np.log(P * pe_row[p] / tot_pe)
+        for i in range(K):
+            if fixed_p >= 0 and p == fixed_p and i == 0:
+                c = fixed_c
+                s = fixed_s
+            else:
+                theta = sample_theta(sc.hx, sc.hy, h, rng)
+                c = np.cos(theta)
+                s = np.sin(theta)
+            sc.cand_p[j] = p
+            sc.cand_c[j] = c
+            sc.cand_s[j] = s
+            lzs = direction_logz(w, sc.sub, 0, m, d1, d2, c, s, sc.SS, g_sub, cfg.min_child, sc)
+            sc.cand_lz[j] = la + beta * lzs  # log of the unnormalised selection probability
+            sc.cand_w[j] = la
+            j += 1
+    best = -np.inf
+    for i in range(M):
+        best = max(best, sc.cand_lz[i])
+    if best == -np.inf:
+        if fixed_p < 0:
+            return -1, 0.0, 0.0, -np.inf, -np.inf
+        best = 0.0
+    tot = 0.0
+    for i in range(M):
+        tot += np.exp(sc.cand_lz[i] - best)
+    if fixed_p >= 0:
+        k = fixed_p * K
+    else:
+        target = uniform(rng) * tot
+        acc = 0.0
+        k = -1
+        for i in range(M):
+            v = np.exp(sc.cand_lz[i] - best)
+            if v > 0.0:
+                k = i
+                acc += v
+                if target < acc:
+                    break
+    pp = sc.cand_p[k]
+    c = sc.cand_c[k]
+    s = sc.cand_s[k]
+    if not tot > 0.0 or sc.cand_lz[k] == -np.inf:
+        return pp, c, s, -np.inf, -np.inf
+    log_pi = sc.cand_lz[k] - best - np.log(tot)
+    la_k = sc.cand_w[k]
+    lz_k = direction_logz(w, perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], c, s, S_row, g_parent, cfg.min_child, sc)
+    if lz_k == -np.inf:
+        return pp, c, s, -np.inf, lz_k
+    return pp, c, s, la_k + lz_k - np.log(M) - log_pi, lz_k
+
+
+@njit(cache=True, nogil=True)
+def posterior_cut(w, cfg, p, k, rng, sc):
+    """Draw a cut of leaf k from the posterior proposal; returns (pair, c, s, u, log Ẑ) (pair -1 if the
+    leaf cannot be cut). Leaf k's perimeters must be in p.pe[k]."""
+    a = p.start[k]
+    b = p.end[k]
+    pp, c, s, lzh, lz = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], -1, 0.0, 0.0, rng, sc)
+    if pp < 0 or lzh == -np.inf:
+        return -1, 0.0, 0.0, 0.0, -np.inf
+    u = sample_offset(b - a, lz, rng, sc)
+    return pp, c, s, u, lzh
+
+
+# ---------------------------------------------------------------------------------- growth
+@njit(cache=True, nogil=True)
+def split_leaf(w, cfg, p, k, pp, c, s, u, t, sc):
+    """Cut leaf k at time t; children get bounded rates (thinning). Returns log ρ of the cut."""
+    nn = p.ist[0]
+    a = p.start[k]
+    b = p.end[k]
+    mid = partition_range(p.perm, a, b, w.X, w.pairs[pp, 0], w.pairs[pp, 1], c, s, u)
+    L = nn
+    R = nn + 1
+    p.left[k] = L
+    p.right[k] = R
+    p.pair[k] = pp
+    p.cc[k] = c
+    p.ss[k] = s
+    p.uu[k] = u
+    p.tsplit[k] = t
+    parent_rate = p.rate[k]
+    p.rate[k] = 0.0
+    g_parent = p.logm[k]
+    p.st[1] -= g_parent
+    for child, ca, cb in ((L, a, mid), (R, mid, b)):
+        p.left[child] = -1
+        p.right[child] = -1
+        p.pair[child] = -1
+        p.tsplit[child] = np.inf
+        p.start[child] = ca
+        p.end[child] = cb
+        set_leaf(child, w, p)
+        p.st[1] += p.logm[child]
+        p.rate[child] = -parent_rate if (cb - ca) >= cfg.min_leaf else 0.0
+        p.zhat[child] = np.nan
+    if cfg.use_rank:
+        for ii in range(a, b):
+            q = p.perm[ii]
+            new_t = point_rank_term(q, p.pred, w.base, w.amapw, w.trank, sc.qbuf, sc.rbuf)
+            p.st[2] += new_t - p.rterm[q]
+            p.rterm[q] = new_t
+    p.ist[0] = nn + 2
+    p.ist[1] += 1
+    return p.logm[L] + p.logm[R] - g_parent
+
+
+@njit(cache=True, nogil=True)
+def grow_stage(w, cfg, p, t_end, rng, sc):
+    """Grow the particle on the global clock from st[0] up to t_end (§1.3a), adding each cut's log
+    incremental weight to st[3].
 
     Returns 0 when the stage is over (clock := t_end, exact by memorylessness), 1 when the node arrays
     are full (nothing drawn yet: the caller enlarges them and calls again), 2 when ``max_leaves`` is
     reached or no leaf can be cut.
+
+    Thinning (exact for a Poisson clock with piecewise-constant rates): a new leaf's rate is not
+    computed at its birth; its parent's rate bounds it (a child's hulls lie inside the parent's, so
+    every projection perimeter is smaller). Events are drawn with the bounds; a bounded leaf that is hit
+    gets its exact rate r and is cut with probability r / bound. Only leaves that are hit (or that
+    survive into the next stage's winner) pay for their P hulls.
     """
-    cap = left.shape[0]
-    N = X.shape[0]
-    m = base.shape[1]
-    mo = Y.shape[1]
-    bufx, bufy, hx, hy, work = hull_scratch(N)
-    qbuf = np.empty(m)
-    rbuf = np.empty(m)
-    pair_w = np.empty(pairs.shape[0])
-    absr = np.empty(cap)
+    cap = p.left.shape[0]
+    P = w.pairs.shape[0]
     while True:
-        if ist[1] >= max_leaves:
+        if p.ist[1] >= cfg.max_leaves:
             return 2
-        if ist[0] + 2 > cap:
+        if p.ist[0] + 2 > cap:
             return 1
-        nn = ist[0]
-        # Thinning (exact for a Poisson clock with piecewise-constant rates): a new leaf's rate is not
-        # computed at its birth; its parent's rate bounds it (a child's hulls lie inside the parent's,
-        # so every projection perimeter is smaller). Events are drawn with the bounds; a bounded leaf
-        # that is hit gets its exact rate r and is cut with probability r / bound. Only leaves that are
-        # hit (or that survive into the next stage's winner) pay for their P hulls.
+        nn = p.ist[0]
         lam = 0.0
         for k in range(nn):
-            lam += abs(rate[k])
+            a_r = abs(p.rate[k])
+            sc.absr[k] = a_r
+            lam += a_r
         if lam <= 0.0:
-            st[0] = t_end
+            p.st[0] = t_end
             return 2
-        t = st[0] + exponential(rng) / lam
+        t = p.st[0] + exponential(rng) / lam
         if t > t_end:
-            st[0] = t_end
+            p.st[0] = t_end
             return 0
-        st[0] = t
-        for kk in range(nn):
-            absr[kk] = abs(rate[kk])
-        k = categorical(rng, absr, nn)                       # leaf ∝ Σ_p PE (Alg. 1 l. 7)
-        if rate[k] < 0.0:
-            bound = -rate[k]
-            exact = node_perimeters(X, perm, start[k], end[k], pairs, pe[k], bufx, bufy, hx, hy, work)
-            rate[k] = exact
+        p.st[0] = t
+        k = categorical(rng, sc.absr, nn)                    # leaf ∝ Σ_p PE (Alg. 1 l. 7)
+        if p.rate[k] < 0.0:
+            bound = -p.rate[k]
+            exact = node_perimeters(w.X, p.perm, p.start[k], p.end[k], w.pairs, p.pe[k], sc)
+            p.rate[k] = exact
             if uniform(rng) * bound >= exact:
                 continue                                     # a thinned (rejected) event
-        for p in range(pairs.shape[0]):
-            pair_w[p] = pe[k, p]
-        p = categorical(rng, pair_w, pairs.shape[0])          # pair ∝ PE (l. 8)
-        d1 = pairs[p, 0]
-        d2 = pairs[p, 1]
-        a = start[k]
-        b = end[k]
-        n = b - a
-        for i in range(n):
-            bufx[i] = X[perm[a + i], d1]
-            bufy[i] = X[perm[a + i], d2]
-        h = convex_hull(bufx, bufy, n, hx, hy, work)
-        theta, c, s, u = sample_cut(hx, hy, h, rng)           # θ ∝ l(θ), u uniform (l. 9-11)
-        mid = partition_range(perm, a, b, X, d1, d2, c, s, u)
-        L = nn
-        R = nn + 1
-        left[k] = L
-        right[k] = R
-        pair[k] = p
-        cc[k] = c
-        ss[k] = s
-        uu[k] = u
-        tsplit[k] = t
-        parent_rate = rate[k]
-        rate[k] = 0.0
-        st[1] -= logm[k]
-        for child, ca, cb in ((L, a, mid), (R, mid, b)):
-            left[child] = -1
-            right[child] = -1
-            pair[child] = -1
-            tsplit[child] = np.inf
-            start[child] = ca
-            end[child] = cb
-            set_leaf_stats(child, X, Y, perm, start, end, S, Q2, logm, pred, tau2, sigma2, 0.0)
-            st[1] += logm[child]
-            rate[child] = -parent_rate if (cb - ca) >= min_leaf else 0.0
-        if use_rank:
-            for ii in range(a, b):
-                q = perm[ii]
-                new_t = point_rank_term(q, pred, base, amapw, trank, qbuf, rbuf)
-                st[2] += new_t - rterm[q]
-                rterm[q] = new_t
-        ist[0] = nn + 2
-        ist[1] += 1
+        for q in range(P):
+            sc.pair_w[q] = p.pe[k, q]
+        pp = categorical(rng, sc.pair_w, P)                  # pair ∝ PE (l. 8)
+        h = pair_hull(w.X, p.perm, p.start[k], p.end[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
+        theta, c, s, u = sample_cut(sc.hx, sc.hy, h, rng)    # θ ∝ l(θ), u uniform (l. 9-11)
+        p.st[3] += split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
 
 
 @njit(cache=True, nogil=True)
-def materialize(X, Y, tau2, sigma2, use_rank, base, amapw, trank,
-                r_left, r_right, r_pair, r_cc, r_ss, r_uu, r_tsplit, pairs,
-                left, right, pair, cc, ss, uu, tsplit, start, end, S, Q2, logm, pe, rate,
-                perm, pred, rterm, st, ist):
+def leaf_candidates(w, cfg, p, k, rng, sc):
+    """The exact cut rate of leaf k and, once in the leaf's life, its selected candidate direction and
+    log Ẑ (``p.zhat[k]``; -inf when the leaf cannot be cut)."""
+    a = p.start[k]
+    b = p.end[k]
+    if p.rate[k] < 0.0:
+        tot = node_perimeters(w.X, p.perm, a, b, w.pairs, p.pe[k], sc)
+        p.rate[k] = tot if (b - a) >= cfg.min_leaf else 0.0
+    if p.rate[k] <= 0.0:
+        p.zhat[k] = -np.inf
+        return
+    pp, c, s, lzh, lz = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], -1, 0.0, 0.0, rng, sc)
+    p.cand_p[k] = pp
+    p.cand_c[k] = c
+    p.cand_s[k] = s
+    p.zhat[k] = lzh
+
+
+@njit(cache=True, nogil=True)
+def cut_from_candidates(w, cfg, p, k, rng, sc):
+    """(pair, c, s, u): leaf k's selected direction with an offset from its interval posterior."""
+    pp = p.cand_p[k]
+    c = p.cand_c[k]
+    s = p.cand_s[k]
+    a = p.start[k]
+    b = p.end[k]
+    logz = direction_logz(w, p.perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], c, s, p.S[k], p.logm[k],
+                          cfg.min_child, sc)
+    u = sample_offset(b - a, logz, rng, sc)
+    return pp, c, s, u
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _logaddexp(x, y):
+    if x == -np.inf:
+        return y
+    if y == -np.inf:
+        return x
+    m = max(x, y)
+    return m + np.log(np.exp(x - m) + np.exp(y - m))
+
+
+@njit(cache=True, nogil=True)
+def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc):
+    """Grow the particle up to time t1 with the posterior proposal (docs/algorithm.md §3.3).
+
+    The per-node form of the process (§1.3b): a leaf whose no-split is settled up to ``tdec`` (its
+    birth time, or the end of the stage where it last stayed whole) splits within (tdec, t1] with prior
+    probability p = 1 - exp(-r (t1 - tdec)). The proposal decides split / no split ∝ (p Ẑ, 1 - p), Ẑ
+    the leaf's candidate estimate of E_prior[ρ]; the split time follows the prior given a split, the cut
+    the candidates' posterior. Each decision multiplies the particle's weight by its normaliser
+    1 - p + p Ẑ (added to st[3] in logs). Leaves are decided best first (largest Ẑ), children as soon as
+    they are born, until the tree holds ``quota`` leaves; leaves left undecided keep their ``tdec``.
+
+    Returns 0 when every leaf is decided, 1 when the node arrays are full (the caller enlarges them and
+    calls again: the state is in the particle), 2 when the quota stopped the stage.
+    """
+    cap = p.left.shape[0]
+    while True:
+        if p.ist[1] >= quota or p.ist[1] >= cfg.max_leaves:
+            p.st[0] = t1
+            return 2
+        if p.ist[0] + 2 > cap:
+            return 1
+        # the undecided eligible leaf with the largest Ẑ
+        k = -1
+        best = -np.inf
+        for q in range(p.ist[0]):
+            if p.left[q] >= 0 or p.tsplit[q] >= t1 or p.end[q] - p.start[q] < cfg.min_leaf:
+                continue
+            if p.rate[q] < 0.0 or np.isnan(p.zhat[q]):
+                leaf_candidates(w, cfg, p, q, rng, sc)
+            if p.rate[q] <= 0.0:
+                p.tsplit[q] = np.inf  # can never be cut
+                continue
+            if k < 0 or p.zhat[q] > best:
+                k = q
+                best = p.zhat[q]
+        if k < 0:
+            p.st[0] = t1
+            return 0
+        tb = p.tsplit[k]
+        r = p.rate[k]
+        dt = t1 - tb
+        ps = -np.expm1(-r * dt)
+        l_no = -r * dt
+        l_sp = np.log(ps) + p.zhat[k]
+        lw = _logaddexp(l_no, l_sp)
+        p.st[3] += lw
+        if not uniform(rng) < np.exp(l_sp - lw):
+            p.tsplit[k] = t1                                  # whole up to t1
+            continue
+        t = tb - np.log1p(-uniform(rng) * ps) / r             # the prior's split time given a split
+        if not t <= t1:
+            t = t1
+        pp, c, s, u = cut_from_candidates(w, cfg, p, k, rng, sc)
+        split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
+        p.tsplit[p.left[k]] = t
+        p.tsplit[p.right[k]] = t
+
+
+# ---------------------------------------------------------------------------------- references
+@njit(cache=True, nogil=True)
+def materialize(w, r_left, r_right, r_pair, r_cc, r_ss, r_uu, r_tsplit, p):
     """Route the window through a stored tree (the reference), building a particle with all its nodes.
 
-    Node arrays must have room for every node of the stored tree. Perimeters / rates are left at 0:
-    :func:`truncate` makes the particle that competes, and :func:`finish_rates` gives it rates.
+    Node arrays must have room for every node of the stored tree. Rates are left at 0: :func:`truncate`
+    makes the particle that competes, and :func:`finish_rates` gives it rates.
     """
-    N = X.shape[0]
+    N = w.X.shape[0]
     for i in range(N):
-        perm[i] = i
+        p.perm[i] = i
     stack_src = np.empty(r_left.shape[0], np.int64)
     stack_dst = np.empty(r_left.shape[0], np.int64)
-    top = 0
     stack_src[0] = 0
     stack_dst[0] = 0
-    start[0] = 0
-    end[0] = N
+    p.start[0] = 0
+    p.end[0] = N
     nn = 1
     top = 1
     nleaves = 0
@@ -304,191 +631,230 @@ def materialize(X, Y, tau2, sigma2, use_rank, base, amapw, trank,
         top -= 1
         v = stack_src[top]
         k = stack_dst[top]
-        set_leaf_stats(k, X, Y, perm, start, end, S, Q2, logm, pred, tau2, sigma2, 0.0)
-        rate[k] = 0.0
-        for p in range(pe.shape[1]):
-            pe[k, p] = 0.0
+        set_leaf(k, w, p)
+        p.rate[k] = -1.0
+        p.zhat[k] = np.nan
+        p.cand_s[k] = np.nan
         if r_left[v] < 0:
-            left[k] = -1
-            right[k] = -1
-            pair[k] = -1
-            tsplit[k] = np.inf
+            p.left[k] = -1
+            p.right[k] = -1
+            p.pair[k] = -1
+            p.tsplit[k] = np.inf
             nleaves += 1
             continue
-        p = r_pair[v]
-        d1 = pairs[p, 0]
-        d2 = pairs[p, 1]
-        c = r_cc[v]
-        s = r_ss[v]
-        u = r_uu[v]
-        a = start[k]
-        b = end[k]
-        i = partition_range(perm, a, b, X, d1, d2, c, s, u)
+        pp = r_pair[v]
+        a = p.start[k]
+        b = p.end[k]
+        i = partition_range(p.perm, a, b, w.X, w.pairs[pp, 0], w.pairs[pp, 1], r_cc[v], r_ss[v], r_uu[v])
         L = nn
         R = nn + 1
         nn += 2
-        left[k] = L
-        right[k] = R
-        pair[k] = p
-        cc[k] = c
-        ss[k] = s
-        uu[k] = u
-        tsplit[k] = r_tsplit[v]
-        start[L] = a
-        end[L] = i
-        start[R] = i
-        end[R] = b
+        p.left[k] = L
+        p.right[k] = R
+        p.pair[k] = pp
+        p.cc[k] = r_cc[v]
+        p.ss[k] = r_ss[v]
+        p.uu[k] = r_uu[v]
+        p.tsplit[k] = r_tsplit[v]
+        p.start[L] = a
+        p.end[L] = i
+        p.start[R] = i
+        p.end[R] = b
         stack_src[top] = r_right[v]
         stack_dst[top] = R
         top += 1
         stack_src[top] = r_left[v]
         stack_dst[top] = L
         top += 1
-    ist[0] = nn
-    ist[1] = nleaves
+    p.ist[0] = nn
+    p.ist[1] = nleaves
 
 
 @njit(cache=True, nogil=True)
-def truncate(b_time, use_rank, base, amapw, trank, tau2, sigma2,
-             f_left, f_right, f_pair, f_cc, f_ss, f_uu, f_tsplit, f_start, f_end, f_S, f_Q2, f_logm, f_perm,
-             left, right, pair, cc, ss, uu, tsplit, start, end, S, Q2, logm, pe, rate,
-             perm, pred, rterm, st, ist):
-    """The materialised reference truncated at time b (internal nodes with tsplit <= b kept)."""
-    N = f_perm.shape[0]
-    mo = f_S.shape[1]
-    m = base.shape[1]
+def own_cut_logz(w, cfg, f, v, sc):
+    """log of (a / M) (gap / width) ρ for node v's own cut in particle f (-inf if it separates nothing)."""
+    a = f.start[v]
+    b = f.end[v]
+    n = b - a
+    pp = f.pair[v]
+    P = w.pairs.shape[0]
+    tot_pe = 0.0
+    for q in range(P):
+        tot_pe += f.pe[v, q]
+    if n < 2 or not f.pe[v, pp] > 0.0:
+        return -np.inf
+    lz = direction_logz(w, f.perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], f.cc[v], f.ss[v], f.S[v], f.logm[v],
+                        cfg.min_child, sc)
+    if lz == -np.inf:
+        return -np.inf
+    u = f.uu[v]
+    j = 0
+    while j < n and sc.zs[j] < u:
+        j += 1
+    if j == 0 or j == n or sc.lw[j] == -np.inf:
+        return -np.inf
+    width = sc.zs[n - 1] - sc.zs[0]
+    gap = sc.zs[j] - sc.zs[j - 1]
+    M = cfg.n_candidates * P
+    return np.log(P * f.pe[v, pp] / tot_pe) - np.log(M) + np.log(gap / width) + sc.lw[j]
+
+
+@njit(cache=True, nogil=True)
+def reference_logw(w, cfg, f, b_prev, b_time, rng, sc):
+    """The reference's log incremental weight for the stage (b_prev, b_time].
+
+    Prior proposal: Σ log ρ over its cuts with split time in the stage. Posterior proposal: every node
+    alive during the stage made a decision, weighed by 1 - p + p Ẑ as in :func:`grow_stage_posterior`.
+    A node the reference cuts in the stage is scored by its own cut as a clone's selected candidate would
+    be with that interval, (a / M)(gap / width) ρ (:func:`own_cut_logz`), so a reference keeps its cuts
+    only when they are as good as fresh ones (docs/algorithm.md §3.4); a node left whole has fresh
+    candidates, exactly as a clone's.
+    Rates and Ẑ are drawn once per node and kept in ``f`` (rate < 0 / NaN = not yet). ``f`` is the
+    materialised (full) reference.
+    """
+    total = 0.0
+    K = cfg.n_candidates
+    born = np.zeros(f.ist[0])
+    for q in range(f.ist[0]):
+        if f.left[q] >= 0:
+            born[f.left[q]] = f.tsplit[q]
+            born[f.right[q]] = f.tsplit[q]
+    for v in range(f.ist[0]):
+        L = f.left[v]
+        if K <= 0:
+            if L >= 0 and b_prev < f.tsplit[v] <= b_time:
+                total += f.logm[L] + f.logm[f.right[v]] - f.logm[v]
+            continue
+        # alive in the stage: born before its end, not split before its start
+        if f.tsplit[v] <= b_prev or born[v] > b_time:
+            continue
+        tb = max(b_prev, born[v])
+        splits = L >= 0 and f.tsplit[v] <= b_time
+        a = f.start[v]
+        b = f.end[v]
+        if f.rate[v] < 0.0:
+            tot = node_perimeters(w.X, f.perm, a, b, w.pairs, f.pe[v], sc)
+            f.rate[v] = tot if (b - a) >= cfg.min_leaf else 0.0
+        r = f.rate[v]
+        if r <= 0.0:
+            if splits:  # a cut the prior could not make (an online insertion in a small node): ρ, as before
+                total += f.logm[L] + f.logm[f.right[v]] - f.logm[v]
+            continue
+        dt = b_time - tb
+        if dt <= 0.0:
+            continue
+        ps = -np.expm1(-r * dt)
+        if splits:
+            # the reference's own cut, scored like a clone's selected candidate with that cut's interval:
+            # Z_own = (a / M) (gap / width) ρ, the interval's share of Ẑ (docs/algorithm.md §3.4)
+            if np.isnan(f.cand_s[v]):
+                f.cand_s[v] = own_cut_logz(w, cfg, f, v, sc)
+            lzh = f.cand_s[v]
+        else:
+            # a node left whole: fresh candidates (auxiliary variables of the node, drawn once)
+            if np.isnan(f.zhat[v]):
+                f.zhat[v] = choose_direction(w, cfg, f.perm, a, b, f.S[v], f.logm[v], f.pe[v], -1, 0.0, 0.0,
+                                             rng, sc)[3]
+            lzh = f.zhat[v]
+        total += _logaddexp(-r * dt, np.log(ps) + lzh)
+    return total
+
+
+@njit(cache=True, nogil=True)
+def truncate(b_time, w, cfg, f, p, sc, const):
+    """The materialised reference ``f`` truncated at time b (internal nodes with tsplit <= b kept)."""
+    N = f.perm.shape[0]
+    mo = f.S.shape[1]
     for i in range(N):
-        perm[i] = f_perm[i]
-    stack_src = np.empty(f_left.shape[0], np.int64)
-    stack_dst = np.empty(f_left.shape[0], np.int64)
+        p.perm[i] = f.perm[i]
+    stack_src = np.empty(f.left.shape[0], np.int64)
+    stack_dst = np.empty(f.left.shape[0], np.int64)
     stack_src[0] = 0
     stack_dst[0] = 0
     top = 1
     nn = 1
     nleaves = 0
-    loglik = 0.0
+    loglik = const
     while top > 0:
         top -= 1
         v = stack_src[top]
         k = stack_dst[top]
-        start[k] = f_start[v]
-        end[k] = f_end[v]
+        p.start[k] = f.start[v]
+        p.end[k] = f.end[v]
         for o in range(mo):
-            S[k, o] = f_S[v, o]
-            Q2[k, o] = f_Q2[v, o]
-        logm[k] = f_logm[v]
-        rate[k] = 0.0
-        for p in range(pe.shape[1]):
-            pe[k, p] = 0.0
-        if f_left[v] < 0 or f_tsplit[v] > b_time:
-            left[k] = -1
-            right[k] = -1
-            pair[k] = -1
-            tsplit[k] = np.inf
+            p.S[k, o] = f.S[v, o]
+        p.logm[k] = f.logm[v]
+        p.rate[k] = -1.0
+        p.zhat[k] = np.nan
+        if f.left[v] < 0 or f.tsplit[v] > b_time:
+            p.left[k] = -1
+            p.right[k] = -1
+            p.pair[k] = -1
+            p.tsplit[k] = b_time  # every leaf's stay-whole decision is settled up to b (reference_logw)
             nleaves += 1
-            loglik += logm[k]
-            n = end[k] - start[k]
+            loglik += p.logm[k]
+            n = p.end[k] - p.start[k]
             for o in range(mo):
-                mu = post_mean(n, S[k, o], tau2[o], sigma2[o])
-                for i in range(start[k], end[k]):
-                    pred[perm[i], o] = mu
+                mu = post_mean(n, p.S[k, o], w.tau2[o], w.sigma2[o])
+                for i in range(p.start[k], p.end[k]):
+                    p.pred[p.perm[i], o] = mu
             continue
         L = nn
         R = nn + 1
         nn += 2
-        left[k] = L
-        right[k] = R
-        pair[k] = f_pair[v]
-        cc[k] = f_cc[v]
-        ss[k] = f_ss[v]
-        uu[k] = f_uu[v]
-        tsplit[k] = f_tsplit[v]
-        stack_src[top] = f_right[v]
+        p.left[k] = L
+        p.right[k] = R
+        p.pair[k] = f.pair[v]
+        p.cc[k] = f.cc[v]
+        p.ss[k] = f.ss[v]
+        p.uu[k] = f.uu[v]
+        p.tsplit[k] = f.tsplit[v]
+        stack_src[top] = f.right[v]
         stack_dst[top] = R
         top += 1
-        stack_src[top] = f_left[v]
+        stack_src[top] = f.left[v]
         stack_dst[top] = L
         top += 1
-    rs = 0.0
-    if use_rank:
-        qbuf = np.empty(m)
-        rbuf = np.empty(m)
-        for i in range(N):
-            rterm[i] = point_rank_term(i, pred, base, amapw, trank, qbuf, rbuf)
-            rs += rterm[i]
-    st[0] = b_time
-    st[1] = loglik
-    st[2] = rs
-    ist[0] = nn
-    ist[1] = nleaves
+    p.st[0] = b_time
+    p.st[1] = loglik
+    p.st[2] = rank_total(w, p, sc) if cfg.use_rank else 0.0
+    p.ist[0] = nn
+    p.ist[1] = nleaves
 
 
 @njit(cache=True, nogil=True)
-def finish_rates(X, pairs, min_leaf, left, start, end, pe, rate, perm, ist, all_leaves):
+def finish_rates(w, cfg, p, all_leaves, sc):
     """Exact perimeters and cut rates of the leaves whose rate is only bounded (rate < 0), or of every
     leaf when ``all_leaves`` (a truncated reference that won a stage has none computed)."""
-    N = X.shape[0]
-    bufx, bufy, hx, hy, work = hull_scratch(N)
-    for k in range(ist[0]):
-        if left[k] >= 0:
-            rate[k] = 0.0
+    for k in range(p.ist[0]):
+        if p.left[k] >= 0:
+            p.rate[k] = 0.0
             continue
-        if not all_leaves and rate[k] >= 0.0:
+        if not all_leaves and p.rate[k] >= 0.0:
             continue
-        a = start[k]
-        b = end[k]
-        tot = node_perimeters(X, perm, a, b, pairs, pe[k], bufx, bufy, hx, hy, work)
-        rate[k] = tot if (b - a) >= min_leaf else 0.0
+        a = p.start[k]
+        b = p.end[k]
+        tot = node_perimeters(w.X, p.perm, a, b, w.pairs, p.pe[k], sc)
+        p.rate[k] = tot if (b - a) >= cfg.min_leaf else 0.0
 
 
 @njit(cache=True, nogil=True)
-def prior_split_times(X, pairs, min_leaf, max_leaves, rng, n_replicates):
-    """Split times of prior trees grown from 0 until ``max_leaves`` leaves (or no cut is possible).
+def prior_split_times(w, cfg, p, rng, n_replicates, sc):
+    """Split times of prior trees grown from 0 until ``cfg.max_leaves`` leaves (or no cut is possible).
 
     Global-clock trees are nested in time, so one growth per replicate gives the whole leaves(B)
-    curve: leaves(B) = 1 + #{splits with time <= B} (spec §1.8; prototype-findings §3).
+    curve: leaves(B) = 1 + #{splits with time <= B} (§1.8). ``p`` must have room for
+    2 max_leaves + 1 nodes and ``cfg`` must select the prior proposal without ranking.
     Returns (n_replicates, max_leaves - 1) times padded with +inf.
     """
-    N = X.shape[0]
-    P = pairs.shape[0]
-    cap = 2 * max_leaves + 1
-    out = np.full((n_replicates, max(max_leaves - 1, 1)), np.inf)
-    Y = np.zeros((N, 1))
-    tau2 = np.ones(1)
-    sigma2 = np.ones(1)
-    base = np.zeros((1, 1))
-    amapw = np.zeros((1, 1))
-    trank = np.zeros((1, 1))
+    out = np.full((n_replicates, max(cfg.max_leaves - 1, 1)), np.inf)
     for r in range(n_replicates):
-        left = np.empty(cap, np.int32)
-        right = np.empty(cap, np.int32)
-        pair = np.empty(cap, np.int32)
-        cc = np.empty(cap)
-        ss = np.empty(cap)
-        uu = np.empty(cap)
-        tsplit = np.empty(cap)
-        start = np.empty(cap, np.int64)
-        end = np.empty(cap, np.int64)
-        S = np.empty((cap, 1))
-        Q2 = np.empty((cap, 1))
-        logm = np.empty(cap)
-        pe = np.empty((cap, P))
-        rate = np.empty(cap)
-        perm = np.empty(N, np.int64)
-        pred = np.empty((N, 1))
-        rterm = np.empty(N)
-        st = np.zeros(3)
-        ist = np.zeros(2, np.int64)
-        init_root(X, Y, pairs, tau2, sigma2, min_leaf, False, base, amapw, trank,
-                  left, right, pair, cc, ss, uu, tsplit, start, end, S, Q2, logm, pe, rate,
-                  perm, pred, rterm, st, ist)
-        grow_stage(X, Y, pairs, tau2, sigma2, min_leaf, max_leaves, False, base, amapw, trank,
-                   np.inf, rng, left, right, pair, cc, ss, uu, tsplit, start, end, S, Q2, logm, pe, rate,
-                   perm, pred, rterm, st, ist)
+        init_root(w, cfg, p, sc)
+        grow_stage(w, cfg, p, np.inf, rng, sc)
         c = 0
-        for k in range(ist[0]):
-            if left[k] >= 0:
-                out[r, c] = tsplit[k]
+        for k in range(p.ist[0]):
+            if p.left[k] >= 0:
+                out[r, c] = p.tsplit[k]
                 c += 1
         out[r, :c].sort()
     return out

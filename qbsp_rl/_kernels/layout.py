@@ -1,0 +1,71 @@
+"""Typed bundles of the arrays the kernels share (numba accepts named tuples of arrays as arguments).
+
+Passing one named tuple instead of thirty positional arrays means a field cannot slip out of order:
+kernels read ``p.left``, ``w.X``, ``s.z`` by name. The tuples are immutable, the arrays inside are not;
+growing a particle's node capacity builds a new tuple around the enlarged arrays.
+
+``Window``  — what every particle of one tree's SMC reads (shared, read-only):
+    X (N, d) scaled states; Y (N, mo) targets shifted by the tree's prior mean; pairs (P, 2);
+    tau2, sigma2 (mo,) prior and noise variances; base (N, m) the other trees' contribution to Q̂ plus
+    this tree's prior mean mapped to actions; amapw (mo, m) the weighted map from this tree's outputs to
+    actions; trank (N, m) the teacher's action ranks; lgn, qcoef (N + 1, mo) the per-count constants of
+    the leaf marginal likelihood (:func:`qbsp_rl._kernels.grow.count_tables`).
+``Config``  — scalars: min_leaf (leaves with fewer points are never cut), min_child (the posterior
+    proposal gives zero likelihood to cuts leaving a child with fewer points), max_leaves, use_rank,
+    n_candidates (K: 0 = the paper's prior proposal, K >= 1 = the posterior proposal with K candidate
+    angles per dimension pair), subsample (points the candidates are scored on).
+``Particle`` — one SMC particle's nodes (capacity C) and per-point state:
+    left, right (int32, -1 = leaf), pair (int32), cc, ss, uu (cut: left iff cc x[d1] + ss x[d2] < uu),
+    tsplit (+inf for leaves), start, end (int64 ranges into perm), S (C, mo) sums of shifted targets,
+    logm (C,) the partition-dependent part g of the leaf's log marginal likelihood, pe (C, P) projection
+    perimeters, rate (C,) cut rate (a negative value -r means "not computed, at most r": thinning),
+    zhat (C,) log Ẑ, the leaf's estimate of E_prior[ρ] (NaN until drawn), cand_p / cand_c / cand_s (C,)
+    the direction (pair, cos θ, sin θ) its candidates selected, perm (N,), pred (N, mo) posterior mean of each
+    point's leaf, rterm (N,) each point's squared rank difference,
+    st = [clock, Σ leaf logm, Σ rterm, log weight accumulated in the current stage],
+    ist = [n_nodes, n_leaves].
+``Scratch`` — per-thread work space (never shared between threads running at once).
+"""
+from collections import namedtuple
+
+import numpy as np
+
+from .sort import radix_scratch
+
+Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "amapw", "trank", "lgn", "qcoef"])
+Config = namedtuple("Config", ["min_leaf", "min_child", "max_leaves", "use_rank", "n_candidates", "subsample"])
+Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S",
+                                   "logm", "pe", "rate", "zhat", "cand_p", "cand_c", "cand_s",
+                                   "perm", "pred", "rterm", "st", "ist"])
+Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", "order", "idx", "lw", "SL", "SR",
+                                 "cand_p", "cand_c", "cand_s", "cand_lz", "cand_w", "qbuf", "rbuf", "pair_w",
+                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS"])
+
+# The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
+NODE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S", "logm", "pe", "rate", "zhat",
+               "cand_p", "cand_c", "cand_s")
+
+
+def empty_particle(cap: int, N: int, P: int, mo: int) -> Particle:
+    return Particle(
+        left=np.empty(cap, np.int32), right=np.empty(cap, np.int32), pair=np.empty(cap, np.int32),
+        cc=np.empty(cap), ss=np.empty(cap), uu=np.empty(cap), tsplit=np.empty(cap),
+        start=np.empty(cap, np.int64), end=np.empty(cap, np.int64), S=np.empty((cap, mo)),
+        logm=np.empty(cap), pe=np.empty((cap, P)), rate=np.empty(cap), zhat=np.empty(cap),
+        cand_p=np.empty(cap, np.int64), cand_c=np.empty(cap), cand_s=np.empty(cap), perm=np.empty(N, np.int64), pred=np.empty((N, mo)), rterm=np.zeros(N), st=np.zeros(4),
+        ist=np.zeros(2, np.int64))
+
+
+SUBSAMPLE = 256  # points on which the posterior proposal scores candidate directions (docs/algorithm.md §3.2)
+
+
+def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int) -> Scratch:
+    K = max(int(K), 1) * P + 1
+    rk1, rk2, ri2, rhist = radix_scratch(N)
+    return Scratch(
+        bufx=np.empty(N), bufy=np.empty(N), hx=np.empty(N + 1), hy=np.empty(N + 1), work=np.empty(N, np.int64),
+        z=np.empty(N), zs=np.empty(N), order=np.empty(N, np.int64), idx=np.empty(N, np.int64), lw=np.empty(N),
+        SL=np.empty(mo), SR=np.empty(mo), cand_p=np.empty(K, np.int64), cand_c=np.empty(K), cand_s=np.empty(K),
+        cand_lz=np.empty(K), cand_w=np.empty(K), qbuf=np.empty(m), rbuf=np.empty(m), pair_w=np.empty(P),
+        absr=np.empty(cap), rk1=rk1, rk2=rk2, ri2=ri2, rhist=rhist, sub=np.empty(SUBSAMPLE, np.int64),
+        SS=np.empty(mo))

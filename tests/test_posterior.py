@@ -1,0 +1,216 @@
+"""The posterior cut proposal in law (docs/algorithm.md §3): its weights against brute force, the
+marginal likelihood against an independent closed form, and the prior recovered when the likelihood
+cannot tell cuts apart."""
+import numpy as np
+import pytest
+from scipy import stats
+
+from qbsp_rl import _smc
+from qbsp_rl._kernels import grow as gk
+from qbsp_rl._kernels.rng import make_state
+
+TINY_TAU2 = 1e-300  # τ² → 0: every leaf's g(n, S) is 0 to machine precision, so every ρ is exactly 1
+
+
+def _data(X, y, *, K, tau2=0.5, sigma2=0.2, min_leaf=2, min_child=1, max_leaves=10_000):
+    N = X.shape[0]
+    return _smc.TreeData(X=np.ascontiguousarray(X), Y=np.ascontiguousarray(y.reshape(N, -1)),
+                         pairs=np.array([(i, j) for i in range(X.shape[1]) for j in range(i + 1, X.shape[1])],
+                                        np.int64),
+                         m0=np.zeros(1), tau2=np.array([tau2]), sigma2=np.array([sigma2]), min_leaf=min_leaf,
+                         max_leaves=max_leaves, use_rank=False, base=np.zeros((N, 2)),
+                         amapw=np.array([[1.0, 0.0]]), trank=np.ones((N, 2)), n_candidates=K,
+                         min_child=min_child)
+
+
+def _closed_form_logm(y, tau2, sigma2):
+    """log N(y; 0, σ² I + τ² 11ᵀ): the leaf's marginal likelihood with μ integrated out."""
+    n = y.shape[0]
+    cov = sigma2 * np.eye(n) + tau2 * np.ones((n, n))
+    return stats.multivariate_normal(np.zeros(n), cov).logpdf(y)
+
+
+def test_leaf_logm_matches_the_closed_form_normal_marginal():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 7, 30):
+        y = rng.normal(0.3, 1.2, size=n)
+        for tau2, sigma2 in ((0.5, 0.2), (4.0, 0.01), (0.01, 3.0)):
+            got = gk.leaf_logm(n, np.array([y.sum()]), np.array([(y * y).sum()]), np.array([tau2]),
+                               np.array([sigma2]))
+            assert got == pytest.approx(_closed_form_logm(y, tau2, sigma2), rel=1e-10, abs=1e-9)
+
+
+def test_particle_loglik_is_the_exact_total_after_cuts():
+    """st[1] (window constant + Σ g) equals Σ leaf_logm over the leaves, whatever the cuts."""
+    rng = np.random.default_rng(1)
+    X = rng.uniform(size=(200, 3))
+    y = np.sin(4 * X[:, 0]) + 0.1 * rng.normal(size=200)
+    data = _data(X, y, K=3)
+    p = _smc.Particle.root(data, 16)
+    p.grow(data, 3.0, make_state(np.random.SeedSequence(2)))
+    assert p.n_leaves > 3
+    total = 0.0
+    for k in range(p.n_nodes):
+        if p.left[k] < 0:
+            yk = y[p.perm[p.start[k]:p.end[k]]]
+            total += gk.leaf_logm(yk.size, np.array([yk.sum()]), np.array([(yk * yk).sum()]),
+                                  data.tau2, data.sigma2)
+    assert p.loglik == pytest.approx(total, rel=1e-9)
+
+
+def _brute_force_z(X, y, d1, d2, c, s, tau2, sigma2, min_child=1):
+    """E_u[ρ] over the offset, by enumerating the partitions with the closed-form marginal likelihood."""
+    z = c * X[:, d1] + s * X[:, d2]
+    order = np.argsort(z)
+    zs = z[order]
+    width = zs[-1] - zs[0]
+    logm_p = _closed_form_logm(y, tau2, sigma2)
+    total = 0.0
+    n = len(y)
+    for j in range(1, n):
+        gap = zs[j] - zs[j - 1]
+        if gap <= 0 or j < min_child or n - j < min_child:
+            continue
+        left = y[order[:j]]
+        right = y[order[j:]]
+        rho = np.exp(_closed_form_logm(left, tau2, sigma2) + _closed_form_logm(right, tau2, sigma2) - logm_p)
+        total += gap / width * rho
+    return total
+
+
+@pytest.mark.parametrize("min_child", [1, 3])
+def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(min_child):
+    """n = 12 points in 3-D (3 pairs): every candidate is scored exactly, so the weight is
+    Ẑ = (1/M) Σ_j a_j Z_j with a_j = P PE_p / Σ PE, each Z_j a sum over the offset intervals."""
+    rng = np.random.default_rng(3)
+    n = 12
+    X = rng.uniform(size=(n, 3))
+    y = 2.0 * (X[:, 0] > 0.5) + 0.3 * rng.normal(size=n)
+    K = 3
+    data = _data(X, y, K=K, min_child=min_child)
+    p = _smc.Particle.root(data, 8)
+    sc = data.scratch(8)
+    # perimeters, independently of the kernels
+    pe = np.array([stats_hull_perimeter(X[:, list(pr)]) for pr in data.pairs])
+    np.testing.assert_allclose(p.pe[0], pe, rtol=1e-12)
+    state = make_state(np.random.SeedSequence(4))
+    pair, c, s, lzh, lz = gk.choose_direction(data.win, data.cfg, p.perm, 0, n, p.S[0], p.logm[0], p.pe[0], -1,
+                                              0.0, 0.0, state, sc)
+    P = data.pairs.shape[0]
+    M = K * P
+    total = 0.0
+    for j in range(M):
+        pp = sc.cand_p[j]
+        d1, d2 = data.pairs[pp]
+        z = _brute_force_z(X, y, d1, d2, sc.cand_c[j], sc.cand_s[j], 0.5, 0.2, min_child)
+        total += P * pe[pp] / pe.sum() * z
+        if pp == pair and sc.cand_c[j] == c and sc.cand_s[j] == s:
+            assert np.exp(lz) == pytest.approx(z, rel=1e-9)
+    assert np.exp(lzh) == pytest.approx(total / M, rel=1e-9)
+    assert [int(np.sum(sc.cand_p[:M] == q)) for q in range(P)] == [K] * P  # stratified over pairs
+    # the particle's incremental weight for that cut is the same number (same stream)
+    p2 = _smc.Particle.root(data, 8)
+    _, c2, s2, u, lzh2 = gk.posterior_cut(data.win, data.cfg, p2.a, 0, make_state(np.random.SeedSequence(4)),
+                                          data.scratch(8))
+    assert lzh2 == pytest.approx(lzh, rel=1e-12)
+    proj = c2 * X[:, data.pairs[pair, 0]] + s2 * X[:, data.pairs[pair, 1]]
+    n_left = int(np.sum(proj < u))
+    assert min_child <= n_left <= n - min_child
+
+
+def stats_hull_perimeter(P2):
+    from scipy.spatial import ConvexHull
+
+    h = ConvexHull(P2)
+    v = P2[h.vertices]
+    return float(np.sum(np.linalg.norm(v - np.roll(v, 1, axis=0), axis=1)))
+
+
+def test_mean_weight_is_unbiased_for_the_exact_normaliser():
+    """E[Ẑ] = Z = ∫ (l(θ)/PE) E_u[ρ | θ] dθ (d = 2, one pair), by dense quadrature over θ."""
+    rng = np.random.default_rng(5)
+    n = 12
+    X = rng.uniform(size=(n, 2))
+    y = 1.5 * X[:, 1] + 0.2 * rng.normal(size=n)
+    thetas = (np.arange(4000) + 0.5) * np.pi / 4000
+    widths = np.array([np.ptp(np.cos(t) * X[:, 0] + np.sin(t) * X[:, 1]) for t in thetas])
+    zt = np.array([_brute_force_z(X, y, 0, 1, np.cos(t), np.sin(t), 0.5, 0.2) for t in thetas[::8]])
+    dens = widths[::8] / np.sum(widths[::8])
+    exact = float(np.sum(dens * zt))
+    data = _data(X, y, K=2)
+    draws = []
+    for r in range(4000):
+        p = _smc.Particle.root(data, 8)
+        draws.append(np.exp(gk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(r)),
+                                             data.scratch(8))[4]))
+    draws = np.array(draws)
+    se = draws.std(ddof=1) / np.sqrt(draws.size)
+    assert abs(draws.mean() - exact) < 4 * se + 1e-3 * exact, (draws.mean(), exact, se)
+
+
+@pytest.fixture(scope="module")
+def dense_square():
+    return np.random.default_rng(0).uniform(size=(3000, 2))
+
+
+@pytest.mark.parametrize("budget", [0.5, 1.0])
+def test_posterior_with_uninformative_likelihood_keeps_the_leaf_count_identity(dense_square, budget):
+    """τ² → 0: every ρ = 1, so the posterior proposal is the prior; E[#leaves] = 1 + 4B + πB²."""
+    y = np.random.default_rng(1).normal(size=3000)
+    data = _data(dense_square, y, K=3, tau2=TINY_TAU2, min_leaf=1)
+    counts = []
+    for s in range(300):
+        p = _smc.Particle.root(data, 16)
+        p.grow(data, budget, make_state(np.random.SeedSequence(s)))
+        counts.append(p.n_leaves)
+        assert p.stage_logw == pytest.approx(0.0, abs=1e-9)  # every Ẑ = 1
+    counts = np.array(counts)
+    expected = 1 + 4 * budget + np.pi * budget**2
+    se = counts.std(ddof=1) / np.sqrt(counts.size)
+    assert abs(counts.mean() - expected) < 4 * se + 0.02 * expected, (counts.mean(), expected, se)
+
+
+def test_posterior_with_uninformative_likelihood_keeps_the_theta_density_and_uniform_offset():
+    """On a 1 x r rectangle the first cut's θ has density l(θ)/PE = (|cos θ| + r|sin θ|)/(2 + 2r) and
+    u is uniform on the projection, exactly as under the prior."""
+    r = 0.25
+    X = np.random.default_rng(3).uniform(size=(3000, 2)) * [1.0, r]
+    y = np.random.default_rng(2).normal(size=3000)
+    data = _data(X, y, K=4, tau2=TINY_TAU2, min_leaf=1)
+    thetas, us = [], []
+    for s in range(1500):
+        p = _smc.Particle.root(data, 8)
+        _, c, sn, u, lz = gk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(s)),
+                                           data.scratch(8))
+        thetas.append(np.arctan2(sn, c) % np.pi)
+        proj = c * X[:, 0] + sn * X[:, 1]
+        us.append((u - proj.min()) / np.ptp(proj))
+
+    def cdf(t):
+        t = np.asarray(t)
+        first = (np.sin(t) + r * (1 - np.cos(t))) / (2 + 2 * r)
+        second = 0.5 + (1 - np.sin(t) - r * np.cos(t)) / (2 + 2 * r)
+        return np.where(t <= np.pi / 2, first, second)
+
+    assert stats.kstest(thetas, cdf).pvalue > 1e-3
+    assert stats.kstest(us, "uniform").pvalue > 1e-3
+    # power: θ uniform on (0, π) is rejected by the same test at this sample size
+    assert stats.kstest(np.random.default_rng(9).uniform(0, np.pi, 1500), cdf).pvalue < 1e-3
+
+
+def test_posterior_proposal_finds_the_step():
+    """A step in x0 at 0.37: the root cut drawn by the posterior lands at the step (the prior would not)."""
+    rng = np.random.default_rng(6)
+    X = rng.uniform(size=(2000, 3))
+    y = np.where(X[:, 0] < 0.37, 0.0, 1.0) + 0.05 * rng.normal(size=2000)
+    data = _data(X, y, K=8, tau2=1.0, sigma2=0.05 ** 2)
+    hits = 0
+    for s in range(50):
+        p = _smc.Particle.root(data, 8)
+        pair, c, sn, u, lz = gk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(s)),
+                                              data.scratch(8))
+        left = (c * X[:, data.pairs[pair, 0]] + sn * X[:, data.pairs[pair, 1]]) < u
+        purity = max(np.mean(left == (X[:, 0] < 0.37)), np.mean(left != (X[:, 0] < 0.37)))
+        hits += purity > 0.95
+        assert lz > 100  # a real split of 2000 points is overwhelmingly likely under the model
+    assert hits >= 40
