@@ -1,8 +1,8 @@
 """QBSPForest: the facade over the Q-BSP kernels (parameters, validation, partial_fit / predict / act,
 save / load).
 
-Training per ``partial_fit`` (spec §6): the batch joins a FIFO window; every stored tree is extended
-online with the batch (Alg. 2 as corrected in spec §4.3); then, tree by tree in a fixed Gauss-Seidel
+Training per ``partial_fit`` (docs/bsp-process.md §6): the batch joins a FIFO window; every stored tree is extended
+online with the batch (Alg. 2 as corrected in docs/bsp-process.md §4.3); then, tree by tree in a fixed Gauss-Seidel
 order and for ``n_sweeps`` sweeps, Ordered SMC (Alg. 3) re-cuts the window with the extended tree as
 its reference, weighing particles by marginal-likelihood ratios mixed with the ranking loss over all
 actions' predictions. See ``docs/algorithm.md``.
@@ -39,7 +39,7 @@ _CALIBRATION_REPLICATES = 10
 # SMC selection by the realised gain in log marginal likelihood (docs/algorithm.md §3.5: the
 # normaliser weights picked clones that left their largest leaf whole on 2 of 8 CartPole fits)
 _WEIGHTING = "realised"
-_BART_K = 2.0            # τ = range / (2k)          (spec §2.4)
+_BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
 _SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
 
@@ -92,7 +92,7 @@ class QBSPForest:
         (Gaussian likelihood summed over the outputs), plus the value tree.
     trees_per_action : int, default 1
         M trees per role; a role's prediction is the average of its M trees, each grown independently
-        on the same targets with full-scale priors (the paper's forest, spec §6 averaging mode).
+        on the same targets with full-scale priors (the paper's forest, docs/bsp-process.md §6 averaging mode).
     max_leaves : int or None, default 32
         Leaf control: the budget is re-calibrated on every window so that the *prior* mean leaf count
         is ``max_leaves``, and no tree grows past ``max_leaves`` leaves. ``None`` needs ``budget``.
@@ -115,7 +115,7 @@ class QBSPForest:
         with the posterior proposal it may grow the tree to ceil(i max_leaves / S) leaves.
     ranking_weight : float in [0, 1], default 0.9
         α of the Mode-A mixture W = (1 - α) softmax(log-likelihood ratio) + α softmax(-η N ρ), where ρ
-        is the ranking loss over all actions (spec §3.3). 0 is pure regression; the default 0.9 played
+        is the ranking loss over all actions (docs/bsp-process.md §3.3). 0 is pure regression; the default 0.9 played
         best on CartPole-v1 under DAgger (docs/algorithm.md, "How the defaults were chosen").
     ranking_temperature : float > 0, default 1.0
         η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight.
@@ -397,7 +397,7 @@ class QBSPForest:
         m = self.n_actions
         pairs = self._pairs
 
-        # contributions of every tree to Q̂ on the window, from the trees as they were (spec §6)
+        # contributions of every tree to Q̂ on the window, from the trees as they were (docs/bsp-process.md §6)
         contrib = []
         for s in slots:
             y = self._targets(s.kind, s.action, DQ)
@@ -464,7 +464,7 @@ class QBSPForest:
                     fit = winner.pred + m0
                     contrib[t] = s.weight * (fit @ s.amap)
                     total = np.sum(contrib, axis=0)
-                    # σ² Gibbs step (spec §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
+                    # σ² Gibbs step (docs/bsp-process.md §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
                     ssr = np.sum((y - fit) ** 2, axis=0)
                     g = np.random.default_rng(np.random.SeedSequence(
                         entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
@@ -523,7 +523,7 @@ class QBSPForest:
             c = np.where(internal, t.cc[order], 0.0)
             sn = np.where(internal, t.ss[order], 0.0)
             u = np.where(internal, t.uu[order], 0.0)
-            # raw-unit form of c x'_1 + s x'_2 < u with x' = (x - lo) / scale   (spec §1.5)
+            # raw-unit form of c x'_1 + s x'_2 < u with x' = (x - lo) / scale   (docs/bsp-process.md §1.5)
             w1 = c / scale[f1]
             w2 = sn / scale[f2]
             b = u + c * lo[f1] / scale[f1] + sn * lo[f2] / scale[f2]

@@ -1,8 +1,8 @@
 """The BSP-tree generative process, exposed for study and tests.
 
 These functions run the same numba kernels the forest trains with, on data *as given* (no feature
-rescaling), without any likelihood: they sample from the prior of spec §1 (Alg. 1 of the paper) and
-from its online expansion (spec §4.3).
+rescaling), without any likelihood: they sample from the prior of docs/bsp-process.md §1 (Alg. 1 of the paper) and
+from its online expansion (docs/bsp-process.md §4.3).
 
 Examples
 --------
@@ -73,7 +73,7 @@ def width(vertices, theta) -> float:
 
 
 def sample_theta(vertices, rng, size: int = 1) -> np.ndarray:
-    """``size`` draws of θ ∈ (0, π] with density l(θ) / perimeter (the exact sampler of spec §1.4)."""
+    """``size`` draws of θ ∈ (0, π] with density l(θ) / perimeter (the exact sampler of docs/bsp-process.md §1.4)."""
     vx, vy, h = _polygon(vertices)
     if h < 2:
         raise ValueError("sample_theta needs a polygon with a positive perimeter (h >= 2 vertices).")
@@ -117,7 +117,7 @@ def _prior_data(X: np.ndarray, min_leaf_samples: int) -> _smc.TreeData:
 
 
 class ProcessTree:
-    """A BSP tree sampled from the prior on some data, which can be extended online (spec §4.3)."""
+    """A BSP tree sampled from the prior on some data, which can be extended online (docs/bsp-process.md §4.3)."""
 
     def __init__(self, tree: _smc.StoredTree, pairs: np.ndarray, budget: float):
         self._tree = tree

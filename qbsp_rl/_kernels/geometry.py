@@ -1,6 +1,6 @@
 """2-D geometry for the BSP process: convex hulls, perimeters, widths l(θ) and exact cut samplers.
 
-References are to ``shared/design/qbsp-spec.md``: hulls §1.6/§5, the exact θ sampler §1.4, the
+References are to ``docs/bsp-process.md``: hulls §1.6/§5, the exact θ sampler §1.4, the
 exterior-cut sampler for online expansion §4.4.
 """
 import numpy as np
