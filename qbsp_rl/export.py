@@ -453,6 +453,38 @@ def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box
     return polys
 
 
+def _slice(flat: FlatForest, i: int, j: int, fixed, bounds):
+    """(x0, box) of a 2-D slice: the fixed state (default the centre of the training range) and the
+    ranges of features i and j (default their training ranges)."""
+    d = flat.n_features
+    x0 = flat.lo + flat.scale / 2.0
+    if isinstance(fixed, dict):
+        x0 = x0.copy()
+        for f, v in fixed.items():
+            if not 0 <= int(f) < d:
+                raise ValueError(f"'fixed' keys must be features in 0..{d - 1}. Got {f!r} instead.")
+            x0[int(f)] = float(v)
+    elif fixed is not None:
+        x0 = np.asarray(fixed, dtype=np.float64).copy()
+        if x0.shape != (d,):
+            raise ValueError(f"'fixed' must have shape ({d},) or be a dict. Got shape {x0.shape} instead.")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("'fixed' must be finite.")
+    if bounds is None:
+        box = ((flat.lo[i], flat.lo[i] + flat.scale[i]), (flat.lo[j], flat.lo[j] + flat.scale[j]))
+    else:
+        try:
+            box = tuple((float(lo), float(hi)) for lo, hi in bounds)
+        except (TypeError, ValueError):
+            raise ValueError(f"'bounds' must be ((umin, umax), (vmin, vmax)). Got {bounds!r} instead.") from None
+        if len(box) != 2:
+            raise ValueError(f"'bounds' must be ((umin, umax), (vmin, vmax)). Got {bounds!r} instead.")
+    for lo, hi in box:
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"Each bound must be finite with min < max. Got {box!r} instead.")
+    return x0, box
+
+
 def plot_partition(
     forest,
     dims=(0, 1),
@@ -465,7 +497,6 @@ def plot_partition(
     feature_names=None,
     action_names=None,
     show_cells: bool = True,
-    show_regions: bool = False,
     title=None,
     dpi: int = 120,
 ):
@@ -494,9 +525,6 @@ def plot_partition(
     feature_names, action_names : sequence of str, optional
     show_cells : bool, default True
         Outline every tree's leaf cells (thin black).
-    show_regions : bool, default False
-        Outline the policy regions of :func:`qbsp_rl.verify.policy_regions` in the slice (thick, in
-        their action's colour): where each action wins, without the cells that do not change it.
     title : str, optional
     dpi : int, default 120
 
@@ -525,31 +553,7 @@ def plot_partition(
         raise ValueError(f"'dims' must be two different features in 0..{d - 1}. Got {dims!r} instead.")
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 2:
         raise ValueError(f"'resolution' must be an int >= 2. Got {resolution!r} instead.")
-    x0 = flat.lo + flat.scale / 2.0
-    if isinstance(fixed, dict):
-        x0 = x0.copy()
-        for f, v in fixed.items():
-            if not 0 <= int(f) < d:
-                raise ValueError(f"'fixed' keys must be features in 0..{d - 1}. Got {f!r} instead.")
-            x0[int(f)] = float(v)
-    elif fixed is not None:
-        x0 = np.asarray(fixed, dtype=np.float64).copy()
-        if x0.shape != (d,):
-            raise ValueError(f"'fixed' must have shape ({d},) or be a dict. Got shape {x0.shape} instead.")
-    if not np.all(np.isfinite(x0)):
-        raise ValueError("'fixed' must be finite.")
-    if bounds is None:
-        box = ((flat.lo[i], flat.lo[i] + flat.scale[i]), (flat.lo[j], flat.lo[j] + flat.scale[j]))
-    else:
-        try:
-            box = tuple((float(lo), float(hi)) for lo, hi in bounds)
-        except (TypeError, ValueError):
-            raise ValueError(f"'bounds' must be ((umin, umax), (vmin, vmax)). Got {bounds!r} instead.") from None
-        if len(box) != 2:
-            raise ValueError(f"'bounds' must be ((umin, umax), (vmin, vmax)). Got {bounds!r} instead.")
-    for lo, hi in box:
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ValueError(f"Each bound must be finite with min < max. Got {box!r} instead.")
+    x0, box = _slice(flat, i, j, fixed, bounds)
     fnames = _names(feature_names, d, "feature names", lambda k: f"x[{k}]")
     anames = _names(action_names, flat.n_actions, "action names", str)
 
@@ -592,13 +596,6 @@ def plot_partition(
                 xs = [p[0] for p in poly] + [poly[0][0]]
                 ys = [p[1] for p in poly] + [poly[0][1]]
                 ax.plot(xs, ys, color="k", linewidth=0.6, alpha=0.7)
-    if show_regions:
-        from .verify.regions import region_polygons
-
-        for a, poly in region_polygons(flat, (i, j), x0, box):
-            xs = [p[0] for p in poly] + [poly[0][0]]
-            ys = [p[1] for p in poly] + [poly[0][1]]
-            ax.plot(xs, ys, color=colours[a], linewidth=2.0)
     ax.set_xlim(u0, u1)
     ax.set_ylim(v0, v1)
     ax.set_xlabel(fnames[i])

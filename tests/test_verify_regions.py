@@ -97,10 +97,12 @@ def test_region_polygons_in_a_slice_match_act():
     assert area == pytest.approx(4.0, rel=1e-6)
 
 
-def test_plot_partition_draws_regions(tmp_path):
+def test_plot_policy_regions_outlines_each_region(tmp_path):
     pytest.importorskip("matplotlib")
-    from qbsp_rl.export import plot_partition
+    from qbsp_rl.verify import plot_policy_regions
+    from qbsp_rl.verify.regions import region_polygons
 
     forest = random_forest(0)
-    fig = plot_partition(forest, dims=(0, 1), show_cells=False, show_regions=True, path=tmp_path / "p.png")
-    assert len(fig.axes[0].lines) >= 2 and (tmp_path / "p.png").stat().st_size > 0
+    fig = plot_policy_regions(forest, dims=(0, 1), fixed=[0.0, 0.0, 0.2], show_cells=False, path=tmp_path / "p.png")
+    n = len(region_polygons(forest, (0, 1), np.array([0.0, 0.0, 0.2]), ((-1.0, 1.0), (-1.0, 1.0))))
+    assert len(fig.axes[0].lines) == n >= 2 and (tmp_path / "p.png").stat().st_size > 0

@@ -14,7 +14,7 @@ from ._common import VerificationResult, simulate_linear
 from ._linear import cartpole_linearization, verify_cartpole, verify_horizons, verify_linear
 from .certificate import CertificateCheck, check_certificate, forest_hash, make_certificate
 from .linearize import LinearizationError, env_step, linearization_error, linearize_env
-from .regions import PolicyRegion, export_policy_text, policy_regions
+from .regions import PolicyRegion, export_policy_text, plot_policy_regions, policy_regions
 from .robustness import AttackResult, RobustnessResult, certify_ball, pgd_attack, robustness
 
 __all__ = [
@@ -40,4 +40,5 @@ __all__ = [
     "policy_regions",
     "export_policy_text",
     "PolicyRegion",
+    "plot_policy_regions",
 ]

@@ -17,7 +17,7 @@ import numpy as np
 from ..export import _as_flat
 from ._reach import FloatPolicy, _clip
 
-__all__ = ["PolicyRegion", "policy_regions", "export_policy_text", "region_polygons"]
+__all__ = ["PolicyRegion", "policy_regions", "export_policy_text", "region_polygons", "plot_policy_regions"]
 
 
 @dataclass(frozen=True)
@@ -193,7 +193,7 @@ def region_polygons(forest, dims, x0, box) -> list:
     """(action, polygon) for every policy region in the 2-D slice through ``x0`` spanned by ``dims``.
 
     ``box`` is ``((umin, umax), (vmin, vmax))`` for the two features; the other features are fixed at
-    ``x0``. Used by :func:`qbsp_rl.export.plot_partition` (``show_regions=True``).
+    ``x0``. :func:`plot_policy_regions` draws them.
     """
     from ..export import _clip as _clip2d
 
@@ -221,3 +221,45 @@ def region_polygons(forest, dims, x0, box) -> list:
         if len(poly) >= 3:
             out.append((r.action, poly))
     return out
+
+
+def plot_policy_regions(forest, dims=(0, 1), fixed=None, *, bounds=None, path=None, **kwargs):
+    """:func:`qbsp_rl.export.plot_partition` with the policy regions of the slice outlined.
+
+    The regions are drawn thick, in their action's colour, over the trees' leaf cells (thin, black;
+    ``show_cells=False`` hides them): where each action wins, without the cells that do not change
+    it. ``dims``, ``fixed``, ``bounds`` and ``kwargs`` are :func:`~qbsp_rl.export.plot_partition`'s.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+
+    Examples
+    --------
+    >>> from qbsp_rl.flat import FlatForest
+    >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+    ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0],
+    ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],
+    ...     sse=[5, 1, 1], lo=[0, 0], scale=[1, 1], tree_kind=("shared",), tree_action=[-1])
+    >>> fig = plot_policy_regions(flat, resolution=20, show_cells=False)
+    >>> len(fig.axes[0].lines)
+    2
+    """
+    from ..export import _slice, plot_partition
+
+    flat = _as_flat(forest)
+    fig = plot_partition(flat, dims, fixed, bounds=bounds, **kwargs)
+    ax = fig.axes[0]
+    i, j = (int(v) for v in dims)
+    x0, box = _slice(flat, i, j, fixed, bounds)
+    cmap = ax.images[0].cmap
+    for a, poly in region_polygons(flat, (i, j), x0, box):
+        xs = [p[0] for p in poly] + [poly[0][0]]
+        ys = [p[1] for p in poly] + [poly[0][1]]
+        ax.plot(xs, ys, color=cmap(a), linewidth=2.0)
+    if path is not None:
+        from .._io import atomic_write
+
+        dpi = kwargs.get("dpi", 120)
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=dpi, bbox_inches="tight"))
+    return fig
