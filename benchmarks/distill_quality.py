@@ -71,7 +71,7 @@ def forest_kwargs(args) -> dict:
 
 
 def load_teachers(args):
-    from qbsp_rl._cli.distill import load_teacher
+    from qbsp_rl.zoo import resolve_teacher
 
     overrides = {}
     for spec in args.teacher:
@@ -79,13 +79,13 @@ def load_teachers(args):
         if not path:
             raise SystemExit(f"--teacher expects ENV=PATH, got {spec!r}")
         overrides[env_id] = path
-    return {env_id: load_teacher(overrides.get(env_id), env_id) for env_id in args.envs}
+    return {env_id: resolve_teacher(overrides.get(env_id), env_id) for env_id in args.envs}
 
 
 def run_one(teacher, env_id, mode, seed, args, teacher_reward, holdout):
-    from qbsp_rl.distill import distill
+    from qbsp_rl import distill
     from qbsp_rl.forest import QBSPForest
-    from qbsp_rl.metrics import evaluate, fidelity
+    from qbsp_rl import evaluate, fidelity
 
     forest = QBSPForest(int(teacher.action_space.n), seed=seed, **forest_kwargs(args))
     t0 = time.perf_counter()
@@ -118,7 +118,7 @@ def meets_target(row) -> str:
 
 
 def table(rows) -> str:
-    from qbsp_rl._cli.distill import format_table
+    from qbsp_rl._cli._common import format_table
 
     head = ["env", "mode", "seed", "teacher reward", "forest reward", "MAE", "RMSE", "agree", "leaves/action (max)",
             "wall s", "target"]
@@ -136,8 +136,8 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from qbsp_rl.distill import collect_states
-    from qbsp_rl.metrics import evaluate
+    from qbsp_rl import collect_states
+    from qbsp_rl import evaluate
 
     args = parse_args(argv)
     teachers = load_teachers(args)

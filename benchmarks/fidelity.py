@@ -129,7 +129,7 @@ def _warm_numba():
 
 # ---------------------------------------------------------------------------------------------- kinds
 def _job_data(spec):
-    from qbsp_rl.distill import collect_states
+    from qbsp_rl import collect_states
 
     teacher = _load_teacher(spec["env"], spec.get("teacher_path"))
     t0 = time.perf_counter()
@@ -141,7 +141,7 @@ def _job_data(spec):
 
 
 def _job_teacher(spec):
-    from qbsp_rl.metrics import evaluate
+    from qbsp_rl import evaluate
 
     teacher = _load_teacher(spec["env"], spec.get("teacher_path"))
     rewards, lengths = evaluate(teacher, spec["env"], n_episodes=spec["episodes"], seed=spec["episode_seed"],
@@ -152,7 +152,7 @@ def _job_teacher(spec):
 def _job_distill(spec):
     from benchmarks import peers
     from benchmarks.memory import peak_rss_bytes, state_bytes
-    from qbsp_rl.metrics import evaluate, fidelity
+    from qbsp_rl import evaluate, fidelity
 
     name, env_id, seed = spec["system"], spec["env"], spec["seed"]
     params = spec.get("params", {})
@@ -170,7 +170,7 @@ def _job_distill(spec):
     t_cpu, t0 = time.process_time(), time.perf_counter()
     measured = 0.0  # seconds spent measuring state sizes, taken out of the wall time
     if name in ("qbsp-dagger", "qbsp-dagger-best"):
-        from qbsp_rl.distill import distill
+        from qbsp_rl import distill
 
         system = make_system(name, n_actions, n_features, seed, params)
         every = spec["checkpoint"]
@@ -184,7 +184,7 @@ def _job_distill(spec):
                 measured += time.perf_counter() - tm
             return True
 
-        select = {}
+        select = {"eval_every": None}  # the last iterate (distill selects the best by default)
         if name == "qbsp-dagger-best":
             # VIPER's selection budget: an evaluation every 3,000 transitions, 10 episodes each, best kept
             select = {"eval_every": params.get("eval_every", 3000), "eval_episodes": params.get("eval_episodes", 10),

@@ -239,7 +239,7 @@ def viper(teacher, env_id: str, X0, Q0, *, max_leaf_nodes: int, n_iterations: in
     """
     import gymnasium as gym
 
-    from qbsp_rl.metrics import evaluate
+    from qbsp_rl import evaluate
 
     states_per_iteration = len(X0) if states_per_iteration is None else int(states_per_iteration)
     rng = np.random.default_rng(seed)
