@@ -137,12 +137,14 @@ class Particle:
         _gk.init_root(data.win, data.cfg, p.a, data.scratch(cap))
         return p
 
-    def grow(self, data: TreeData, t_end: float, rng_state: np.ndarray, quota: int | None = None) -> None:
-        """Grow up to time ``t_end`` with the tree's proposal (the posterior one stops at ``quota`` leaves)."""
+    def grow(self, data: TreeData, t_end: float, rng_state: np.ndarray, quota: int | None = None,
+             prior_cuts: bool = False) -> None:
+        """Grow up to time ``t_end`` with the tree's proposal (the posterior one stops at ``quota`` leaves;
+        ``prior_cuts`` makes a posterior-path particle draw its cuts from the prior)."""
         if data.cfg.n_candidates > 0:
             q = int(data.max_leaves if quota is None else min(quota, data.max_leaves))
             while _gk.grow_stage_posterior(data.win, data.cfg, self.a, float(t_end), q, rng_state,
-                                           data.scratch(1)) == 1:
+                                           data.scratch(1), bool(prior_cuts)) == 1:
                 self.enlarge()
             return
         while True:
@@ -317,7 +319,7 @@ def _stream(entropy, key) -> np.ndarray:
 
 def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, n_particles: int,
                 n_stages: int, ranking_weight: float, eta: float, seed_key, entropy, pool=None,
-                bounds=None, weighting: str = "normaliser") -> Particle:
+                bounds=None, weighting: str = "normaliser", prior_share: float = 0.0) -> Particle:
     """Ordered SMC for one tree (Alg. 3 with the corrections of docs/algorithm.md §3, Mode A weights).
 
     ``bounds`` are the stage ends B_1..B_S (default: equal time intervals of ``budget``).
@@ -334,6 +336,10 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
     """
     N = data.N
     m = data.base.shape[1]
+    # trees with a ranking loss give a share of their particles prior cuts: the likelihood-driven cuts
+    # of the posterior proposal ignore the action order, and these clones give the ranking term
+    # something to choose from (docs/algorithm.md §3.6)
+    n_prior = int(round(prior_share * n_particles)) if (data.use_rank and ranking_weight > 0) else 0
     cap0 = int(min(max(2 * data.max_leaves + 1, 8), 2 * N + 1, 4096))
     winner = Particle.root(data, cap0)
     full_ref = reference.materialize(data) if reference is not None and reference.n_nodes > 1 else None
@@ -353,7 +359,8 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
         quota = int(np.ceil((i + 1) * data.max_leaves / n_stages))
 
         def run(r):
-            clones[r].grow(data, float(b_i), _stream(entropy, tuple(seed_key) + (i, r)), quota)
+            clones[r].grow(data, float(b_i), _stream(entropy, tuple(seed_key) + (i, r)), quota,
+                           prior_cuts=r < n_prior)
 
         if pool is not None:
             list(pool.map(run, range(n_particles)))

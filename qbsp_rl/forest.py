@@ -39,6 +39,9 @@ _CALIBRATION_REPLICATES = 10
 # SMC selection by the realised gain in log marginal likelihood (docs/algorithm.md §3.5: the
 # normaliser weights picked clones that left their largest leaf whole on 2 of 8 CartPole fits)
 _WEIGHTING = "realised"
+# share of a ranked tree's particles given prior cuts (docs/algorithm.md §7.1: 0.5 raised CartPole agreement
+# on teacher states from 0.55 to 0.70 at an RMSE of 0.90x CART instead of 0.72x); not the default
+_PRIOR_SHARE = 0.0
 _BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
 _SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
@@ -457,7 +460,7 @@ class QBSPForest:
                         min_child=int(self.min_child_samples))
                     winner = _smc.ordered_smc(
                         data, s.tree, budget=budget, bounds=bounds, n_particles=self.n_particles,
-                        n_stages=self.n_stages, weighting=_WEIGHTING,
+                        n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
                         ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
                         seed_key=self._seed_key(t, sweep), entropy=entropy, pool=pool)
                     s.tree = _smc.StoredTree.from_particle(winner, data)

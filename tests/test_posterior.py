@@ -214,3 +214,20 @@ def test_posterior_proposal_finds_the_step():
         hits += purity > 0.95
         assert lz > 100  # a real split of 2000 points is overwhelmingly likely under the model
     assert hits >= 40
+
+
+@pytest.mark.parametrize("budget", [0.5, 1.0])
+def test_per_node_prior_cuts_keep_the_leaf_count_identity(dense_square, budget):
+    """The per-node form with prior cuts (the particles ``prior_share`` hands to ranked trees) is the BSP
+    prior: E[#leaves] = 1 + 4B + πB² on the unit square, whatever the likelihood."""
+    y = np.sin(6 * dense_square[:, 0])
+    data = _data(dense_square, y, K=2, tau2=1.0, sigma2=0.01, min_leaf=1)
+    counts = []
+    for s in range(300):
+        p = _smc.Particle.root(data, 16)
+        p.grow(data, budget, make_state(np.random.SeedSequence(s)), prior_cuts=True)
+        counts.append(p.n_leaves)
+    counts = np.array(counts)
+    expected = 1 + 4 * budget + np.pi * budget**2
+    se = counts.std(ddof=1) / np.sqrt(counts.size)
+    assert abs(counts.mean() - expected) < 4 * se + 0.02 * expected, (counts.mean(), expected, se)

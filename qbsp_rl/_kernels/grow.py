@@ -549,7 +549,19 @@ def _logaddexp(x, y):
 
 
 @njit(cache=True, nogil=True)
-def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc):
+def prior_cut_of(w, p, k, rng, sc):
+    """(pair, c, s, u) from the prior for leaf k (pair ∝ PE, θ ∝ l(θ), u uniform); p.pe[k] must be exact."""
+    P = w.pairs.shape[0]
+    for q in range(P):
+        sc.pair_w[q] = p.pe[k, q]
+    pp = categorical(rng, sc.pair_w, P)
+    h = pair_hull(w.X, p.perm, p.start[k], p.end[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
+    theta, c, s, u = sample_cut(sc.hx, sc.hy, h, rng)
+    return pp, c, s, u
+
+
+@njit(cache=True, nogil=True)
+def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts=False):
     """Grow the particle up to time t1 with the posterior proposal (docs/algorithm.md §3.3).
 
     The per-node form of the process (§1.3b): a leaf whose no-split is settled up to ``tdec`` (its
@@ -562,6 +574,10 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc):
 
     Returns 0 when every leaf is decided, 1 when the node arrays are full (the caller enlarges them and
     calls again: the state is in the particle), 2 when the quota stopped the stage.
+
+    With ``prior_cuts`` the particle follows the prior instead (the same per-node decisions with
+    probability p, in node order, cuts from the prior, weight Σ log ρ): the paper's proposal in the
+    per-node form, used for a share of the particles of trees with a ranking loss (docs/algorithm.md §3.6).
     """
     cap = p.left.shape[0]
     while True:
@@ -570,12 +586,21 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc):
             return 2
         if p.ist[0] + 2 > cap:
             return 1
-        # the undecided eligible leaf with the largest Ẑ
+        # the undecided eligible leaf with the largest Ẑ (the first one, for prior cuts)
         k = -1
         best = -np.inf
         for q in range(p.ist[0]):
             if p.left[q] >= 0 or p.tsplit[q] >= t1 or p.end[q] - p.start[q] < cfg.min_leaf:
                 continue
+            if prior_cuts:
+                if p.rate[q] < 0.0:
+                    tot = node_perimeters(w.X, p.perm, p.start[q], p.end[q], w.pairs, p.pe[q], sc)
+                    p.rate[q] = tot
+                if p.rate[q] <= 0.0:
+                    p.tsplit[q] = np.inf
+                    continue
+                k = q
+                break
             if p.rate[q] < 0.0 or np.isnan(p.zhat[q]):
                 leaf_candidates(w, cfg, p, q, rng, sc)
             if p.rate[q] <= 0.0:
@@ -591,6 +616,19 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc):
         r = p.rate[k]
         dt = t1 - tb
         ps = -np.expm1(-r * dt)
+        if prior_cuts:
+            if not uniform(rng) < ps:
+                p.tsplit[k] = t1
+                continue
+            t = tb - np.log1p(-uniform(rng) * ps) / r
+            if not t <= t1:
+                t = t1
+            pp, c, s, u = prior_cut_of(w, p, k, rng, sc)
+            p.st[3] += split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
+            p.zhat[p.left[k]] = np.nan
+            p.tsplit[p.left[k]] = t
+            p.tsplit[p.right[k]] = t
+            continue
         l_no = -r * dt
         l_sp = np.log(ps) + p.zhat[k]
         lw = _logaddexp(l_no, l_sp)
