@@ -1,0 +1,19 @@
+"""Smoke tests of the cost benchmarks (their figures are measured by running them, not here)."""
+import numpy as np
+
+from benchmarks import flat_cost, scaling
+
+
+def test_scaling_runs_and_fits_exponents(tmp_path):
+    out = scaling.main(["--windows", "600", "1200", "--dims", "3", "4", "--json", str(tmp_path / "s.json")])
+    assert [r["window"] for r in out["window_sweep"]] == [600, 1200]
+    assert all(r["seconds"] > 0 for r in out["window_sweep"] + out["feature_sweep"])
+    assert np.isfinite(out["exponent_window"]) and np.isfinite(out["exponent_d"])
+    assert (tmp_path / "s.json").exists()
+
+
+def test_flat_cost_runs_on_a_cos_sin_environment():
+    out = flat_cost.main(["--env", "Acrobot-v1", "--batches", "2", "--window", "1500"])
+    assert len(out["rows"]) == 2
+    assert out["rows"][-1]["peak_rss_mb"] > 0
+    assert out["source"].startswith("Acrobot-v1")
