@@ -442,10 +442,3 @@ def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf:
         bounds[i - 1] = min(float(finite[hit[0]]) if hit.size else B, B)
     bounds[n_stages - 1] = B
     return B, np.maximum.accumulate(bounds)
-
-
-def calibrate_budget(X: np.ndarray, pairs: np.ndarray, *, target_leaves: float, max_leaves: int,
-                     min_leaf: int, n_replicates: int, rng_state: np.ndarray) -> float:
-    """Budget B whose prior mean leaf count on X is ``target_leaves`` (§1.8); see :func:`prior_schedule`."""
-    return prior_schedule(X, pairs, n_stages=1, min_leaf=min_leaf, n_replicates=n_replicates,
-                          rng_state=rng_state, target_leaves=target_leaves)[0]

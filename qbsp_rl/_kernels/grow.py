@@ -16,7 +16,7 @@ of the window). Particles store g per leaf (``logm``) and the exact total in ``s
 import numpy as np
 from numba import njit
 
-from .geometry import convex_hull, perimeter, projection_range, sample_cut, sample_theta
+from .geometry import convex_hull, perimeter, sample_cut, sample_theta
 from .rng import categorical, exponential, uniform, uniform_pos
 from .sort import argsort_into
 
@@ -31,12 +31,6 @@ def count_tables(N, tau2, sigma2):
     lgn = 0.5 * np.log1p(n * t2 / s2)
     qcoef = t2 / (2.0 * s2 * (s2 + n * t2))
     return np.ascontiguousarray(lgn), np.ascontiguousarray(qcoef)
-
-
-@njit(cache=True, nogil=True)
-def hull_scratch(N):
-    """Scratch arrays for hulls of up to N points: projections, hull output (N + 1), sort work."""
-    return np.empty(N), np.empty(N), np.empty(N + 1), np.empty(N + 1), np.empty(N, np.int64)
 
 
 @njit(cache=True, nogil=True)
