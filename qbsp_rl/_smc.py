@@ -14,6 +14,7 @@ import numpy as np
 from ._kernels import extend as _ek
 from ._kernels import grow as _gk
 from ._kernels import layout as _lay
+from ._kernels import reference as _rk
 from ._kernels.rng import make_state
 
 _STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "hx", "hy", "hlen",
@@ -251,7 +252,7 @@ class StoredTree:
         """Route the window through this tree: a particle with every node (for reference weights)."""
         nn = self.n_nodes
         p = Particle.empty(data, max(nn, 1))
-        _gk.materialize(data.win, self.left[:nn], self.right[:nn], self.pair[:nn], self.cc[:nn], self.ss[:nn],
+        _rk.materialize(data.win, self.left[:nn], self.right[:nn], self.pair[:nn], self.cc[:nn], self.ss[:nn],
                         self.uu[:nn], self.tsplit[:nn], p.a)
         return p
 
@@ -370,8 +371,8 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
         if full_ref is not None:
             ref = Particle.empty(data, max(full_ref.n_nodes, 1))
             sc = data.scratch(ref.a.left.shape[0])
-            _gk.truncate(float(b_i), data.win, data.cfg, full_ref.a, ref.a, sc, data.const)
-            ref.a.st[3] = _gk.reference_logw(data.win, data.cfg, full_ref.a, b_prev, float(b_i),
+            _rk.truncate(float(b_i), data.win, data.cfg, full_ref.a, ref.a, sc, data.const)
+            ref.a.st[3] = _rk.reference_logw(data.win, data.cfg, full_ref.a, b_prev, float(b_i),
                                              _stream(entropy, tuple(seed_key) + (i, n_particles)), sc)
         else:
             ref = Particle.root(data, cap0)
