@@ -106,8 +106,8 @@ class QBSPForest:
         How a cut is drawn when a leaf splits. ``"prior"`` is the paper: pair ∝ projection perimeter,
         θ ∝ l(θ), offset uniform, and the SMC weight is the cut's marginal-likelihood ratio.
         ``"posterior"`` keeps the prior's pairs and angles as candidates but draws the offset from the
-        exact interval posterior, decides split / no split per leaf with the likelihood (largest gain
-        first) and weighs by the normaliser (docs/algorithm.md §3). Measured: Q-RMSE 0.76 x CART's at
+        exact interval posterior and decides split / no split per leaf with the likelihood (largest gain
+        first); each stage's winner is selected by its realised likelihood gain (docs/algorithm.md §3). Measured: Q-RMSE 0.76 x CART's at
         equal leaves on the CartPole-v1 stream (window 30,000) against 1.4-2.3 x for the prior.
     n_candidates : int, default 4
         K: candidate angles per dimension pair for each leaf (``proposal="posterior"``); M = K P in all.
