@@ -13,6 +13,7 @@ import warnings as _warnings
 from importlib.machinery import ModuleSpec as _ModuleSpec
 
 from ._load import load
+from .env_info import EnvInfo
 from .buffer import TransitionBuffer
 from .flat import FlatForest
 from .forest import NotFittedError, QBSPForest
@@ -21,7 +22,7 @@ from .online import OnlineStep, distill
 from .rollout import collect_states, evaluate
 
 __version__ = "0.1.0"
-__all__ = ["QBSPForest", "FlatForest", "TransitionBuffer", "NotFittedError", "OnlineStep", "distill", "evaluate",
+__all__ = ["QBSPForest", "EnvInfo", "FlatForest", "TransitionBuffer", "NotFittedError", "OnlineStep", "distill", "evaluate",
            "fidelity", "collect_states", "load", "__version__"]
 
 

@@ -15,19 +15,21 @@ import os
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from numbers import Integral, Real
+from numbers import Integral
 
 import numpy as np
 
 from . import _smc
 from ._io import atomic_write
+from ._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
 from .buffer import TransitionBuffer
+from .env_info import EnvInfo
 from .flat import FlatForest
 
 __all__ = ["QBSPForest", "NotFittedError"]
 
 FORMAT_NAME = "qbsp-rl-forest"
-FORMAT_VERSION = 2  # 2: proposal / n_candidates, fixed-size hull slots (1 is read and converted)
+FORMAT_VERSION = 3  # 3: env_info; 2: proposal / n_candidates, fixed-size hull slots (1 and 2 are read)
 
 _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
@@ -51,16 +53,8 @@ class NotFittedError(ValueError, AttributeError):
     """Raised when a forest is used before its first ``partial_fit``."""
 
 
-def _param_error(name, expected, value):
-    return ValueError(f"The '{name}' parameter of QBSPForest must be {expected}. Got {value!r} instead.")
-
-
 def _is_int(v):
     return isinstance(v, Integral) and not isinstance(v, bool)
-
-
-def _is_real(v):
-    return isinstance(v, Real) and not isinstance(v, bool)
 
 
 @dataclass
@@ -193,36 +187,51 @@ class QBSPForest:
         }
 
     def _validate_params(self) -> None:
-        if not _is_int(self.n_actions) or self.n_actions < 1:
-            raise _param_error("n_actions", "an int >= 1", self.n_actions)
-        if self.target not in _TARGETS:
-            raise _param_error("target", f"one of {_TARGETS}", self.target)
-        if self.proposal not in _PROPOSALS:
-            raise _param_error("proposal", f"one of {_PROPOSALS}", self.proposal)
+        # one message form and one rule for the error kind (qbsp_rl._validation): a wrong type raises
+        # TypeError, a right type outside the allowed values ValueError
+        owner = "QBSPForest"
+        check_int(self.n_actions, "n_actions", owner, low=1)
+        check_option(self.target, "target", owner, _TARGETS)
+        check_option(self.proposal, "proposal", owner, _PROPOSALS)
         for name in ("trees_per_action", "n_candidates", "n_particles", "n_stages", "window", "min_leaf_samples",
                      "min_child_samples", "n_sweeps"):
-            v = getattr(self, name)
-            if not _is_int(v) or v < 1:
-                raise _param_error(name, "an int >= 1", v)
-        if self.max_leaves is not None and (not _is_int(self.max_leaves) or self.max_leaves < 1):
-            raise _param_error("max_leaves", "an int >= 1 or None", self.max_leaves)
-        if self.budget is not None and (not _is_real(self.budget) or not np.isfinite(self.budget)
-                                        or self.budget <= 0):
-            raise _param_error("budget", "a finite float > 0 or None", self.budget)
+            check_int(getattr(self, name), name, owner, low=1)
         if self.max_leaves is None and self.budget is None:
-            raise _param_error("max_leaves", "an int >= 1 when 'budget' is None", self.max_leaves)
-        if not _is_real(self.ranking_weight) or not 0.0 <= self.ranking_weight <= 1.0:
-            raise _param_error("ranking_weight", "a float in [0, 1]", self.ranking_weight)
-        if not _is_real(self.ranking_temperature) or not self.ranking_temperature > 0:
-            raise _param_error("ranking_temperature", "a float > 0", self.ranking_temperature)
-        if self.seed is not None and (not _is_int(self.seed) or self.seed < 0):
-            raise _param_error("seed", "an int >= 0 or None", self.seed)
-        if not _is_int(self.n_jobs) or (self.n_jobs < 1 and self.n_jobs != -1):
-            raise _param_error("n_jobs", "an int >= 1 or -1", self.n_jobs)
+            raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1 when 'budget' is None",
+                                                    self.max_leaves))
+        check_int(self.max_leaves, "max_leaves", owner, low=1, allow_none=True)
+        check_float(self.budget, "budget", owner, low=0, low_open=True, allow_none=True)
+        check_float(self.ranking_weight, "ranking_weight", owner, low=0, high=1)
+        check_float(self.ranking_temperature, "ranking_temperature", owner, low=0, low_open=True)
+        check_int(self.seed, "seed", owner, low=0, allow_none=True)
+        if not (isinstance(self.n_jobs, Integral) and not isinstance(self.n_jobs, bool)):
+            raise ParameterTypeError(param_message("n_jobs", owner, "an int >= 1 or -1", self.n_jobs))
+        if self.n_jobs < 1 and self.n_jobs != -1:
+            raise ParameterValueError(param_message("n_jobs", owner, "an int >= 1 or -1", self.n_jobs))
         if self.feature_bounds is not None:
             fb = self.feature_bounds
             if not (isinstance(fb, (tuple, list)) and len(fb) == 2):
-                raise _param_error("feature_bounds", "a (low, high) pair or None", fb)
+                raise ParameterTypeError(param_message("feature_bounds", owner, "a (low, high) pair or None", fb))
+
+    # ------------------------------------------------------------------ environment information
+    @property
+    def env_info(self) -> EnvInfo:
+        """What the forest knows of its environment (:class:`~qbsp_rl.env_info.EnvInfo`): env id, feature and
+        action names, observation shape and bounds. Saved with the forest; export, importance, verification and
+        the command line use it as their defaults. Assign an ``EnvInfo`` or a dict of its fields."""
+        return getattr(self, "_env_info", None) or EnvInfo()
+
+    @env_info.setter
+    def env_info(self, value) -> None:
+        if value is None:
+            value = EnvInfo()
+        elif isinstance(value, dict):
+            value = EnvInfo.from_dict(value)
+        elif not isinstance(value, EnvInfo):
+            raise TypeError(f"env_info must be an EnvInfo, a dict of its fields or None. Got {type(value).__name__}.")
+        value.check(n_features=getattr(self, "n_features_in_", None),
+                    n_actions=self.n_actions if _is_int(self.n_actions) else None)
+        self._env_info = value
 
     def _check_structure(self) -> None:
         fixed = getattr(self, "_structure", None)
@@ -350,6 +359,8 @@ class QBSPForest:
         if X.shape[0] == 0:
             return self
         fitted = getattr(self, "flat_", None) is not None
+        if not fitted:
+            self.env_info.check(n_features=X.shape[1])
         if not fitted:
             entropy = self.seed if self.seed is not None else int(np.random.SeedSequence().entropy)
             self._entropy = entropy
@@ -619,6 +630,7 @@ class QBSPForest:
             "budget": float(self.budget_),
             "n_inserted": int(self.n_inserted_),
             "slots": [{"kind": s.kind, "action": int(s.action), "weight": float(s.weight)} for s in self._slots],
+            "env_info": self.env_info.to_dict(),
         }
         arrays = {
             "lo": self._lo, "scale": self._scale, "pairs": self._pairs,
@@ -687,6 +699,7 @@ class QBSPForest:
             forest.n_inserted_ = int(meta.get("n_inserted", 0))
             forest.n_features_in_ = d
             forest._structure = {name: getattr(forest, name) for name in _STRUCTURAL}
+            forest.env_info = EnvInfo.from_dict(meta.get("env_info"))  # format <= 2: nothing known
             forest.flat_ = forest._build_flat()
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise ValueError(f"{path} is not a valid qbsp-rl forest file: {type(exc).__name__}: {exc}.") from exc

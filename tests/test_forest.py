@@ -120,12 +120,69 @@ def test_empty_batch_is_a_noop(fitted):
     ({"ranking_weight": 1.5}, r"The 'ranking_weight' parameter of QBSPForest must be a float in \[0, 1\]"),
     ({"max_leaves": None}, r"The 'max_leaves' parameter of QBSPForest must be an int >= 1 when 'budget' is None"),
     ({"budget": -1.0}, r"The 'budget' parameter of QBSPForest must be a finite float > 0"),
-    ({"window": 2.5}, r"The 'window' parameter of QBSPForest must be an int >= 1"),
 ])
 def test_invalid_parameters_one_message_form(kw, match):
     X, Q = toy(50)
     with pytest.raises(ValueError, match=match):
         QBSPForest(2, **{**SMALL, **kw}).partial_fit(X, Q)
+
+
+@pytest.mark.parametrize("kw,match", [
+    ({"window": 2.5}, r"The 'window' parameter of QBSPForest must be an int >= 1. Got 2.5 instead."),
+    ({"n_particles": True}, r"The 'n_particles' parameter of QBSPForest must be an int >= 1"),
+    ({"ranking_weight": "0.5"}, r"The 'ranking_weight' parameter of QBSPForest must be a float in \[0, 1\]"),
+    ({"target": 1}, r"The 'target' parameter of QBSPForest must be one of"),
+])
+def test_wrong_parameter_types_raise_type_error(kw, match):
+    """The library-wide rule (qbsp_rl._validation): a wrong type is a TypeError, with the same message form."""
+    from qbsp_rl._validation import InvalidParameterError
+
+    X, Q = toy(50)
+    with pytest.raises(TypeError, match=match) as info:
+        QBSPForest(2, **{**SMALL, **kw}).partial_fit(X, Q)
+    assert isinstance(info.value, InvalidParameterError)
+
+
+def test_env_info_is_saved_checked_and_reloaded(tmp_path):
+    from qbsp_rl.env_info import EnvInfo
+
+    X, Q = toy(200)
+    f = QBSPForest(2, **SMALL)
+    assert f.env_info.is_empty
+    info = EnvInfo(env_id="Toy-v0", feature_names=("a", "b", "c"), action_names=("left", "right"),
+                   observation_shape=(3,), observation_low=(-1.0, -np.inf, 0.0),
+                   observation_high=(1.0, np.inf, 2.0))
+    f.env_info = info
+    f.partial_fit(X, Q)
+    f.save(tmp_path / "f.qbsp")
+    g = QBSPForest.load(tmp_path / "f.qbsp")
+    assert g.env_info == info
+    assert g.env_info.bounds()[1][1] == np.inf
+    with pytest.raises(ValueError, match="one name per action"):
+        g.env_info = info.replace(action_names=("a", "b", "c"))
+    with pytest.raises(ValueError, match="describes 2 features, but the forest has 3"):
+        g.env_info = {"feature_names": ["u", "v"]}
+    assert g.env_info == info  # a rejected assignment changes nothing
+    h = QBSPForest(2, **SMALL)
+    h.env_info = {"feature_names": ["u", "v"]}
+    before = h.get_params()
+    with pytest.raises(ValueError, match="describes 2 features"):
+        h.partial_fit(X, Q)
+    assert getattr(h, "flat_", None) is None and h.get_params() == before
+
+
+@pytest.mark.parametrize("kw,match", [
+    ({"feature_names": "abc"}, "sequence of str"),
+    ({"feature_names": ("a", "a")}, "distinct"),
+    ({"observation_low": (0.0, np.nan)}, "NaN"),
+    ({"observation_shape": (3,), "feature_names": ("a", "b")}, r"one entry per feature \(3\)"),
+    ({"observation_low": (1.0,), "observation_high": (0.0,)}, "<= observation_high"),
+])
+def test_env_info_rejects_inconsistent_fields(kw, match):
+    from qbsp_rl.env_info import EnvInfo
+
+    with pytest.raises((TypeError, ValueError), match=match):
+        EnvInfo(**kw)
 
 
 def test_structural_parameters_are_frozen_after_fit():
@@ -243,6 +300,23 @@ def test_two_action_ranking_loss_is_the_disagreement_rate():
     disagree = np.mean(np.argmax(qhat, 1) != np.argmax(Q, 1))
     assert p.rank_sum / (500 * 2) == pytest.approx(disagree, abs=1e-12)
     assert 0.0 < disagree < 1.0
+
+
+def test_format_2_files_load_and_predict_as_saved():
+    """A forest saved by format 2 (no environment information) loads, predicts exactly what it predicted then,
+    knows nothing of its environment, and goes on learning."""
+    import pathlib
+
+    data = pathlib.Path(__file__).parent / "data"
+    f = QBSPForest.load(data / "forest_v2.qbsp")
+    want = np.load(data / "forest_v2_expected.npz")
+    np.testing.assert_array_equal(f.predict(want["X"]), want["P"])
+    np.testing.assert_array_equal(f.act(want["X"]), want["A"])
+    assert f.env_info.is_empty and f.proposal == "posterior"
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-1, 1, (100, 3))
+    f.partial_fit(X, np.stack([X[:, 0], -X[:, 0]], 1))
+    assert f.n_batches_ == 2
 
 
 def test_format_1_files_load_and_predict_as_saved():

@@ -1,0 +1,162 @@
+"""What a forest knows about the environment it was distilled on: the env id, feature and action names, and
+the observation space's shape and bounds. Saved in the forest file (format version 3) and used by export,
+importance, verification and the command line as their defaults.
+
+>>> import numpy as np
+>>> info = EnvInfo(env_id="CartPole-v1", feature_names=("x", "v", "theta", "omega"), action_names=("left", "right"))
+>>> info.check(n_features=4, n_actions=2).action_names
+('left', 'right')
+>>> EnvInfo.from_dict(info.to_dict()) == info
+True
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+__all__ = ["EnvInfo"]
+
+
+def _names(value, what):
+    if value is None:
+        return None
+    if isinstance(value, str):
+        raise TypeError(f"{what} must be a sequence of str (one per entry). Got the single str {value!r} instead.")
+    out = tuple(str(v) for v in value)
+    if len(set(out)) != len(out):
+        raise ValueError(f"{what} must be distinct. Got {list(out)!r}.")
+    return out
+
+
+def _bounds(value, what):
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if np.any(np.isnan(arr)):
+        raise ValueError(f"{what} must not contain NaN. Got {arr.tolist()!r}.")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    """Environment metadata carried by a :class:`~qbsp_rl.QBSPForest` (every field optional).
+
+    Parameters
+    ----------
+    env_id : str, optional
+        The gymnasium id (or any name the user gives the environment).
+    feature_names, action_names : sequence of str, optional
+        One name per observation feature (flattened order) and per discrete action.
+    observation_shape : tuple of int, optional
+        The observation space's shape before flattening.
+    observation_low, observation_high : sequence of float, optional
+        The observation space's bounds, flattened (``±inf`` where unbounded).
+    """
+
+    env_id: str | None = None
+    feature_names: tuple | None = None
+    action_names: tuple | None = None
+    observation_shape: tuple | None = None
+    observation_low: tuple | None = field(default=None, compare=True)
+    observation_high: tuple | None = field(default=None, compare=True)
+
+    def __post_init__(self):
+        if self.env_id is not None and not isinstance(self.env_id, str):
+            raise TypeError(f"env_id must be a str or None. Got {self.env_id!r} instead.")
+        object.__setattr__(self, "feature_names", _names(self.feature_names, "feature_names"))
+        object.__setattr__(self, "action_names", _names(self.action_names, "action_names"))
+        if self.observation_shape is not None:
+            object.__setattr__(self, "observation_shape", tuple(int(s) for s in self.observation_shape))
+        object.__setattr__(self, "observation_low", _bounds(self.observation_low, "observation_low"))
+        object.__setattr__(self, "observation_high", _bounds(self.observation_high, "observation_high"))
+        lo, hi = self.observation_low, self.observation_high
+        if lo is not None and hi is not None:
+            if len(lo) != len(hi):
+                raise ValueError(f"observation_low and observation_high must have the same length. "
+                                 f"Got {len(lo)} and {len(hi)} instead.")
+            if any(a > b for a, b in zip(lo, hi)):
+                raise ValueError("observation_low must be <= observation_high everywhere.")
+        n = self._n_features_declared()
+        for name in ("feature_names", "observation_low", "observation_high"):
+            v = getattr(self, name)
+            if v is not None and n is not None and len(v) != n:
+                raise ValueError(f"{name} must have one entry per feature ({n}). Got {len(v)} instead.")
+
+    def _n_features_declared(self):
+        if self.observation_shape is not None:
+            return int(np.prod(self.observation_shape)) if self.observation_shape else 1
+        for name in ("feature_names", "observation_low", "observation_high"):
+            v = getattr(self, name)
+            if v is not None:
+                return len(v)
+        return None
+
+    @property
+    def is_empty(self) -> bool:
+        """True when no field is set."""
+        return all(getattr(self, f.name) is None for f in fields(self))
+
+    def check(self, *, n_features=None, n_actions=None) -> "EnvInfo":
+        """Return ``self`` if it is consistent with a forest of ``n_features`` inputs and ``n_actions`` actions."""
+        nf = self._n_features_declared()
+        if n_features is not None and nf is not None and nf != n_features:
+            raise ValueError(f"The environment information describes {nf} features, but the forest has "
+                             f"{n_features}.")
+        if n_actions is not None and self.action_names is not None and len(self.action_names) != n_actions:
+            raise ValueError(f"action_names must have one name per action ({n_actions}). "
+                             f"Got {len(self.action_names)} instead: {list(self.action_names)!r}.")
+        return self
+
+    def replace(self, **changes) -> "EnvInfo":
+        """A copy with some fields changed."""
+        return EnvInfo(**{**self.to_dict(), **changes})
+
+    def bounds(self):
+        """``(low, high)`` as float arrays, or ``None`` when the bounds are not known."""
+        if self.observation_low is None or self.observation_high is None:
+            return None
+        return np.asarray(self.observation_low), np.asarray(self.observation_high)
+
+    def to_dict(self) -> dict:
+        """JSON-able form (infinite bounds written as the strings ``"inf"`` / ``"-inf"``)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("observation_low", "observation_high") and v is not None:
+                v = [x if np.isfinite(x) else ("inf" if x > 0 else "-inf") for x in v]
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_dict(cls, data) -> "EnvInfo":
+        """Inverse of :meth:`to_dict` (unknown keys are an error)."""
+        data = dict(data or {})
+        known = {f.name for f in fields(cls)}
+        extra = set(data) - known
+        if extra:
+            raise ValueError(f"Unknown environment information fields {sorted(extra)}; expected some of {sorted(known)}.")
+        for name in ("observation_low", "observation_high"):
+            if data.get(name) is not None:
+                data[name] = [float(x) for x in data[name]]
+        return cls(**data)
+
+    @classmethod
+    def from_space(cls, observation_space=None, action_space=None, *, env_id=None, feature_names=None,
+                   action_names=None) -> "EnvInfo":
+        """Read shape and bounds from a gymnasium ``Box`` observation space (and check names against a
+        ``Discrete`` action space when given)."""
+        shape = low = high = None
+        if observation_space is not None:
+            shape = tuple(getattr(observation_space, "shape", ()) or ())
+            if hasattr(observation_space, "low") and hasattr(observation_space, "high"):
+                low = np.asarray(observation_space.low, dtype=np.float64).reshape(-1)
+                high = np.asarray(observation_space.high, dtype=np.float64).reshape(-1)
+        info = cls(env_id=env_id, feature_names=feature_names, action_names=action_names,
+                   observation_shape=shape, observation_low=low, observation_high=high)
+        n = getattr(action_space, "n", None)
+        if n is not None:
+            info.check(n_actions=int(n))
+        return info
