@@ -27,8 +27,8 @@ import numpy as np
 
 from ._validation import check_callable, check_int, check_key, param_message
 
-__all__ = ["Teacher", "SB3Teacher", "TorchTeacher", "TorchRLTeacher", "CallableTeacher", "as_teacher",
-           "is_sb3_q_model"]
+__all__ = ["Teacher", "SB3Teacher", "TorchTeacher", "TorchRLTeacher", "CallableTeacher", "ObsNormalization",
+           "as_teacher", "is_sb3_q_model"]
 
 
 @runtime_checkable
@@ -109,6 +109,136 @@ def _space_n_features(space) -> int | None:
     return int(np.prod(shape)) if len(shape) else 1
 
 
+class ObsNormalization:
+    """The observation statistics of an SB3 ``VecNormalize``, as plain arrays.
+
+    :class:`SB3Teacher` applies them to raw states exactly as ``VecNormalize.normalize_obs`` does
+    (``clip((obs - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)`` as float32), and the zoo stores them
+    with a teacher checkpoint (JSON numbers, no pickle).
+
+    Parameters
+    ----------
+    mean, var : array-like
+        ``obs_rms.mean`` and ``obs_rms.var``, shaped like one observation.
+    epsilon : float, default=1e-8
+    clip_obs : float, default=10.0
+    count : float, optional
+        ``obs_rms.count`` (recorded, not used to normalise).
+
+    Examples
+    --------
+    >>> norm = ObsNormalization(mean=[1.0, 0.0], var=[4.0, 1.0], clip_obs=5.0)
+    >>> norm.normalize_obs(np.array([[3.0, 100.0]])).tolist()
+    [[1.0, 5.0]]
+    >>> ObsNormalization.from_dict(norm.to_dict()) == norm
+    True
+    """
+
+    def __init__(self, mean, var, *, epsilon: float = 1e-8, clip_obs: float = 10.0, count: float | None = None):
+        self.mean = np.array(mean, dtype=np.float64)
+        self.var = np.array(var, dtype=np.float64)
+        if self.mean.shape != self.var.shape:
+            raise ValueError(f"ObsNormalization: mean and var must have the same shape. Got {self.mean.shape} and "
+                             f"{self.var.shape} instead.")
+        if not (np.all(np.isfinite(self.mean)) and np.all(np.isfinite(self.var)) and np.all(self.var >= 0)):
+            raise ValueError("ObsNormalization: mean must be finite and var finite and >= 0.")
+        self.epsilon = float(epsilon)
+        self.clip_obs = float(clip_obs)
+        self.count = None if count is None else float(count)
+
+    def normalize_obs(self, obs) -> np.ndarray:
+        """``VecNormalize.normalize_obs`` for a batch of raw observations shaped ``(n, *mean.shape)``."""
+        obs = np.asarray(obs, dtype=np.float64)
+        out = np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs)
+        return out.astype(np.float32)
+
+    def __eq__(self, other):
+        return (isinstance(other, ObsNormalization) and self.mean.shape == other.mean.shape
+                and np.array_equal(self.mean, other.mean) and np.array_equal(self.var, other.var)
+                and (self.epsilon, self.clip_obs, self.count) == (other.epsilon, other.clip_obs, other.count))
+
+    def __repr__(self):
+        return f"ObsNormalization(shape={self.mean.shape}, clip_obs={self.clip_obs:g})"
+
+    def to_dict(self) -> dict:
+        """JSON-able form (floats written exactly)."""
+        return {"shape": list(self.mean.shape), "mean": self.mean.ravel().tolist(), "var": self.var.ravel().tolist(),
+                "epsilon": self.epsilon, "clip_obs": self.clip_obs, "count": self.count}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ObsNormalization":
+        try:
+            shape = tuple(int(s) for s in data["shape"])
+            mean = np.asarray(data["mean"], dtype=np.float64).reshape(shape)
+            var = np.asarray(data["var"], dtype=np.float64).reshape(shape)
+            return cls(mean, var, epsilon=data["epsilon"], clip_obs=data["clip_obs"], count=data.get("count"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"Corrupted VecNormalize statistics: {exc}") from None
+
+    @classmethod
+    def from_vec_normalize(cls, vec_normalize) -> "ObsNormalization | None":
+        """The statistics of a ``VecNormalize`` (``None`` if it does not normalise observations)."""
+        if not getattr(vec_normalize, "norm_obs", True):
+            return None
+        rms = getattr(vec_normalize, "obs_rms", None)
+        if isinstance(rms, dict):
+            raise TypeError("ObsNormalization supports flat (Box) observations; this VecNormalize normalises a Dict "
+                            "observation space.")
+        if rms is None or not hasattr(rms, "mean"):
+            raise TypeError(f"Expected an SB3 VecNormalize with obs_rms. Got {type(vec_normalize).__name__} instead.")
+        return cls(rms.mean, rms.var, epsilon=vec_normalize.epsilon, clip_obs=vec_normalize.clip_obs,
+                   count=float(rms.count))
+
+    @classmethod
+    def load(cls, path) -> "ObsNormalization | None":
+        """Read statistics from a file: SB3's ``VecNormalize.save`` file (``.pkl``, a **pickle**: open only files
+        you trust) or a JSON file written by :meth:`save`."""
+        import json
+        import os
+
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"Expected a VecNormalize statistics file (SB3's .pkl or qbsp-rl's .json). "
+                                    f"Got {path!r}, which is not a file.")
+        with open(path, "rb") as fh:
+            head = fh.read(1)
+        if head == b"{":
+            with open(path, encoding="utf-8") as fh:
+                return cls.from_dict(json.load(fh))
+        import pickle
+
+        try:
+            with open(path, "rb") as fh:
+                obj = pickle.load(fh)  # SB3's own format (VecNormalize.save); trusted files only, as SB3's load
+        except Exception as exc:
+            raise ValueError(f"{path!r} is not an SB3 VecNormalize file (VecNormalize.save) nor qbsp-rl JSON "
+                             f"statistics: {type(exc).__name__}: {exc}") from None
+        return cls.from_vec_normalize(obj)
+
+    def save(self, path) -> None:
+        """Write the statistics as JSON (no pickle)."""
+        import json
+
+        from ._io import atomic_write
+
+        text = json.dumps(self.to_dict(), indent=1) + "\n"
+        atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))
+
+
+def as_obs_normalization(value, owner: str = "SB3Teacher"):
+    """``None``, an :class:`ObsNormalization`, a ``VecNormalize`` or a path -> ``ObsNormalization`` or None."""
+    import os
+
+    if value is None or isinstance(value, ObsNormalization):
+        return value
+    if isinstance(value, (str, os.PathLike)):
+        return ObsNormalization.load(value)
+    if hasattr(value, "obs_rms") and hasattr(value, "normalize_obs"):
+        return ObsNormalization.from_vec_normalize(value)
+    raise TypeError(param_message("vec_normalize", owner, "'auto', None, a VecNormalize, an ObsNormalization or "
+                                  "the path of VecNormalize statistics", value))
+
+
 class SB3Teacher(_TeacherBase):
     """A Stable-Baselines3 Q-learning model as a teacher.
 
@@ -121,11 +251,13 @@ class SB3Teacher(_TeacherBase):
     model : stable_baselines3.DQN, sb3_contrib.QRDQN, or their policy
         Anything with ``policy.q_net`` (DQN) or ``policy.quantile_net`` (QR-DQN; the Q-value is the
         mean over quantiles), or such a policy itself.
-    vec_normalize : "auto", VecNormalize or None, default="auto"
+    vec_normalize : "auto", VecNormalize, ObsNormalization, path or None, default="auto"
         Observation normalisation applied to raw states before the network. ``"auto"`` uses
         ``model.get_vec_normalize_env()`` at every call (so it follows the running statistics of a model
-        being trained; ``normalize_obs`` never updates them). ``None`` feeds states unchanged: use it when
-        the states you pass are already what the network was trained on.
+        being trained; ``normalize_obs`` never updates them). A model reloaded with ``DQN.load(path)`` has
+        no VecNormalize: pass its statistics here, as the ``VecNormalize`` itself, an :class:`ObsNormalization`
+        or the path of the file ``VecNormalize.save`` wrote (a pickle: only open files you trust). ``None``
+        feeds states unchanged: use it when the states you pass are already what the network was trained on.
 
     Attributes
     ----------
@@ -143,6 +275,9 @@ class SB3Teacher(_TeacherBase):
     """
 
     def __init__(self, model, *, vec_normalize="auto"):
+        from .preflight import check_q_value_teacher
+
+        check_q_value_teacher(model, "SB3Teacher")
         policy = getattr(model, "policy", model)
         if hasattr(policy, "q_net"):
             self._net_name, self._quantiles = "q_net", False
@@ -158,12 +293,8 @@ class SB3Teacher(_TeacherBase):
         action_space = policy.action_space
         if type(action_space).__name__ != "Discrete":
             raise TypeError(f"SB3Teacher needs a Discrete action space. Got {action_space} instead.")
-        if not (vec_normalize is None or isinstance(vec_normalize, str) and vec_normalize == "auto"
-                or hasattr(vec_normalize, "normalize_obs")):
-            raise TypeError(
-                "The 'vec_normalize' parameter of SB3Teacher must be 'auto', None or a VecNormalize. "
-                f"Got {vec_normalize!r} instead."
-            )
+        if not (isinstance(vec_normalize, str) and vec_normalize == "auto"):
+            vec_normalize = as_obs_normalization(vec_normalize)
         obs_space = policy.observation_space
         if type(obs_space).__name__ not in ("Box", "Discrete"):
             raise TypeError(
@@ -175,6 +306,9 @@ class SB3Teacher(_TeacherBase):
         self.n_actions = int(action_space.n)
         self.observation_space = obs_space
         self.n_features = _space_n_features(obs_space)
+        if isinstance(vec_normalize, ObsNormalization) and vec_normalize.mean.shape != tuple(obs_space.shape):
+            raise ValueError(f"SB3Teacher: the VecNormalize statistics are for observations of shape "
+                             f"{vec_normalize.mean.shape}; the model's are {tuple(obs_space.shape)}.")
 
     def _vec_normalize(self):
         if isinstance(self.vec_normalize, str):
@@ -366,6 +500,9 @@ class TorchRLTeacher(_TeacherBase):
         self.module = check_callable(module, "module", owner)
         self.observation_key = check_key(observation_key, "observation_key", owner)
         self.action_value_key = check_key(action_value_key, "action_value_key", owner)
+        from .preflight import check_torchrl_q_module
+
+        check_torchrl_q_module(module, self.action_value_key, owner)
         self.observation_space = observation_space
         self.n_features = None
         inferred = _spec_n_actions(getattr(module, "spec", None))
@@ -406,7 +543,10 @@ class TorchRLTeacher(_TeacherBase):
 
 
 def is_sb3_q_model(obj) -> bool:
-    """Whether ``obj`` is an SB3 Q-learning model or policy (``q_net`` or ``quantile_net`` plus ``obs_to_tensor``)."""
+    """Whether ``obj`` is an SB3 Q-learning model or policy (``q_net`` or ``quantile_net`` plus ``obs_to_tensor``);
+    an adapter (an :class:`SB3Teacher`) is not one, so it keeps its own normalisation."""
+    if isinstance(obj, _TeacherBase):
+        return False
     policy = getattr(obj, "policy", obj)
     return hasattr(policy, "obs_to_tensor") and (hasattr(policy, "q_net") or hasattr(policy, "quantile_net"))
 
@@ -440,8 +580,11 @@ def as_teacher(obj, n_actions: int | None = None, *, observation_space=None):
     >>> type(t).__name__, as_teacher(t) is t
     ('CallableTeacher', True)
     """
-    if isinstance(obj, Teacher) and not is_sb3_q_model(obj):
+    from .preflight import check_q_value_teacher
+
+    if isinstance(obj, _TeacherBase) or isinstance(obj, Teacher) and not is_sb3_q_model(obj):
         return obj
+    check_q_value_teacher(obj, "qbsp-rl")
     if is_sb3_q_model(obj):
         return SB3Teacher(obj)
     if _is_torchrl_module(obj):

@@ -153,9 +153,11 @@ def test_sb3_teacher_real_qrdqn():  # pragma: no cover - runs only where sb3-con
 def test_sb3_teacher_rejects_non_q_models():
     from stable_baselines3 import PPO
 
-    with pytest.raises(TypeError, match="expects an SB3 Q-learning model"):
+    with pytest.raises(TypeError, match=r"SB3Teacher needs a Q-value teacher \(DQN, QR-DQN\). Got PPO"):
         SB3Teacher(PPO("MlpPolicy", "CartPole-v1", device="cpu"))
     with pytest.raises(TypeError, match="'vec_normalize' parameter of SB3Teacher"):
+        SB3Teacher(DQN("MlpPolicy", "CartPole-v1", device="cpu"), vec_normalize=3)
+    with pytest.raises(FileNotFoundError, match="Expected a VecNormalize statistics file .* Got 'yes'"):
         SB3Teacher(DQN("MlpPolicy", "CartPole-v1", device="cpu"), vec_normalize="yes")
 
 

@@ -148,7 +148,22 @@ def load_teacher(env_id: str, *, env=None):
     return load_checkpoint(_bundled_stem(env_id), env=env)
 
 
-def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None):
+#: File names next to an SB3 ``.zip`` that hold its VecNormalize statistics (rl-baselines3-zoo's, then
+#: ``<stem>_vecnormalize.pkl``, ``<stem>.vecnormalize.pkl``); see :func:`resolve_teacher`.
+_VEC_NORMALIZE_NAMES = ("vecnormalize.pkl", "{stem}_vecnormalize.pkl", "{stem}.vecnormalize.pkl")
+
+
+def _sibling_vec_normalize(zip_path: str):
+    p = Path(zip_path)
+    stem = p.name[:-4] if p.name.endswith(".zip") else p.name
+    for pattern in _VEC_NORMALIZE_NAMES:
+        cand = p.parent / pattern.format(stem=stem)
+        if cand.is_file():
+            return cand
+    return None
+
+
+def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None, *, vec_normalize=None):
     """The one meaning of ``--teacher`` (CLI and benchmarks): a bundled teacher, an SB3 ``.zip`` or a checkpoint.
 
     Parameters
@@ -160,10 +175,18 @@ def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None):
         ``.json`` or its ``.npz``).
     env_id : str, optional
         Needed for ``None`` / ``"zoo"``.
+    vec_normalize : path, VecNormalize, ObsNormalization or False, optional
+        The observation statistics an SB3 ``.zip`` was trained with (SB3's ``VecNormalize.save`` file is a
+        pickle: only open files you trust). A model reloaded with ``DQN.load`` has none, so without them the
+        teacher would label raw observations: given, the result is an
+        :class:`~qbsp_rl.teachers.SB3Teacher` that normalises with them. Left out, a statistics file next to
+        the ``.zip`` (``vecnormalize.pkl``, ``<stem>_vecnormalize.pkl`` or ``<stem>.vecnormalize.pkl``) is an
+        error that names it; ``False`` says the model was trained on raw observations. A qbsp-rl checkpoint
+        restores its own statistics (:func:`save_teacher` stores them), so this must not be given for one.
 
     Returns
     -------
-    stable_baselines3.DQN (or sb3_contrib.QRDQN)
+    stable_baselines3.DQN (or sb3_contrib.QRDQN), or SB3Teacher with ``vec_normalize``
 
     Raises
     ------
@@ -182,29 +205,58 @@ def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None):
     ...
     FileNotFoundError: Expected a bundled env id (CartPole-v1, LunarLander-v3, MountainCar-v0), 'zoo', an SB3 DQN .zip or a qbsp-rl teacher checkpoint. Got 'no/such/teacher.zip', which is none of them (no such file).
     """
+    model = _resolve_model(spec, env_id, vec_normalize)
+    if vec_normalize is None or vec_normalize is False:
+        return model
+    from ..teachers import SB3Teacher
+
+    return SB3Teacher(model, vec_normalize=vec_normalize)
+
+
+def _resolve_model(spec, env_id, vec_normalize):
+    given = not (vec_normalize is None or vec_normalize is False)
     bundled = available()
+
+    def no_stats(what):
+        if given:
+            raise ValueError(f"vec_normalize applies to an SB3 .zip teacher; {what} carries its own statistics "
+                             "(or was trained without).")
+
     if spec is None or spec == "zoo":
         if env_id is None:
             raise TypeError("resolve_teacher needs env_id for the bundled teacher ('zoo'). Got env_id=None.")
         if env_id not in bundled:
             raise ValueError(f"No bundled teacher for {env_id!r} (bundled: {', '.join(bundled) or 'none'}). "
                              "Pass an SB3 DQN .zip or a qbsp-rl teacher checkpoint instead.")
+        no_stats(f"the bundled {env_id} teacher")
         return load_teacher(env_id)
     if not isinstance(spec, (str, os.PathLike)):
         raise TypeError(f"The 'spec' parameter of resolve_teacher must be a str, a path or None. Got {spec!r} instead.")
     spec = os.fspath(spec)
     if spec in bundled:
+        no_stats(f"the bundled {spec} teacher")
         return load_teacher(spec)
     zip_path = spec if spec.endswith(".zip") else spec + ".zip"
     stem = _stem(spec)
     has_ckpt = Path(os.fspath(stem) + ".json").is_file()
     if os.path.isfile(zip_path) and not (has_ckpt and not spec.endswith(".zip")):
+        sibling = _sibling_vec_normalize(zip_path)
+        if vec_normalize is None and sibling is not None:
+            raise ValueError(
+                f"{zip_path!r} has VecNormalize statistics next to it ({sibling}), and DQN.load does not restore "
+                f"them: pass them (vec_normalize={str(sibling)!r}; qbsp-rl: --vec-normalize {sibling}), or "
+                "vec_normalize=False (--vec-normalize none) if the model was trained on raw observations.")
         return _load_sb3_zip(zip_path)
     if has_ckpt:
+        no_stats(f"the qbsp-rl checkpoint {stem}")
         return load_checkpoint(stem)
+    import difflib
+
+    close = difflib.get_close_matches(spec, bundled, n=1, cutoff=0.8)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
     raise FileNotFoundError(
         f"Expected a bundled env id ({', '.join(bundled)}), 'zoo', an SB3 DQN .zip or a qbsp-rl teacher checkpoint. "
-        f"Got {spec!r}, which is none of them (no such file)."
+        f"Got {spec!r}, which is none of them (no such file).{hint}"
     )
 
 

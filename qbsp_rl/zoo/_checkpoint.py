@@ -20,7 +20,8 @@ from .._io import atomic_write
 __all__ = ["FORMAT_VERSION", "read_metadata", "save_teacher", "load_checkpoint"]
 
 #: Version of the checkpoint format written by :func:`save_teacher`; newer files are refused on load.
-FORMAT_VERSION = 1
+#: 2: optional ``vec_normalize`` statistics (JSON numbers); version 1 files are read as before.
+FORMAT_VERSION = 2
 _FORMAT = "qbsp-rl-teacher"
 _INSTALL_HINT = 'install the SB3 extra: pip install "qbsp-rl[sb3]" (and "qbsp-rl[box2d]" for LunarLander)'
 
@@ -180,6 +181,7 @@ def save_teacher(
     seed: int | None = None,
     training: dict | None = None,
     evaluation: dict | None = None,
+    vec_normalize="auto",
 ) -> Path:
     """Save a DQN's Q-network as a pickle-free checkpoint (``<path>.npz`` + ``<path>.json``).
 
@@ -198,6 +200,9 @@ def save_teacher(
         Training seed to record.
     training, evaluation : dict, optional
         Free-form JSON-serialisable records (wall time, reward over evaluation episodes, ...).
+    vec_normalize : "auto", VecNormalize, ObsNormalization, path or None, default="auto"
+        Observation statistics to store with the weights (as JSON numbers, no pickle), restored by
+        :func:`load_checkpoint`. ``"auto"``: those of ``model.get_vec_normalize_env()``, if any.
 
     Returns
     -------
@@ -239,6 +244,16 @@ def save_teacher(
         np.savez(buf, **state)
         fh.write(buf.getvalue())
 
+    from ..teachers import ObsNormalization, as_obs_normalization
+
+    if isinstance(vec_normalize, str) and vec_normalize == "auto":
+        vn = model.get_vec_normalize_env()
+        norm = None if vn is None else ObsNormalization.from_vec_normalize(vn)
+    else:
+        norm = as_obs_normalization(vec_normalize, "save_teacher")
+    if norm is not None and norm.mean.shape != tuple(model.observation_space.shape):
+        raise ValueError(f"The VecNormalize statistics are for observations of shape {norm.mean.shape}; the model's "
+                         f"are {tuple(model.observation_space.shape)}.")
     atomic_write(npz_path, write_npz)
     meta = {
         "format": _FORMAT,
@@ -252,6 +267,7 @@ def save_teacher(
         "n_actions": int(model.action_space.n),
         "training": training,
         "evaluation": evaluation,
+        "vec_normalize": None if norm is None else norm.to_dict(),
         "versions": _versions(),
         "weights": {
             "file": npz_path.name,
@@ -271,7 +287,10 @@ def load_checkpoint(path: str | os.PathLike, *, env=None):
 
     A fresh ``stable_baselines3.DQN`` is built with the recorded recipe's hyper-parameters (so
     ``model.learn`` would continue with them) on a new environment, and the saved parameters are loaded into
-    both ``q_net`` and ``q_net_target``. There is no optimizer state and the replay buffer is empty. The
+    both ``q_net`` and ``q_net_target``. If the checkpoint stores VecNormalize statistics, the environment is
+    wrapped in a ``VecNormalize`` holding them (``training=False``, ``norm_reward=False``), so
+    ``model.get_vec_normalize_env()`` and :class:`~qbsp_rl.teachers.SB3Teacher` normalise exactly as before
+    saving. There is no optimizer state and the replay buffer is empty. The
     policy is put in evaluation mode; use ``model.predict(obs, deterministic=True)`` to act greedily.
 
     Parameters
@@ -319,6 +338,9 @@ def load_checkpoint(path: str | os.PathLike, *, env=None):
         )
     if "n_actions" in meta and int(model.action_space.n) != meta["n_actions"]:
         raise ValueError(f"env has {model.action_space.n} actions; the teacher expects {meta['n_actions']}.")
+    norm = _read_vec_normalize(meta, stem)
+    if norm is not None:
+        model.set_env(_with_vec_normalize(model.get_env(), norm))
     state = {k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}
     try:
         model.q_net.load_state_dict(state, strict=True)
@@ -327,3 +349,30 @@ def load_checkpoint(path: str | os.PathLike, *, env=None):
         raise ValueError(f"Weights in {stem}.npz do not fit the network described by its metadata: {exc}") from exc
     model.policy.set_training_mode(False)
     return model
+
+
+def _read_vec_normalize(meta: dict, stem: Path):
+    data = meta.get("vec_normalize")
+    if data is None:
+        return None
+    from ..teachers import ObsNormalization
+
+    try:
+        return ObsNormalization.from_dict(data)
+    except ValueError as exc:
+        raise ValueError(f"{stem}.json: {exc}") from None
+
+
+def _with_vec_normalize(venv, norm):
+    """``venv`` behind a frozen ``VecNormalize`` holding ``norm`` (an existing outer VecNormalize is refilled)."""
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if not isinstance(venv, VecNormalize):
+        venv = VecNormalize(venv, training=False, norm_obs=True, norm_reward=False, clip_obs=norm.clip_obs,
+                            epsilon=norm.epsilon)
+    rms = RunningMeanStd(shape=norm.mean.shape)
+    rms.mean, rms.var = norm.mean.copy(), norm.var.copy()
+    rms.count = norm.count if norm.count is not None else rms.count
+    venv.obs_rms, venv.clip_obs, venv.epsilon, venv.training = rms, norm.clip_obs, norm.epsilon, False
+    return venv
