@@ -90,3 +90,96 @@ def test_cli_certificate_and_check(tmp_path, capsys):
     to_json(balancer(w=(1.0, 0.31)), other)
     assert main(["verify", str(other), "--check", str(cpath)]) == 1
     assert "forest hash mismatch" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------- evidence
+def test_reach_proof_carries_evidence_checked_without_proving_again(monkeypatch):
+    """A proof by set propagation is checked from its split tree, in exact arithmetic, with no prover call."""
+    forest = balancer()
+    res, cert = cert_for(forest, 12)
+    assert res.method == "reach" and cert["version"] == 2
+    ev = cert["evidence"]
+    assert ev["kind"] == "split-tree" and ev["horizon"] == 12 and len(ev["segments"]) > 1
+    import qbsp_rl.verify._linear as lin
+    import qbsp_rl.verify._reach as reach
+
+    def boom(*a, **k):
+        raise AssertionError("the check must not prove again")
+
+    monkeypatch.setattr(lin, "verify_linear", boom)
+    monkeypatch.setattr(reach.Reach, "advance", boom)
+    chk = check_certificate(json.dumps(cert), forest)
+    assert chk.ok and "evidence checked in exact arithmetic" in chk.message, chk.message
+
+
+def _flip_first_action(cert):
+    bad = json.loads(json.dumps(cert))
+    seg = next(s for s in bad["evidence"]["segments"] if s["a"])
+    seg["a"][0] = 1 - seg["a"][0]
+    return bad
+
+
+def test_tampered_evidence_fails_the_check():
+    forest = balancer()
+    _, cert = cert_for(forest, 12)
+    assert check_certificate(cert, forest).ok
+    # A wrong action somewhere in the tree.
+    chk = check_certificate(_flip_first_action(cert), forest)
+    assert not chk.ok and "greedy action" in chk.message, chk.message
+    # A tighter bound than the one proved (|theta| <= 2 deg): some cell's safety bound no longer holds.
+    import math
+
+    tight = json.loads(json.dumps(cert))
+    r = math.radians(2.0)
+    from fractions import Fraction
+
+    f = Fraction(r)
+    tight["property"]["safe_d"] = [f"{f.numerator}/{f.denominator}"] * 2
+    chk = check_certificate(tight, forest)
+    assert not chk.ok and "safety row" in chk.message, chk.message
+    # A half of a split dropped: the tree no longer covers the box.
+    cut = json.loads(json.dumps(cert))
+    seg = next(s for s in cut["evidence"]["segments"] if "kids" in s)
+    seg["kids"] = seg["kids"][:1]
+    chk = check_certificate(cut, forest)
+    assert not chk.ok and "both halves" in chk.message, chk.message
+    # A multiplier that is not >= 0 is refused, and a longer horizon than the tree's is not proved by it.
+    neg = json.loads(json.dumps(cert))
+    seg = next(s for s in neg["evidence"]["segments"] if any(h[3] for h in s["cuts"]))
+    hint = next(h for h in seg["cuts"] if h[3])
+    hint[3][0][1] = -1.0
+    assert not check_certificate(neg, forest).ok
+    longer = json.loads(json.dumps(cert))
+    longer["property"]["horizon"] = 13
+    assert not check_certificate(longer, forest).ok
+
+
+def test_tampered_forest_fails_the_evidence_check_even_with_its_hash():
+    """A forest whose cut moved, named by its own hash: the evidence of the other forest does not hold for it."""
+    forest = balancer()
+    _, cert = cert_for(forest, 12)
+    for other in (balancer(w=(1.0, -0.05)), balancer(w=(0.3, 1.0))):
+        forged = dict(cert, forest_sha256=forest_hash(other))
+        chk = check_certificate(forged, other)
+        assert not chk.ok, chk.message
+    # Leaf values swapped: the same cuts, the opposite policy.
+    swapped = balancer()
+    swapped.value[1:] = swapped.value[1:, ::-1].copy()
+    chk = check_certificate(dict(cert, forest_sha256=forest_hash(swapped)), swapped)
+    assert not chk.ok and "greedy action" in chk.message, chk.message
+
+
+def test_cli_check_uses_the_evidence(tmp_path, capsys):
+    from qbsp_rl.cli import main
+
+    path, cpath = tmp_path / "balancer.json", tmp_path / "cert.json"
+    to_json(balancer(), path)
+    assert main(["verify", str(path), "--horizon", "12", "--certificate", str(cpath)]) == 0
+    assert "evidence" in json.loads(cpath.read_text())
+    capsys.readouterr()
+    assert main(["verify", str(path), "--check", str(cpath)]) == 0
+    assert "evidence checked" in capsys.readouterr().out
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(_flip_first_action(json.loads(cpath.read_text()))))
+    assert main(["verify", str(path), "--check", str(bad)]) == 1
+    assert "FAILS" in capsys.readouterr().out

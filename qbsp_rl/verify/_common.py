@@ -48,6 +48,9 @@ class VerificationResult:
         of the box and Z3 the sub-boxes it left open).
     stats : dict
         Counters of the run (sampled starts, sub-boxes, sub-boxes sent to Z3, per-phase seconds).
+    evidence : object or None
+        For a proof by set propagation (``method`` ``"reach"`` or ``"reach+smt"``), the split tree of
+        the initial box that :func:`make_certificate` turns into checkable evidence; None otherwise.
     """
 
     verified: bool
@@ -62,6 +65,7 @@ class VerificationResult:
     reason: str = ""
     method: str = "smt"
     stats: dict = field(default_factory=dict, compare=False)
+    evidence: object = field(default=None, compare=False, repr=False)
 
     def __str__(self) -> str:
         if self.status == "verified":

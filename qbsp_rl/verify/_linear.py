@@ -10,7 +10,7 @@ import numpy as np
 
 from ..export import _as_flat
 from ._common import VerificationResult, _ExactForest, _System
-from ._reach import Problem, Reach, falsify
+from ._reach import ProofTree, Problem, Reach, falsify
 from ._smt import smt_decide
 
 _STRATEGIES = ("auto", "smt", "reach", "falsify")
@@ -78,7 +78,8 @@ class _Session:
         # node, and a counterexample in it is a real one), or on the whole box if there are too many.
         # Boxes Z3 closed at a shorter horizon are checked again: set propagation does not extend them.
         new = [(nd.V.min(axis=0), nd.V.max(axis=0)) for nd in self.reach.open] if status == "open" else []
-        if status == "budget" or len(new) + len(self.smt_boxes) > _MAX_SMT_BOXES:
+        whole = status == "budget" or len(new) + len(self.smt_boxes) > _MAX_SMT_BOXES
+        if whole:
             boxes = [(self.pb.lo_out, self.pb.hi_out)]
         else:
             boxes = self.smt_boxes + new
@@ -95,6 +96,11 @@ class _Session:
                     "reach+smt", solver_s, r["reason"]
             if r["status"] == "unknown":
                 return "unknown", None, "reach+smt", solver_s, r["reason"]
+        if whole:  # the proof is Z3's on the whole box: the split tree is no evidence for it
+            self.reach.whole_smt = True
+        else:
+            for nd, box in zip(self.reach.open if status == "open" else [], new):
+                self.reach.segments[nd.seg].smt_box = box
         self.reach.open = []
         self.smt_boxes = boxes
         return "verified", None, ("reach+smt" if boxes else "reach"), solver_s, ""
@@ -191,8 +197,11 @@ def _check_samples(n_samples):
 def _decide(ses: _Session, horizon, t_start, deadline, strategy, skip_falsify=False) -> VerificationResult:
     def result(status, hit=None, method="reach", solver_s=0.0, reason="", margin=0.0):
         states, actions, step = (hit[0], hit[1], hit[2]) if hit is not None else (None, None, None)
+        evidence = None
+        if status == "verified" and method in ("reach", "reach+smt") and not ses.reach.whole_smt:
+            evidence = ProofTree(ses.reach.segments, horizon)
         return VerificationResult(status == "verified", status, states, actions, step, time.perf_counter() - t_start,
-                                  solver_s, horizon, margin, reason, method, dict(ses.stats))
+                                  solver_s, horizon, margin, reason, method, dict(ses.stats), evidence)
 
     if not skip_falsify and ses.n_samples > 0:
         hit = ses.falsify(horizon, deadline)

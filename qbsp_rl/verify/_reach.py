@@ -270,15 +270,43 @@ def _clip(V, act, g, beta):
 
 class _Node:
     """Initial states ``conv(V)`` (a polytope inside the box) whose trajectories share one action
-    prefix; their state at step ``t`` is ``M s0 + v``, up to ``err`` (a bound on float64 rounding)."""
+    prefix; their state at step ``t`` is ``M s0 + v``, up to ``err`` (a bound on float64 rounding).
+    ``seg`` is the node's segment in the proof's split tree (:class:`Segment`)."""
 
-    __slots__ = ("V", "act", "M", "v", "err", "t", "forced")
+    __slots__ = ("V", "act", "M", "v", "err", "t", "forced", "seg")
 
-    def __init__(self, V, act, M, v, err, t, forced=None):
+    def __init__(self, V, act, M, v, err, t, forced=None, seg=0):
         self.V, self.act, self.M, self.v, self.err, self.t = V, act, M, v, err, t
         # Cuts this node was split by at step t, and the side each half stands for: points in the
         # overlap belong to both halves, and each half follows its own side.
         self.forced = forced or {}
+        self.seg = seg
+
+
+class Segment:
+    """One node of the proof's split tree: the initial states it stands for took ``actions`` at
+    steps ``t0, t0 + 1, ...``; then (``split`` is a forest node index) the set was cut in two by
+    that cut at step ``t0 + len(actions)``, the halves being ``children`` (``(True, i)``: the side
+    ``w . x < b``, ``(False, i)``: ``>=``), or it ended (reached the horizon, or was left to Z3 on
+    the box ``smt_box``). This is the evidence a certificate of a ``"reach"`` proof carries."""
+
+    __slots__ = ("t0", "actions", "split", "children", "smt_box")
+
+    def __init__(self, t0):
+        self.t0, self.actions, self.split, self.children, self.smt_box = int(t0), [], None, [], None
+
+
+class ProofTree:
+    """The split tree of a ``"reach"`` proof, read up to ``horizon`` (the live segment list of the
+    prover: a later horizon only appends to it, so the tree cut at ``horizon`` is that proof)."""
+
+    __slots__ = ("segments", "horizon")
+
+    def __init__(self, segments, horizon):
+        self.segments, self.horizon = segments, int(horizon)
+
+    def __repr__(self):
+        return f"ProofTree({len(self.segments)} segments, horizon {self.horizon})"
 
 
 class Reach:
@@ -299,6 +327,8 @@ class Reach:
         V = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")).reshape(d, -1).T
         act = np.hstack([V == lo, V == hi])
         self.proved = [_Node(V, act, np.eye(d), np.zeros(d), np.zeros(d), 0)]
+        self.segments = [Segment(0)]  # the split tree of the proof (the root is the whole box)
+        self.whole_smt = False  # set once Z3 has taken the whole box (the tree then proves nothing)
         self.open = []
         self.n_nodes = 1
         self.urnd = 1e-15 * max(d, 1)  # rounding of one float64 matrix-vector step, relative
@@ -352,7 +382,10 @@ class Reach:
         pb = self.pb
         mag = np.abs(X).max(axis=0) + nd.err
         err = pb.absA @ nd.err + self.urnd * (pb.absA @ mag + np.abs(pb.B[:, a]))
-        return _Node(nd.V, nd.act, pb.A @ nd.M, pb.A @ nd.v + pb.B[:, a], err, nd.t + 1)
+        seg = self.segments[nd.seg]
+        if seg.t0 + len(seg.actions) == nd.t:  # else: a longer horizon re-walks a recorded step
+            seg.actions.append(int(a))
+        return _Node(nd.V, nd.act, pb.A @ nd.M, pb.A @ nd.v + pb.B[:, a], err, nd.t + 1, seg=nd.seg)
 
     def _split(self, nd, k, tol):
         pol = self.pb.pol
@@ -360,10 +393,15 @@ class Reach:
         beta = float(pol.b[k] - pol.W[k] @ nd.v)
         slack = float(pol.absW[k] @ nd.err) + float(tol[k])
         out = []
+        seg = self.segments[nd.seg]
+        seg.split = int(k)
         for gg, bb, left in ((g, beta + slack, True), (-g, -beta + slack, False)):
             cut = _clip(nd.V, nd.act, gg, bb)
             if cut is not None:
-                out.append(_Node(cut[0], cut[1], nd.M, nd.v, nd.err, nd.t, {**nd.forced, int(k): left}))
+                self.segments.append(Segment(nd.t))
+                seg.children.append((left, len(self.segments) - 1))
+                out.append(_Node(cut[0], cut[1], nd.M, nd.v, nd.err, nd.t, {**nd.forced, int(k): left},
+                                 seg=len(self.segments) - 1))
         self.n_nodes += len(out)
         return out
 
