@@ -71,7 +71,16 @@ def _hint(cell, box_normals, g, vertex):
         return []
     cols = np.flatnonzero(act)
     N = np.vstack([box_normals, cell.normals])[cols]
-    lam = _nnls(N, g)
+    lam = None
+    if cols.size == d:  # a simple vertex: g is a non-negative combination of its d facets' normals
+        try:
+            lam = np.linalg.solve(N.T, g)
+        except np.linalg.LinAlgError:
+            lam = None
+        if lam is not None and not np.all(lam >= -1e-12 * (1 + np.abs(lam).max())):
+            lam = None
+    if lam is None:
+        lam = _nnls(N, g)
     out = []
     for c, v in zip(cols, lam):
         if c >= 2 * d and v > 0:
