@@ -183,3 +183,21 @@ def test_cli_check_uses_the_evidence(tmp_path, capsys):
     bad.write_text(json.dumps(_flip_first_action(json.loads(cpath.read_text()))))
     assert main(["verify", str(path), "--check", str(bad)]) == 1
     assert "FAILS" in capsys.readouterr().out
+
+
+def test_reach_smt_evidence_leaves_only_its_sub_boxes_to_z3():
+    """Exact ties (left leaf [1, 1]: the lowest action, push left) leave cells to Z3; the evidence says which."""
+    forest = balancer()
+    forest.value[1] = [1.0, 1.0]
+    res, cert = cert_for(forest, 4)
+    assert res.method == "reach+smt"
+    boxed = [s for s in cert["evidence"]["segments"] if "box" in s]
+    assert boxed
+    chk = check_certificate(cert, forest)
+    assert chk.ok and "Z3 proved the" in chk.message, chk.message
+    # A box that does not contain its cell fails.
+    bad = json.loads(json.dumps(cert))
+    seg = next(s for s in bad["evidence"]["segments"] if "box" in s)
+    seg["box"][1] = [float(0.0).hex()] * 4
+    chk = check_certificate(bad, forest)
+    assert not chk.ok and "not inside the box" in chk.message, chk.message
