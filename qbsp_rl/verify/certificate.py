@@ -271,14 +271,27 @@ def _check_split_tree(ev, flat, A, B, lo, hi, C, dd, T, *, timeout=None):
             gcut[key] = [sum((w * Mp[t][f][j] for f, w in c.items()), F(0)) for j in range(d)]
         return gcut[key]
 
+    def g_neg(k, t):
+        key = (k, t, "-")
+        if key not in gcut:
+            gcut[key] = [-x for x in g_cut(k, t)]
+        return gcut[key]
+
     def g_safe(r, t):
         key = (r, t)
         if key not in gsafe:
             gsafe[key] = [sum((C[r][i] * Mp[t][i][j] for i in range(d) if C[r][i]), F(0)) for j in range(d)]
         return gsafe[key]
 
+    boxmax = {}
+
     def upper(g, const, lam, path):
         """An upper bound of g . s0 + const over the segment, and whether a strict constraint is used."""
+        if not lam:  # the box alone: its maximum depends on g only (cached per cut and step)
+            key = id(g)
+            if key not in boxmax:
+                boxmax[key] = (g, sum((x * (hi[j] if x > 0 else lo[j]) for j, x in enumerate(g) if x), F(0)))
+            return const + boxmax[key][1], False
         r = list(g)
         tot = const
         strict = False
@@ -354,7 +367,7 @@ def _check_split_tree(ev, flat, A, B, lo, hi, C, dd, T, *, timeout=None):
                             if U < b or (U == b and strict):
                                 side = "L"
                         elif hint[0] == "R":
-                            U, _ = upper([-x for x in g], -wv, hint[1], path)
+                            U, _ = upper(g_neg(k, t), -wv, hint[1], path)
                             if U <= -b:
                                 side = "R"
                     if side == "L":
