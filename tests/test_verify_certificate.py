@@ -152,6 +152,10 @@ def test_tampered_evidence_fails_the_check():
     longer = json.loads(json.dumps(cert))
     longer["property"]["horizon"] = 13
     assert not check_certificate(longer, forest).ok
+    late = json.loads(json.dumps(cert))
+    late["evidence"]["segments"][0]["t0"] = 1
+    chk = check_certificate(late, forest)
+    assert not chk.ok and "malformed evidence" in chk.message, chk.message
 
 
 def test_tampered_forest_fails_the_evidence_check_even_with_its_hash():

@@ -327,6 +327,8 @@ def _check_split_tree(ev, flat, A, B, lo, hi, C, dd, T, *, timeout=None):
         sg = segs[i]
         t0, acts = int(sg["t0"]), [int(a) for a in sg["a"]]
         t1 = t0 + len(acts)
+        if i == 0 and t0 != 0:
+            raise _EvidenceError("the root segment must start at step 0")
         if t1 > T or any(not 0 <= a < m for a in acts):
             raise _EvidenceError(f"segment {i}: actions out of range or past the horizon")
         cut_hint = {}
