@@ -31,6 +31,7 @@ __all__ = [
     "load_forest",
     "KNOWN_FEATURE_NAMES",
     "KNOWN_ACTION_NAMES",
+    "env_info_of",
 ]
 
 JSON_FORMAT = "qbsp-rl.FlatForest"
@@ -62,6 +63,33 @@ def _as_flat(forest) -> FlatForest:
             raise TypeError(f"forest.flat() must return a FlatForest. Got {type(out).__name__} instead.")
         return out
     raise TypeError(f"Expected a QBSPForest or a FlatForest. Got {type(forest).__name__} instead.")
+
+
+def env_info_of(forest):
+    """The :class:`~qbsp_rl.EnvInfo` a forest carries (an empty one when it carries none).
+
+    A ``QBSPForest`` keeps it in its file; a FlatForest read by :func:`from_json` has the one the JSON records.
+
+    Examples
+    --------
+    >>> env_info_of(object()).is_empty
+    True
+    """
+    from .env_info import EnvInfo
+
+    info = getattr(forest, "env_info", None)
+    return info if isinstance(info, EnvInfo) else EnvInfo()
+
+
+def _default_names(forest, feature_names, action_names):
+    """The names passed, else the ones the forest's env_info records (each kept only if it fits)."""
+    info = env_info_of(forest)
+    flat = _as_flat(forest)
+    if feature_names is None and info.feature_names is not None and len(info.feature_names) == flat.n_features:
+        feature_names = info.feature_names
+    if action_names is None and info.action_names is not None and len(info.action_names) == flat.n_actions:
+        action_names = info.action_names
+    return feature_names, action_names
 
 
 def _names(names, n: int, what: str, default) -> list[str]:
@@ -149,9 +177,9 @@ def export_text(forest, *, feature_names=None, action_names=None, precision=4, s
     ----------
     forest : QBSPForest or FlatForest
     feature_names : sequence of str, optional
-        One per feature; default ``x[0]``, ``x[1]``, ...
+        One per feature; default: the names the forest's ``env_info`` records, else ``x[0]``, ``x[1]``, ...
     action_names : sequence of str, optional
-        One per action; default ``0``, ``1``, ...
+        One per action; default: the forest's ``env_info`` names, else ``0``, ``1``, ...
     precision : int or None, default 4
         Significant digits of every number; ``None`` prints the shortest round-trip repr, so the
         rules evaluate bit-exactly to the forest's predictions.
@@ -180,6 +208,7 @@ def export_text(forest, *, feature_names=None, action_names=None, precision=4, s
     """
     flat = _as_flat(forest)
     _check_precision(precision)
+    feature_names, action_names = _default_names(forest, feature_names, action_names)
     fnames = _names(feature_names, flat.n_features, "feature names", lambda i: f"x[{i}]")
     anames = _names(action_names, flat.n_actions, "action names", str)
     lines = [
@@ -283,6 +312,9 @@ def to_json(forest, path=None, *, indent=None) -> str:
         "meta": meta,
         "arrays": {name: _encode_array(np.asarray(a)) for name, a in arrays.items()},
     }
+    info = env_info_of(forest)
+    if not info.is_empty:
+        doc["env_info"] = info.to_dict()  # readers before 0.2 ignore it
     text = json.dumps(doc, indent=indent, allow_nan=False)
     if path is not None:
 
@@ -292,6 +324,9 @@ def to_json(forest, path=None, *, indent=None) -> str:
 
 def from_json(source) -> FlatForest:
     """Rebuild a :class:`FlatForest` from :func:`to_json` output (a JSON string or a file path).
+
+    The environment information the JSON records (env id, names, bounds: written by :func:`to_json` from a
+    forest that has it) is available as ``env_info_of(flat)``.
 
     Raises
     ------
@@ -326,11 +361,19 @@ def from_json(source) -> FlatForest:
         raise ValueError("Corrupted FlatForest JSON: 'meta' and 'arrays' must be objects.")
     try:
         decoded = {name: _decode_array(name, spec) for name, spec in arrays.items()}
-        return FlatForest.from_arrays(meta, decoded)
+        flat = FlatForest.from_arrays(meta, decoded)
     except KeyError as exc:
         raise ValueError(f"Corrupted FlatForest JSON: missing field {exc}.") from None
     except TypeError as exc:
         raise ValueError(f"Corrupted FlatForest JSON: {exc}") from None
+    if doc.get("env_info") is not None:
+        from .env_info import EnvInfo
+
+        info = EnvInfo.from_dict(doc["env_info"]).check(n_features=flat.n_features, n_actions=flat.n_actions)
+        # FlatForest is a frozen dataclass without an env_info field: the information rides along as an
+        # attribute, read by env_info_of (export, importance, verify and the CLI)
+        object.__setattr__(flat, "env_info", info)
+    return flat
 
 
 # ---------------------------------------------------------------------------------------- DOT
@@ -348,6 +391,7 @@ def export_graphviz(forest, *, feature_names=None, action_names=None, precision=
     ----------
     forest : QBSPForest or FlatForest
     feature_names, action_names : sequence of str, optional
+        Default: the names the forest's ``env_info`` records, else ``x[i]`` and the action indices.
     precision : int or None, default 4
     trees : sequence of int, optional
         Which trees to draw (default all).
@@ -370,6 +414,7 @@ def export_graphviz(forest, *, feature_names=None, action_names=None, precision=
     """
     flat = _as_flat(forest)
     _check_precision(precision)
+    feature_names, action_names = _default_names(forest, feature_names, action_names)
     fnames = _names(feature_names, flat.n_features, "feature names", lambda i: f"x[{i}]")
     anames = _names(action_names, flat.n_actions, "action names", str)
     if trees is None:
@@ -523,6 +568,7 @@ def plot_partition(
     ax : matplotlib Axes, optional
         Draw into this Axes instead of a new figure.
     feature_names, action_names : sequence of str, optional
+        Default: the names the forest's ``env_info`` records, else ``x[i]`` and the action indices.
     show_cells : bool, default True
         Outline every tree's leaf cells (thin black).
     title : str, optional
@@ -554,6 +600,7 @@ def plot_partition(
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 2:
         raise ValueError(f"'resolution' must be an int >= 2. Got {resolution!r} instead.")
     x0, box = _slice(flat, i, j, fixed, bounds)
+    feature_names, action_names = _default_names(forest, feature_names, action_names)
     fnames = _names(feature_names, d, "feature names", lambda k: f"x[{k}]")
     anames = _names(action_names, flat.n_actions, "action names", str)
 

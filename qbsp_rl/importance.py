@@ -301,9 +301,10 @@ def _torch_q_function(teacher):
         device = next(net.parameters()).device
         shape = tuple(teacher.observation_space.shape)
         norm = None
-        if vn is not None and getattr(vn, "norm_obs", False):
-            # VecNormalize's normalize_obs, in torch so gradients reach the raw state.
-            rms = vn.obs_rms
+        if vn is not None and getattr(vn, "norm_obs", True):
+            # VecNormalize's normalize_obs, in torch so gradients reach the raw state (a VecNormalize or the
+            # ObsNormalization arrays of a reloaded teacher)
+            rms = getattr(vn, "obs_rms", vn)
             mean = torch.as_tensor(np.asarray(rms.mean).ravel(), dtype=torch.float32, device=device)
             std = torch.as_tensor(np.sqrt(np.asarray(rms.var).ravel() + vn.epsilon), dtype=torch.float32, device=device)
             norm = (mean, std, float(vn.clip_obs))
@@ -502,6 +503,7 @@ def feature_influence(
     states : array (n, d)
         Where permutation importance and IG are evaluated (e.g. states the teacher visits).
     feature_names : sequence of str, optional
+        Default: the names the forest's ``env_info`` records, else ``x[j]``.
     n_repeats : int, default 5
         Permutations per feature.
     baseline : "mean", "zeros" or array, default "mean"
@@ -518,6 +520,11 @@ def feature_influence(
     """
     flat = forest.flat()  # QBSPForest and FlatForest alike
     X = _states(states, flat.n_features)
+    if feature_names is None:
+        from .export import env_info_of
+
+        known = env_info_of(forest).feature_names
+        feature_names = known if known is not None and len(known) == flat.n_features else None
     if feature_names is None:
         names = [f"x[{j}]" for j in range(flat.n_features)]
     else:

@@ -58,6 +58,7 @@ from ._validation import (ParameterTypeError, ParameterValueError, check_bool, c
                           check_probability, param_message)
 from .metrics import fidelity, leaf_counts
 from .rollout import Runner, collect_states, epsilon_greedy, evaluate, greedy
+from .preflight import fill_env_info, preflight
 from .teachers import as_teacher
 
 __all__ = ["OnlineStep", "MetricLogger", "distill", "hparams_text"]
@@ -410,6 +411,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     """
     owner = "distill"
     teacher = as_teacher(teacher, n_actions)
+    env_info = preflight(teacher, env, owner, eval_env=eval_env)  # before anything is collected
     n_transitions = check_int(n_transitions, "n_transitions", owner, low=1)
     batch_size = check_int(batch_size, "batch_size", owner, low=1)
     mode = check_option(mode, "mode", owner, _MODES)
@@ -436,6 +438,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
         forest = default_forest(teacher.n_actions, _seed_int(forest_ss), forest_params)
     elif int(getattr(forest, "n_actions", teacher.n_actions)) != teacher.n_actions:
         raise ValueError(f"The forest has {forest.n_actions} actions but the teacher has {teacher.n_actions}.")
+    fill_env_info(forest, env_info)
     eval_env = env if eval_env is None else eval_env
     shares_env = eval_env is env and not isinstance(env, str)
     evaluation = _Evaluation(eval_env, every=eval_every, episodes=eval_episodes, seed=_seed_int(eval_ss),

@@ -98,8 +98,8 @@ def check_torchrl_q_module(module, action_value_key="action_value", owner: str =
     if want not in keys:
         raise PreflightTypeError(
             f"{owner} needs a Q-value module that writes {want!r} (a QValueActor, or a module followed by "
-            f"QValueModule). Got {type(module).__name__} writing {keys}: a policy-gradient actor has no Q-values "
-            "to distil."
+            f"QValueModule). Got {type(module).__name__} writing {keys}: pass action_value_key= if the Q-values are "
+            "under another key (a policy-gradient actor has no Q-values to distil)."
         )
 
 
@@ -305,14 +305,69 @@ def fill_env_info(forest, info: EnvInfo | None) -> None:
         pass
 
 
+# ------------------------------------------------------------------------------------------ TorchRL
+def _check_row_shape(row_shape: tuple, owner: str, key) -> None:
+    d = int(np.prod(row_shape)) if row_shape else 1
+    if len(row_shape) > 1:
+        from gymnasium import spaces
+
+        check_width(spaces.Box(-np.inf, np.inf, row_shape), owner)  # image-like or too wide: the same message
+        raise PreflightError(
+            f"{owner}: {key!r} has per-row shape {row_shape}; a forest reads one flat vector per state. Flatten it "
+            "on the env (torchrl.envs.FlattenObservation) and give the teacher the flat observation.")
+    if d > MAX_FEATURES:
+        from gymnasium import spaces
+
+        check_width(spaces.Box(-np.inf, np.inf, (d,)), owner)
+
+
+def check_recorder_spec(recorder, observation_spec, owner: str = "QBSPRecorder") -> None:
+    """What a :class:`~qbsp_rl.wrappers.QBSPRecorder` attached to an env can check before the first step: the
+    observation's per-row shape and width, and the env's discrete action spec against the recorder's actions."""
+    key = recorder.observation_key
+    if key not in observation_spec.keys(True, True):
+        raise PreflightError(f"{owner}: the environment has no {key!r} observation. Found "
+                             f"{list(observation_spec.keys(True, True))}; pass observation_key=.")
+    leaf = observation_spec[key]
+    _check_row_shape(tuple(leaf.shape[len(observation_spec.shape):]), owner, key)
+    try:
+        container = recorder.container  # the TransformedEnv (or ReplayBuffer) the recorder is attached to
+    except Exception:  # noqa: BLE001 - TorchRL raises various errors for a detached transform
+        container = None
+    action_spec = getattr(container, "full_action_spec", None) if container is not None else None
+    if action_spec is None or recorder.n_actions is None:
+        return
+    from torchrl.data import Categorical, OneHot
+
+    keys = list(action_spec.keys(True, True))
+    leaf = action_spec[keys[0]] if len(keys) == 1 else None
+    # exact types: MultiOneHot subclasses OneHot, MultiCategorical and Binary subclass Categorical
+    n = int(leaf.space.n) if type(leaf) in (OneHot, Categorical) else None
+    if n is None:
+        raise PreflightTypeError(
+            f"{owner}: the environment's action spec is {type(action_spec[keys[0]]).__name__ if keys else action_spec}"
+            "; a forest picks one of a few discrete actions (a OneHot or Categorical action spec). Discretise the "
+            "actions and train the Q-value teacher on that environment.")
+    if n != recorder.n_actions:
+        raise PreflightError(f"{owner}: the recorder has {recorder.n_actions} actions (teacher or forest) but the "
+                             f"environment's action spec has {n}.")
+
+
+def check_recorder_rows(recorder, td, obs, owner: str = "QBSPRecorder") -> None:
+    """The per-row shape and width of a batch the recorder is about to record (nothing recorded before it)."""
+    _check_row_shape(tuple(obs.shape[td.batch_dims:]), owner, recorder.observation_key)
+
+
 # ---------------------------------------------------------------------------------------------- all
-def preflight(teacher, env, owner: str = "distill") -> EnvInfo:
-    """Run every check for ``teacher`` (a :class:`~qbsp_rl.teachers.Teacher`) on ``env`` and return the env's
-    :class:`~qbsp_rl.EnvInfo`.
+def preflight(teacher, env, owner: str = "distill", *, eval_env=None) -> EnvInfo:
+    """Run every check for ``teacher`` (a :class:`~qbsp_rl.teachers.Teacher`) on ``env`` (and ``eval_env``)
+    and return the env's :class:`~qbsp_rl.EnvInfo`.
 
     ``env`` is a gymnasium id, a gymnasium env or an SB3 VecEnv. Raises :class:`PreflightTypeError` or
     :class:`PreflightError` with the expected and the found, and the way out.
     """
+    if eval_env is not None and eval_env is not env:
+        preflight(teacher, eval_env, f"{owner} (eval_env)")
     obs_space, act_space = env_spaces(env, owner)
     env_id = env_id_of(env)
     check_spaces(teacher, obs_space, act_space, owner, env_name=env_id or type(env).__name__)

@@ -141,8 +141,9 @@ def test_torchrl_teacher_adapter():
         TorchRLTeacher(bare)
     with pytest.raises(ValueError, match=r"shape \(6, 2\). Got \(6, 3\)"):
         TorchRLTeacher(bare, n_actions=2).q_values(X)
-    with pytest.raises(KeyError, match="wrote no 'q'"):
-        TorchRLTeacher(actor, action_value_key="q").q_values(X)
+    with pytest.raises(TypeError, match=r"needs a Q-value module that writes 'q' .* Got QValueActor writing "
+                                        r"\['action', 'action_value', 'chosen_action_value'\]"):
+        TorchRLTeacher(actor, action_value_key="q")  # pre-flight: refused when built, not at the first label
     with pytest.raises(ValueError, match="n_actions=3 but the module's action spec has 2"):
         TorchRLTeacher(actor, n_actions=3)
 

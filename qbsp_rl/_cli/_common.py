@@ -80,14 +80,106 @@ def add_teacher_arg(parser: argparse.ArgumentParser, *, required: bool = False, 
                         help=TEACHER_HELP + ("" if required or default is None else f" (default: {default})"))
 
 
-def resolve_teacher(spec: str | None, env_id: str | None):
-    """``zoo.resolve_teacher`` with its file and format errors turned into :class:`UsageError`."""
+def add_vec_normalize_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--vec-normalize", metavar="PATH", default=None,
+        help="the VecNormalize statistics an SB3 .zip teacher was trained with: SB3's VecNormalize.save file (a "
+             "pickle: only open files you trust) or qbsp-rl JSON statistics; 'none' if it was trained on raw "
+             "observations (qbsp-rl teacher checkpoints carry their own)")
+
+
+def resolve_teacher(spec: str | None, env_id: str | None, vec_normalize: str | None = None):
+    """``zoo.resolve_teacher`` with its file and format errors turned into :class:`UsageError`.
+
+    ``vec_normalize`` is the ``--vec-normalize`` value: a path, ``"none"`` (no statistics) or ``None`` (not given).
+    """
     from .. import zoo
 
+    vn = False if isinstance(vec_normalize, str) and vec_normalize.lower() == "none" else vec_normalize
     try:
-        return zoo.resolve_teacher(spec, env_id)
-    except (FileNotFoundError, ValueError) as exc:
+        return zoo.resolve_teacher(spec, env_id, vec_normalize=vn)
+    except FileNotFoundError as exc:
+        flag = "--vec-normalize" if vn and str(vn) in str(exc) else "--teacher"
+        raise UsageError(f"{flag} {vn if flag == '--vec-normalize' else spec!r}: {exc}") from None
+    except (ValueError, TypeError) as exc:
         raise UsageError(f"--teacher {spec!r}: {exc}") from None
+
+
+# -------------------------------------------------------------------------------------------- ENV
+def add_env_args(parser: argparse.ArgumentParser) -> None:
+    """``--env-module`` and ``--env-kwargs``: reach a user's own gymnasium environment."""
+    g = parser.add_argument_group("your own environment")
+    g.add_argument("--env-module", metavar="MODULE", action="append", default=[],
+                   help="import MODULE first (e.g. my_pkg.envs), so the gymnasium.register calls it makes at import "
+                        "time exist before gym.make; repeatable")
+    g.add_argument("--env-kwargs", metavar="JSON", default=None,
+                   help='keyword arguments for gym.make, as a JSON object, e.g. \'{"max_episode_steps": 300}\'')
+
+
+class EnvSpec:
+    """What ENV means on the command line: a gymnasium id and the ``gym.make`` keyword arguments.
+
+    :meth:`arg` is what the library is given: the id itself when there are no keyword arguments (so
+    ``qbsp-rl distill ID`` and ``qbsp_rl.distill(teacher, ID)`` give the same forest), else a fresh env.
+    """
+
+    def __init__(self, env_id: str, kwargs: dict | None = None):
+        self.id = env_id
+        self.kwargs = dict(kwargs or {})
+
+    def make(self):
+        import gymnasium as gym
+
+        return gym.make(self.id, **self.kwargs)
+
+    def arg(self):
+        return self.id if not self.kwargs else self.make()
+
+    def __repr__(self):
+        return self.id if not self.kwargs else f"{self.id} {json.dumps(self.kwargs)}"
+
+
+def import_env_modules(modules) -> None:
+    import importlib
+
+    for name in modules or ():
+        try:
+            importlib.import_module(name)
+        except ImportError as exc:
+            raise UsageError(f"--env-module {name!r}: cannot import it ({exc}). Give an importable module name "
+                             "(on sys.path, e.g. installed or in the current directory), not a file path.") from None
+
+
+def resolve_env(args, env_id: str | None) -> EnvSpec:
+    """Import ``--env-module``, parse ``--env-kwargs`` and check that ``env_id`` can be made."""
+    import_env_modules(getattr(args, "env_module", None))
+    text = getattr(args, "env_kwargs", None)
+    kwargs = {}
+    if text is not None:
+        try:
+            kwargs = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise UsageError(f"--env-kwargs must be a JSON object, e.g. '{{\"max_episode_steps\": 300}}'. Got {text!r} "
+                             f"({exc}).") from None
+        if not isinstance(kwargs, dict):
+            raise UsageError(f"--env-kwargs must be a JSON object. Got {type(kwargs).__name__} {text!r} instead.")
+    if env_id is None:
+        raise UsageError("ENV is required: the forest file carries no environment id.")
+    import gymnasium as gym
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as exc:
+        hint = "" if getattr(args, "env_module", None) else (
+            " If it is your own environment, pass the module that registers it: --env-module MODULE.")
+        raise UsageError(f"ENV {env_id!r} is not a registered gymnasium environment: {exc}{hint}") from None
+    spec = EnvSpec(env_id, kwargs)
+    if kwargs:
+        try:
+            spec.make().close()
+        except TypeError as exc:
+            raise UsageError(f"--env-kwargs {text!r}: gym.make({env_id!r}, ...) refused them: {exc}") from None
+    return spec
 
 
 # --------------------------------------------------------------------------------- distill options
@@ -170,7 +262,7 @@ def format_table(headers, rows) -> str:
     return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])
 
 
-def compare(teacher, forest, env_id: str, *, episodes: int, holdout: int, seed: int) -> dict:
+def compare(teacher, forest, env, *, episodes: int, holdout: int, seed: int) -> dict:
     """Teacher vs forest on the final-comparison protocol of a run seeded with ``seed``.
 
     Reward on the same episodes for both, fidelity on held-out teacher states, leaves. The episode and
@@ -183,12 +275,24 @@ def compare(teacher, forest, env_id: str, *, episodes: int, holdout: int, seed: 
 
     episode_seed, holdout_seed = _defaults.final_seeds(seed)
     teacher = as_teacher(teacher)
-    result = {"env": env_id, "episodes": episodes, "eval_seed": episode_seed, "seed": seed}
+    spec = env if isinstance(env, EnvSpec) else EnvSpec(env)
+
+    def run(fn, policy, *a, **kw):
+        e = spec.arg()
+        try:
+            return fn(policy, e, *a, **kw)
+        finally:
+            if not isinstance(e, str):
+                e.close()
+
+    result = {"env": spec.id, "episodes": episodes, "eval_seed": episode_seed, "seed": seed}
+    if spec.kwargs:
+        result["env_kwargs"] = spec.kwargs
     if episodes:
-        result["teacher_reward"] = evaluate(teacher, env_id, n_episodes=episodes, seed=episode_seed)
-        result["forest_reward"] = evaluate(forest, env_id, n_episodes=episodes, seed=episode_seed)
+        result["teacher_reward"] = run(evaluate, teacher, n_episodes=episodes, seed=episode_seed)
+        result["forest_reward"] = run(evaluate, forest, n_episodes=episodes, seed=episode_seed)
     if holdout:
-        X, Q = collect_states(teacher, env_id, holdout, seed=holdout_seed)
+        X, Q = run(collect_states, teacher, holdout, seed=holdout_seed)
         result["holdout"] = holdout
         result["holdout_seed"] = holdout_seed
         result.update(fidelity(Q, forest.predict(X)))

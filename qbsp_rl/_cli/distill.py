@@ -4,8 +4,9 @@ from __future__ import annotations
 import time
 import warnings
 
-from ._common import (HelpFormatter, add_distill_args, add_teacher_arg, compare, comparison_table, distill_kwargs,
-                      format_table, resolve_teacher, selects_best, write_json)
+from ._common import (HelpFormatter, add_distill_args, add_env_args, add_teacher_arg, add_vec_normalize_arg, compare,
+                      comparison_table, distill_kwargs, format_table, resolve_env, resolve_teacher, selects_best,
+                      write_json)
 
 __all__ = ["add_parser", "run", "load_teacher", "format_table"]
 
@@ -30,8 +31,10 @@ def add_parser(subparsers) -> None:
                     "states (`qbsp-rl evaluate FOREST ENV --teacher ... --seed SEED` reproduces the comparison).",
         formatter_class=HelpFormatter,
     )
-    p.add_argument("env", metavar="ENV", help="gymnasium environment id, e.g. CartPole-v1")
+    p.add_argument("env", metavar="ENV", help="gymnasium environment id, e.g. CartPole-v1 (your own: see --env-module)")
     add_teacher_arg(p)
+    add_vec_normalize_arg(p)
+    add_env_args(p)
     p.add_argument("--out", metavar="FOREST", default=None, help="where to save the forest (default: ENV.qbsp)")
     p.add_argument("--logdir", default=None, help="TensorBoard log directory")
     p.add_argument("--json", metavar="PATH", default=None, help="also write the comparison as JSON")
@@ -45,13 +48,16 @@ def run(args) -> int:
     from ..online import distill
 
     torch.set_num_threads(1)
-    teacher = resolve_teacher(args.teacher, args.env)
+    env = resolve_env(args, args.env)
+    teacher = resolve_teacher(args.teacher, args.env, args.vec_normalize)
     t0 = time.perf_counter()
-    forest = distill(teacher, args.env, logger=args.logdir, **distill_kwargs(args))
+    # with --env-kwargs the envs are made here (a separate one for the evaluations, as an id would give)
+    eval_env = env.make() if env.kwargs else None
+    forest = distill(teacher, env.arg(), eval_env=eval_env, logger=args.logdir, **distill_kwargs(args))
     wall = time.perf_counter() - t0
     out = args.out or default_out(args.env)
     forest.save(out)
-    res = compare(teacher, forest, args.env, episodes=args.episodes, holdout=args.holdout, seed=args.seed)
+    res = compare(teacher, forest, env, episodes=args.episodes, holdout=args.holdout, seed=args.seed)
     res.update({"mode": args.mode, "n_transitions": args.n_transitions, "distill_seconds": wall, "forest": out,
                 "select_best": selects_best(args),
                 "forest_params": forest.get_params()})

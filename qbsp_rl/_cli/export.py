@@ -34,9 +34,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("text", "json", "dot", "png", "policy"), default="text")
     p.add_argument("--out", metavar="PATH", default=None, help="write here instead of stdout (required for png)")
     p.add_argument("--env", default=None, help="environment id whose feature and action names to print "
-                   "(CartPole-v1, MountainCar-v0, LunarLander-v3)")
-    p.add_argument("--feature-names", default=None, help="comma-separated feature names (overrides --env)")
-    p.add_argument("--action-names", default=None, help="comma-separated action names (overrides --env)")
+                   "(CartPole-v1, MountainCar-v0, LunarLander-v3); by default the names the forest file records")
+    p.add_argument("--feature-names", default=None, help="comma-separated feature names (overrides --env and the "
+                   "file's)")
+    p.add_argument("--action-names", default=None, help="comma-separated action names (overrides --env and the "
+                   "file's)")
     p.add_argument("--precision", type=int, default=4,
                    help="significant digits; 0 prints every number exactly (shortest round-trip repr)")
     p.add_argument("--dims", default="0,1", help="png: the two features on the axes, e.g. 2,3")
@@ -69,6 +71,7 @@ def _run(args) -> int:
             )
         fnames = fnames or list(export.KNOWN_FEATURE_NAMES[args.env])
         anames = anames or list(export.KNOWN_ACTION_NAMES[args.env])
+    fnames, anames = export._default_names(forest, fnames, anames)  # else the names the file records
     if args.precision < 0:
         raise ValueError(f"--precision must be >= 0. Got {args.precision} instead.")
     precision = None if args.precision == 0 else args.precision

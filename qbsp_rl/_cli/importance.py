@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 from .. import _defaults
-from ._common import HelpFormatter, UsageError, add_forest_arg, add_teacher_arg, load_forest, resolve_teacher
+from ._common import (HelpFormatter, UsageError, add_env_args, add_forest_arg, add_teacher_arg, add_vec_normalize_arg,
+                      load_forest, resolve_env, resolve_teacher)
 
 
 def add_parser(subparsers):
@@ -20,7 +21,10 @@ def add_parser(subparsers):
     )
     add_forest_arg(p)
     add_teacher_arg(p, required=True)
-    p.add_argument("--env", default=None, help="environment id (default: the --teacher id when it is one)")
+    add_vec_normalize_arg(p)
+    p.add_argument("--env", default=None, help="environment id (default: the one the forest file records, else the "
+                   "--teacher id when it is a bundled one)")
+    add_env_args(p)
     p.add_argument("--states", type=int, default=2000, help="number of teacher-visited states")
     p.add_argument("--seed", type=int, default=_defaults.SEED, help="seed of the episodes and the permutations")
     p.add_argument("--n-repeats", type=int, default=5, help="permutations per feature")
@@ -36,20 +40,29 @@ def run(args) -> int:
     import torch
 
     from .. import zoo
-    from ..export import KNOWN_FEATURE_NAMES
+    from ..export import KNOWN_FEATURE_NAMES, env_info_of
     from ..importance import feature_influence
     from ..rollout import collect_states
 
     torch.set_num_threads(1)
     if args.states < 2:
         raise UsageError(f"--states must be >= 2. Got {args.states} instead.")
-    env_id = args.env or (args.teacher if args.teacher in zoo.available() else None)
-    if env_id is None:
-        raise UsageError("--env is required when --teacher is not a bundled environment id.")
     forest = load_forest(args.forest)
-    teacher = resolve_teacher(args.teacher, env_id)
-    X, _ = collect_states(teacher, env_id, args.states, seed=args.seed)
-    names = KNOWN_FEATURE_NAMES.get(env_id)
+    info = env_info_of(forest)
+    env_id = args.env or info.env_id or (args.teacher if args.teacher in zoo.available() else None)
+    if env_id is None:
+        resolve_teacher(args.teacher, None, args.vec_normalize)  # a misspelled bundled id is reported as such
+        raise UsageError(f"--env is required: {args.forest} records no environment id and --teacher "
+                         f"{args.teacher!r} is not a bundled environment id.")
+    env = resolve_env(args, env_id)
+    teacher = resolve_teacher(args.teacher, env_id, args.vec_normalize)
+    e = env.arg()
+    try:
+        X, _ = collect_states(teacher, e, args.states, seed=args.seed)
+    finally:
+        if not isinstance(e, str):
+            e.close()
+    names = None if info.feature_names is not None else KNOWN_FEATURE_NAMES.get(env_id)
     if names is not None and len(names) != forest.n_features_in_:
         names = None
     res = feature_influence(forest, teacher, X, feature_names=names, n_repeats=args.n_repeats,

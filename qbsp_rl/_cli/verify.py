@@ -25,9 +25,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("forest", metavar="FOREST", help="a QBSPForest.save file or a FlatForest JSON file")
-    p.add_argument("--env", default="CartPole-v1",
+    p.add_argument("--env", default=None,
                    help=f"environment: {', '.join(_CARTPOLE_IDS)} for the horizon property; any bundled zoo "
-                   "teacher's environment with --robustness")
+                   "teacher's environment with --robustness (default: the one the forest file records, else "
+                   "CartPole-v1)")
     p.add_argument("--horizon", type=int, default=8, help="steps T (the property is checked at t = 0..T)")
     p.add_argument("--max-angle-deg", type=float, default=10.0, help="bound on |pole angle| in degrees")
     p.add_argument("--init-low", type=float, default=-0.05, help="lower bound of every start-state variable")
@@ -122,9 +123,11 @@ def _run(args) -> int:
 
     import numpy as np
 
-    from ..export import load_forest
+    from ..export import env_info_of, load_forest
     from ..verify import verify_cartpole
 
+    if args.env is None:
+        args.env = env_info_of(load_forest(args.forest)).env_id or "CartPole-v1"
     if args.robustness:
         return _run_robustness(args, load_forest(args.forest))
     if args.check:
@@ -136,7 +139,8 @@ def _run(args) -> int:
 
     if args.env not in _CARTPOLE_IDS:
         raise ValueError(f"--env {args.env!r} has no bundled linearisation; supported: {', '.join(_CARTPOLE_IDS)}. "
-                         "For other systems call qbsp_rl.verify.verify_linear from Python.")
+                         "For other systems call qbsp_rl.verify.verify_linear from Python (docs/own-dqn.md has a "
+                         "worked example).")
     forest = load_forest(args.forest)
     # The decimal the user typed, exactly (so -0.05 means -1/20, gymnasium's start box).
     lo, hi = Fraction(repr(args.init_low)), Fraction(repr(args.init_high))

@@ -12,6 +12,7 @@ from .. import _defaults
 from .._validation import ParameterValueError, check_bool, check_int, check_probability
 from ..online import MetricLogger, OnlineStep, default_forest, forest_hparams, hparams_text
 from ..rollout import evaluate
+from ..preflight import check_q_value_teacher, fill_env_info, preflight
 from ..teachers import SB3Teacher
 
 __all__ = ["QBSPDistillCallback"]
@@ -134,13 +135,16 @@ class QBSPDistillCallback(BaseCallback):
 
     # --------------------------------------------------------------------------------- SB3 hooks
     def _init_callback(self) -> None:
+        check_q_value_teacher(self.model, "QBSPDistillCallback")  # pre-flight, before anything is collected
         self.teacher = SB3Teacher(self.model)
+        env_info = preflight(self.teacher, self.training_env, "QBSPDistillCallback")
         if self.forest is None:
             seed = self.seed if self.seed is not None else getattr(self.model, "seed", None)
             self.forest = default_forest(self.teacher.n_actions, _defaults.SEED if seed is None else int(seed))
         elif int(getattr(self.forest, "n_actions", self.teacher.n_actions)) != self.teacher.n_actions:
             raise ValueError(
                 f"The forest has {self.forest.n_actions} actions but the model has {self.teacher.n_actions}.")
+        fill_env_info(self.forest, env_info)
         # learn() configures the model's logger before it initialises callbacks; a second learn() may bring
         # a new logger, while the history carries on
         logger = MetricLogger(self.logger, "QBSPDistillCallback")

@@ -13,6 +13,7 @@ from ... import _defaults
 from ..._validation import ParameterValueError, check_callable, check_int, check_key
 from ...buffer import TransitionBuffer
 from ...online import OnlineStep, default_forest
+from ...preflight import check_recorder_rows, check_recorder_spec
 from ...teachers import TorchRLTeacher, as_teacher
 from ._common import _rows
 
@@ -169,6 +170,7 @@ class QBSPRecorder(Transform):
         obs = td.get(self.observation_key, None)
         if obs is None:
             return
+        check_recorder_rows(self, td, obs)  # pre-flight: a flat, narrow observation, before anything is kept
         x = _rows(obs)
         n = x.shape[0]
         self.frames_seen += n
@@ -269,6 +271,7 @@ class QBSPRecorder(Transform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec):
+        check_recorder_spec(self, observation_spec)  # pre-flight, when attached to an env: before the first step
         if self.prediction_key is not None:
             obs = observation_spec[self.observation_key]
             observation_spec[self.prediction_key] = Unbounded(
