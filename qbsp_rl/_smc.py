@@ -24,6 +24,42 @@ _STORED_DTYPES = {"left": np.int32, "right": np.int32, "parent": np.int32, "pair
                   "tst": np.int64}
 
 
+def rank_breakpoints(base, amapw, trank):
+    """Each point's rank term Σ_a (trank_a - rank(Q̂)_a)² as a step function of the tree's output v, for a
+    tree with one output that feeds one action a (Q̂_a = base_a + w v, the other actions fixed): the value
+    t0 below every breakpoint, and m - 1 breakpoints c_b = (base_b - base_a) / w with the increments at them,
+    positioned in one sorted array of all breakpoints (docs/algorithm.md §3.6). ``None`` when the tree has
+    several outputs or feeds several actions (no tilt).
+    """
+    N, m = base.shape
+    if amapw.shape[0] != 1 or m < 2:
+        return None
+    nz = np.flatnonzero(amapw[0])
+    if nz.size != 1 or not amapw[0, nz[0]] > 0:
+        return None
+    a = int(nz[0])
+    wa = float(amapw[0, a])
+    others = [b for b in range(m) if b != a]
+    c = np.sort((base[:, others] - base[:, [a]]) / wa, axis=1)             # (N, B)
+    B = m - 1
+    # one v inside every segment: below all, between consecutive breakpoints, above all
+    span = 1.0 + np.abs(c).max(axis=1, keepdims=True)
+    reps = np.concatenate([c[:, :1] - span, 0.5 * (c[:, 1:] + c[:, :-1]), c[:, -1:] + span], axis=1)  # (N, m)
+    q = np.repeat(base[:, None, :], m, axis=1)                              # (N, segments, actions)
+    q[:, :, a] += wa * reps
+    gt = (q[:, :, None, :] > q[:, :, :, None]).sum(axis=3)
+    eq = (q[:, :, None, :] == q[:, :, :, None]).sum(axis=3) - 1
+    rank = 1.0 + gt + 0.5 * eq
+    term = ((trank[:, None, :] - rank) ** 2).sum(axis=2)                   # (N, segments)
+    t0 = np.ascontiguousarray(term[:, 0])
+    dlt = np.ascontiguousarray(np.diff(term, axis=1))                        # (N, B)
+    flat = c.reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    pos = np.empty(N * B, np.int64)
+    pos[order] = np.arange(N * B)
+    return t0, np.ascontiguousarray(pos.reshape(N, B)), np.ascontiguousarray(flat[order]), dlt
+
+
 class TreeData:
     """What every particle of one tree's SMC reads (shared, read-only), and its configuration.
 
@@ -32,16 +68,24 @@ class TreeData:
     """
 
     def __init__(self, X, Y, pairs, m0, tau2, sigma2, min_leaf, max_leaves, use_rank, base, amapw, trank,
-                 n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE):
+                 n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE, rank_tilt=0.0):
         N = X.shape[0]
+        base = np.ascontiguousarray(base, np.float64)
+        amapw = np.ascontiguousarray(amapw, np.float64)
+        trank = np.ascontiguousarray(trank, np.float64)
+        tilt = rank_breakpoints(base, amapw, trank) if (use_rank and rank_tilt > 0 and n_candidates > 0) else None
+        if tilt is None:
+            kappa, t0, pos, val, dlt = 0.0, np.zeros(N), np.zeros((N, 0), np.int64), np.zeros(0), np.zeros((N, 0))
+        else:
+            kappa = float(rank_tilt)
+            t0, pos, val, dlt = tilt
         self.m0 = np.asarray(m0, np.float64)
         tau2 = np.ascontiguousarray(tau2, np.float64)
         sigma2 = np.ascontiguousarray(sigma2, np.float64)
         lgn, qcoef = _gk.count_tables(N, tau2, sigma2)
         self.win = _lay.Window(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(Y, np.float64),
                                np.ascontiguousarray(pairs, np.int64), tau2, sigma2,
-                               np.ascontiguousarray(base, np.float64), np.ascontiguousarray(amapw, np.float64),
-                               np.ascontiguousarray(trank, np.float64), lgn, qcoef)
+                               base, amapw, trank, lgn, qcoef, kappa, t0, pos, val, dlt)
         self.cfg = _lay.Config(int(min_leaf), int(min_child), int(max_leaves), bool(use_rank), int(n_candidates),
                                int(subsample))
         self._const = None
@@ -76,7 +120,7 @@ class TreeData:
         sc = getattr(self._scratch, "sc", None)
         if sc is None or sc.absr.shape[0] < cap:
             sc = _lay.make_scratch(self.N, self.pairs.shape[0], self.mo, self.base.shape[1],
-                                   self.cfg.n_candidates, max(cap, 16))
+                                   self.cfg.n_candidates, max(cap, 16), self.win.rk_val.shape[0])
             self._scratch.sc = sc
         return sc
 

@@ -44,6 +44,9 @@ _WEIGHTING = "realised"
 # share of a ranked tree's particles given prior cuts (docs/algorithm.md §7.1: 0.5 raised CartPole agreement
 # on teacher states from 0.55 to 0.70 at an RMSE of 0.90x CART instead of 0.72x); not the default
 _PRIOR_SHARE = 0.0
+# weight of the rank loss in the posterior proposal's interval scores, in units of the selection's
+# η / m (docs/algorithm.md §3.6); 0 = likelihood-only cuts
+_RANK_TILT = 1.0
 _BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
 _SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
@@ -468,7 +471,8 @@ class QBSPForest:
                         min_leaf=int(self.min_leaf_samples), max_leaves=int(max_leaves), use_rank=use_rank,
                         base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
                         n_candidates=int(self.n_candidates) if self.proposal == "posterior" else 0,
-                        min_child=int(self.min_child_samples))
+                        min_child=int(self.min_child_samples),
+                        rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0)
                     winner = _smc.ordered_smc(
                         data, s.tree, budget=budget, bounds=bounds, n_particles=self.n_particles,
                         n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,

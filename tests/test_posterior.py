@@ -231,3 +231,126 @@ def test_per_node_prior_cuts_keep_the_leaf_count_identity(dense_square, budget):
     expected = 1 + 4 * budget + np.pi * budget**2
     se = counts.std(ddof=1) / np.sqrt(counts.size)
     assert abs(counts.mean() - expected) < 4 * se + 0.02 * expected, (counts.mean(), expected, se)
+
+
+# ---------------------------------------------------------------------------------- ranking tilt (§3.6)
+def _ranked(X, y, base, trank, action, *, kappa, K=2, tau2=0.5, sigma2=0.2):
+    N, m = base.shape
+    amapw = np.zeros((1, m))
+    amapw[0, action] = 1.0
+    return _smc.TreeData(X=np.ascontiguousarray(X), Y=np.ascontiguousarray(y.reshape(N, 1)),
+                         pairs=np.array([(i, j) for i in range(X.shape[1]) for j in range(i + 1, X.shape[1])],
+                                        np.int64),
+                         m0=np.zeros(1), tau2=np.array([tau2]), sigma2=np.array([sigma2]), min_leaf=2,
+                         max_leaves=10_000, use_rank=True, base=base, amapw=amapw, trank=trank, n_candidates=K,
+                         rank_tilt=kappa)
+
+
+def _teacher_ranks(Q):
+    gt = (Q[:, None, :] > Q[:, :, None]).sum(axis=2)
+    eq = (Q[:, None, :] == Q[:, :, None]).sum(axis=2) - 1
+    return (1.0 + gt + 0.5 * eq).astype(np.float64)
+
+
+def _rank_term(i, v, base, action, trank):
+    pred = np.array([[v]])
+    amapw = np.zeros((1, base.shape[1]))
+    amapw[0, action] = 1.0
+    m = base.shape[1]
+    return gk.point_rank_term(0, pred, base[i:i + 1], amapw, trank[i:i + 1], np.empty(m), np.empty(m))
+
+
+@pytest.mark.parametrize("m", [2, 3, 4])
+def test_rank_breakpoints_reproduce_every_point_rank_term(m):
+    """The step function (t0, breakpoints, increments) equals point_rank_term at any value of the tree."""
+    rng = np.random.default_rng(m)
+    N = 60
+    base = rng.normal(size=(N, m))
+    base[:5] = 0.0  # ties among the other actions
+    trank = _teacher_ranks(rng.normal(size=(N, m)))
+    for action in range(m):
+        amapw = np.zeros((1, m))
+        amapw[0, action] = 1.0
+        t0, pos, val, dlt = _smc.rank_breakpoints(base, amapw, trank)
+        assert np.all(np.diff(val) >= 0) and sorted(pos.ravel().tolist()) == list(range(N * (m - 1)))
+        for v in rng.normal(scale=2.0, size=25):
+            for i in range(N):
+                step = t0[i] + dlt[i][val[pos[i]] < v].sum()
+                if np.any(val[pos[i]] == v):
+                    continue
+                assert step == _rank_term(i, v, base, action, trank)
+
+
+def test_rank_breakpoints_are_off_for_trees_feeding_several_actions():
+    base = np.zeros((4, 3))
+    trank = np.ones((4, 3))
+    assert _smc.rank_breakpoints(base, np.ones((1, 3)), trank) is None
+    assert _smc.rank_breakpoints(base, np.eye(3), trank) is None
+
+
+@pytest.mark.parametrize("m", [2, 4])
+def test_tilted_interval_scores_equal_brute_force(m):
+    """With the tilt, log w_j = log ρ_j - κ (R(L_j) + R(R_j) - R(parent)), R the summed rank terms with
+    each child at its posterior mean — checked interval by interval on a small leaf; the Fenwick trees are
+    left empty."""
+    rng = np.random.default_rng(10 + m)
+    N = 40
+    X = rng.uniform(size=(N, 2))
+    Q = rng.normal(size=(N, m)) + 2.0 * X[:, [0]] * np.arange(m)
+    action = 1
+    y = Q[:, action] - Q.mean()
+    base = Q.copy()
+    base[:, action] = 0.0
+    trank = _teacher_ranks(Q)
+    kappa = 0.7
+    data = _ranked(X, y, base, trank, action, kappa=kappa)
+    flat = _ranked(X, y, base, trank, action, kappa=0.0)
+    sc = data.scratch(16)
+    perm = np.arange(N, dtype=np.int64)
+    S = np.array([y.sum()])
+    g_par = gk.leaf_g(N, S, data.win.lgn, data.win.qcoef)
+    c, s = np.cos(0.4), np.sin(0.4)
+    lz = gk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc)
+    lw = sc.lw[:N].copy()
+    order = sc.order[:N].copy()
+    assert np.all(sc.fen_l == 0.0) and np.all(sc.fen_a == 0.0)
+    sc0 = flat.scratch(16)
+    gk.direction_logz(flat.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc0)
+    tau2, sigma2 = data.tau2[0], data.sigma2[0]
+
+    def rank_of(idx):
+        v = gk.post_mean(len(idx), y[idx].sum(), tau2, sigma2)
+        return sum(_rank_term(i, v, base, action, trank) for i in idx)
+
+    r_par = rank_of(order)
+    for j in range(1, N):
+        if not np.isfinite(sc0.lw[j]):
+            assert lw[j] == -np.inf
+            continue
+        want = sc0.lw[j] - kappa * (rank_of(order[:j]) + rank_of(order[j:]) - r_par)
+        assert lw[j] == pytest.approx(want, rel=1e-9, abs=1e-9)
+    assert np.isfinite(lz)
+
+
+def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
+    """A target whose variance sits in a few large values and whose sign (the action) flips elsewhere: the
+    likelihood-driven cuts follow the large values, the tilted ones also find the sign change."""
+    from qbsp_rl import QBSPForest
+    import qbsp_rl.forest as fm
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, size=(3000, 2))
+    adv = 0.05 * np.sign(X[:, 1] - 0.3 * X[:, 0]) + 8.0 * (X[:, 0] > 0.9) * X[:, 0]
+    Q = np.stack([adv, -adv], axis=1)
+    agree = {}
+    for tilt in (0.0, 1.0):
+        old = fm._RANK_TILT
+        fm._RANK_TILT = tilt
+        try:
+            f = QBSPForest(2, max_leaves=8, n_particles=2, n_stages=4, window=3000, seed=0)
+            for i in range(0, 3000, 500):
+                f.partial_fit(X[i:i + 500], Q[i:i + 500])
+        finally:
+            fm._RANK_TILT = old
+        agree[tilt] = np.mean(f.act(X) == Q.argmax(1))
+    assert agree[1.0] > 0.85 and agree[1.0] > agree[0.0] + 0.2  # measured 0.898 against 0.534

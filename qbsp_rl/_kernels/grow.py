@@ -209,6 +209,27 @@ def init_root(w, cfg, p, sc):
 
 
 # ---------------------------------------------------------------------------------- posterior proposal
+@njit(cache=True, nogil=True, inline="always")
+def fenwick_add(tree, pos, delta):
+    """Add ``delta`` at 0-based position ``pos`` of a Fenwick (binary indexed) tree."""
+    i = pos + 1
+    n = tree.shape[0]
+    while i < n:
+        tree[i] += delta
+        i += i & (-i)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def fenwick_below(tree, vals, v):
+    """Sum of the entries whose breakpoint (sorted ``vals``) is < v."""
+    i = np.searchsorted(vals, v)
+    t = 0.0
+    while i > 0:
+        t += tree[i]
+        i -= i & (-i)
+    return t
+
+
 @njit(cache=True, nogil=True)
 def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     """log Z(p, θ) = log E_u[ρ | p, θ] for the points perm[a:b] (docs/algorithm.md §3.2).
@@ -238,21 +259,54 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     for o in range(mo):
         sc.SL[o] = 0.0
     lo = max(min_child, 1)
+    tilt = w.rk_kappa > 0.0
+    nb = w.rk_pos.shape[1]
+    t0_all = 0.0
+    t0_left = 0.0
+    r_parent = 0.0
+    if tilt:
+        # the leaf's rank terms as step functions of its value: all of them in fen_a, the left child's
+        # (growing with j) in fen_l; a child's rank loss is t0 + (sum of increments below its value)
+        for i in range(n):
+            q = sc.order[i]
+            t0_all += w.rk_t0[q]
+            for k in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, k], w.rk_dlt[q, k])
+        v_par = post_mean(n, S_row[0], w.tau2[0], w.sigma2[0])
+        r_parent = t0_all + fenwick_below(sc.fen_a, w.rk_val, v_par)
     # first pass: log ρ_j of every admissible interval and their maximum; second: Σ gap_j e^(log ρ_j - max)
     best = -np.inf
     for j in range(1, n):
         q = sc.order[j - 1]
         for o in range(mo):
             sc.SL[o] += w.Y[q, o]
+        if tilt:
+            t0_left += w.rk_t0[q]
+            for k in range(nb):
+                fenwick_add(sc.fen_l, w.rk_pos[q, k], w.rk_dlt[q, k])
         if sc.zs[j] <= sc.zs[j - 1] or j < lo or n - j < lo:
             sc.lw[j] = -np.inf
             continue
         for o in range(mo):
             sc.SR[o] = S_row[o] - sc.SL[o]
         lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(n - j, sc.SR, w.lgn, w.qcoef) - g_parent
+        if tilt:
+            v_l = post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0])
+            v_r = post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0])
+            r_l = t0_left + fenwick_below(sc.fen_l, w.rk_val, v_l)
+            r_r = (t0_all - t0_left) + fenwick_below(sc.fen_a, w.rk_val, v_r) - fenwick_below(sc.fen_l, w.rk_val, v_r)
+            lr -= w.rk_kappa * (r_l + r_r - r_parent)
         sc.lw[j] = lr
         if lr > best:
             best = lr
+    if tilt:
+        # undo (the increments are multiples of 1/4: exact in floating point)
+        for i in range(n):
+            q = sc.order[i]
+            for k in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, k], -w.rk_dlt[q, k])
+                if i < n - 1:
+                    fenwick_add(sc.fen_l, w.rk_pos[q, k], -w.rk_dlt[q, k])
     if best == -np.inf:
         return -np.inf
     acc = 0.0

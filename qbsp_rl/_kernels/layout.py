@@ -9,7 +9,12 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     tau2, sigma2 (mo,) prior and noise variances; base (N, m) the other trees' contribution to Q̂ plus
     this tree's prior mean mapped to actions; amapw (mo, m) the weighted map from this tree's outputs to
     actions; trank (N, m) the teacher's action ranks; lgn, qcoef (N + 1, mo) the per-count constants of
-    the leaf marginal likelihood (:func:`qbsp_rl._kernels.grow.count_tables`).
+    the leaf marginal likelihood (:func:`qbsp_rl._kernels.grow.count_tables`);
+    the ranking tilt of the posterior proposal (docs/algorithm.md §3.6): rk_kappa (float, 0 = off), the
+    weight κ of the rank loss in the interval scores; each point's rank term as a step function of this
+    tree's (single) output v: rk_t0 (N,) its value below every breakpoint, rk_pos (N, B) the global
+    positions of its B = m - 1 breakpoints in rk_val (N B,) (all breakpoints, sorted), rk_dlt (N, B) the
+    increments at them.
 ``Config``  — scalars: min_leaf (leaves with fewer points are never cut), min_child (the posterior
     proposal gives zero likelihood to cuts leaving a child with fewer points), max_leaves, use_rank,
     n_candidates (K: 0 = the paper's prior proposal, K >= 1 = the posterior proposal with K candidate
@@ -32,14 +37,15 @@ import numpy as np
 
 from .sort import radix_scratch
 
-Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "amapw", "trank", "lgn", "qcoef"])
+Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "amapw", "trank", "lgn", "qcoef",
+                               "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt"])
 Config = namedtuple("Config", ["min_leaf", "min_child", "max_leaves", "use_rank", "n_candidates", "subsample"])
 Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S",
                                    "logm", "pe", "rate", "zhat", "cand_p", "cand_c", "cand_s",
                                    "perm", "pred", "rterm", "st", "ist"])
 Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", "order", "idx", "lw", "SL", "SR",
                                  "cand_p", "cand_c", "cand_s", "cand_lz", "cand_w", "qbuf", "rbuf", "pair_w",
-                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS"])
+                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_l", "fen_a"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
 NODE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S", "logm", "pe", "rate", "zhat",
@@ -59,7 +65,7 @@ def empty_particle(cap: int, N: int, P: int, mo: int) -> Particle:
 SUBSAMPLE = 256  # points on which the posterior proposal scores candidate directions (docs/algorithm.md §3.2)
 
 
-def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int) -> Scratch:
+def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: int = 0) -> Scratch:
     K = max(int(K), 1) * P + 1
     rk1, rk2, ri2, rhist = radix_scratch(N)
     return Scratch(
@@ -68,4 +74,4 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int) -> Scratch:
         SL=np.empty(mo), SR=np.empty(mo), cand_p=np.empty(K, np.int64), cand_c=np.empty(K), cand_s=np.empty(K),
         cand_lz=np.empty(K), cand_w=np.empty(K), qbuf=np.empty(m), rbuf=np.empty(m), pair_w=np.empty(P),
         absr=np.empty(cap), rk1=rk1, rk2=rk2, ri2=ri2, rhist=rhist, sub=np.empty(SUBSAMPLE, np.int64),
-        SS=np.empty(mo))
+        SS=np.empty(mo), fen_l=np.zeros(n_breaks + 1), fen_a=np.zeros(n_breaks + 1))
