@@ -61,7 +61,7 @@ from .rollout import Runner, collect_states, epsilon_greedy, evaluate, greedy
 from .preflight import fill_env_info, preflight
 from .teachers import as_teacher
 
-__all__ = ["OnlineStep", "MetricLogger", "distill", "hparams_text"]
+__all__ = ["OnlineStep", "MetricLogger", "TeacherFaultWarning", "distill", "hparams_text"]
 
 _MODES = ("dagger", "teacher")
 
@@ -190,6 +190,24 @@ def default_forest(n_actions: int, seed: int, params: dict | None = None):
 
 
 # ---------------------------------------------------------------------------------------- the one step
+class TeacherFaultWarning(RuntimeWarning):
+    """A batch was rejected because the teacher raised or returned unusable Q-values; the run goes on."""
+
+
+def teacher_fault(q_values, n_rows: int, n_actions: int | None) -> str | None:
+    """Why ``q_values`` cannot be learnt from (not ``(n_rows, n_actions)``, not finite), or ``None`` if it can."""
+    Q = np.asarray(q_values)
+    if Q.ndim != 2 or Q.shape[0] != n_rows or (n_actions is not None and Q.shape[1] != n_actions):
+        want = f"({n_rows}, {n_actions if n_actions is not None else 'n_actions'})"
+        return f"Q-values of shape {Q.shape}, expected {want}"
+    if not np.issubdtype(Q.dtype, np.number):
+        return f"Q-values of dtype {Q.dtype}, expected numbers"
+    bad = ~np.isfinite(Q.astype(np.float64, copy=False))
+    if bad.any():
+        return f"non-finite Q-values (NaN or inf) in {int(bad.any(axis=1).sum())} of {n_rows} rows"
+    return None
+
+
 class OnlineStep:
     """Score a labelled batch, learn it, and log the same metrics under the same names everywhere.
 
@@ -203,12 +221,18 @@ class OnlineStep:
     owner : str, default="OnlineStep"
         Named in error messages.
 
+    max_rejects : int, default=3
+        :meth:`label_and_learn` rejects a batch whose teacher fails, and raises once this many batches in a
+        row were rejected (a teacher that always fails is a bug, not a fault).
+
     Attributes
     ----------
     history : list of dict
         ``{"step": int, **metrics}`` for every batch learned, exactly the values that were logged.
     n_fits, n_learned : int
         Batches and rows learned so far.
+    rejected : list of dict
+        ``{"step", "rows", "reason"}`` for every batch :meth:`label_and_learn` rejected.
 
     Examples
     --------
@@ -224,9 +248,14 @@ class OnlineStep:
     ([20, 40], 40)
     """
 
-    def __init__(self, forest=None, *, logger=None, prefix: str = "distill", owner: str = "OnlineStep"):
+    def __init__(self, forest=None, *, logger=None, prefix: str = "distill", owner: str = "OnlineStep",
+                 max_rejects: int = 3):
         if not isinstance(prefix, str) or not prefix:
             raise TypeError(param_message("prefix", owner, "a non-empty str", prefix))
+        self.max_rejects = check_int(max_rejects, "max_rejects", owner, low=1)
+        self.owner = owner
+        self.rejected: list[dict] = []
+        self._rejects_in_a_row = 0
         self.forest = forest
         self.logger = logger if isinstance(logger, MetricLogger) else MetricLogger(logger, owner)
         self.prefix = prefix
@@ -269,6 +298,61 @@ class OnlineStep:
         self.history.append({"step": int(step), **metrics})
         self.logger.scalars({self.tag(k): v for k, v in metrics.items()}, step)
         return metrics
+
+    def label_and_learn(self, label, states, *, step: int, extra: dict | None = None, after=None) -> dict | None:
+        """Label ``states`` with ``label(states)`` (the teacher's Q-values), then learn them as :meth:`__call__`.
+
+        A teacher fault does not stop the run: if ``label`` raises an ``Exception`` or returns Q-values that
+        are not finite or not of shape ``(n, n_actions)``, the batch is rejected with a
+        :class:`TeacherFaultWarning` that says why, nothing is learnt from it (the forest is exactly as it
+        was), it is recorded in :attr:`rejected` and ``<prefix>/rejected_batches`` is logged. After
+        ``max_rejects`` rejections in a row the fault is raised as a ``RuntimeError``. ``KeyboardInterrupt``
+        is never caught. Returns the batch's metrics, or ``None`` if it was rejected.
+
+        Examples
+        --------
+        >>> import warnings
+        >>> import numpy as np
+        >>> from qbsp_rl import QBSPForest
+        >>> step = OnlineStep(QBSPForest(2, max_leaves=4, n_particles=2, n_stages=2, seed=0))
+        >>> X = np.random.default_rng(0).random((20, 3))
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     out = step.label_and_learn(lambda s: np.full((len(s), 2), np.nan), X, step=20)
+        >>> out is None, step.n_fits, caught[0].category.__name__
+        (True, 0, 'TeacherFaultWarning')
+        """
+        X = np.asarray(states, dtype=np.float64)
+        n_actions = getattr(self.forest, "n_actions", None)
+        try:
+            Q = label(X)
+            reason = teacher_fault(Q, X.shape[0], n_actions)
+            error = None
+        except Exception as exc:  # the teacher's own failure; KeyboardInterrupt is not an Exception
+            reason, error = f"the teacher raised {type(exc).__name__}: {exc}", exc
+        if reason is None:
+            self._rejects_in_a_row = 0
+            return self(X, Q, step=step, extra=extra, after=after)
+        self.reject(X.shape[0], reason, step=step, error=error, stacklevel=4)
+        return None
+
+    def reject(self, rows: int, reason: str, *, step: int, error: BaseException | None = None,
+               stacklevel: int = 3) -> None:
+        """Record a batch rejected for a teacher fault: warn, log, or raise after ``max_rejects`` in a row."""
+        self._rejects_in_a_row += 1
+        self.rejected.append({"step": int(step), "rows": int(rows), "reason": reason})
+        self.logger.scalars({self.tag("rejected_batches"): len(self.rejected)}, step)
+        if self._rejects_in_a_row >= self.max_rejects:
+            raise RuntimeError(
+                f"{self.owner}: {self._rejects_in_a_row} batches in a row were rejected, last because of {reason}. "
+                "The teacher looks permanently broken; the forest holds what was learnt before.") from error
+        warnings.warn(f"{self.owner}: batch of {rows} states at step {step} rejected ({reason}); nothing was "
+                      "learnt from it, the forest is unchanged and the run goes on.", TeacherFaultWarning,
+                      stacklevel=stacklevel)
+
+    def accept(self) -> None:
+        """A batch was labelled fine: the count of rejections in a row starts again."""
+        self._rejects_in_a_row = 0
 
     def close(self) -> None:
         self.logger.close()
@@ -327,7 +411,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
             eval_episodes: int = _defaults.DISTILL["eval_episodes"], eval_env=None,
             holdout: int = _defaults.DISTILL["holdout"], select_best: bool | None = None, logger=None,
             progress: bool = True, seed: int = _defaults.SEED, callback=None, n_actions: int | None = None,
-            forest_params: dict | None = None):
+            forest_params: dict | None = None, save_path=None):
     """Distill a teacher's Q-function into a forest, online (the paper's Fig. 1 loop, with a DAgger option).
 
     The env is played, every visited state is labelled with the teacher's full Q-vector, and every
@@ -386,6 +470,9 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
         For teachers that carry no action space.
     forest_params : dict, optional
         Constructor overrides for the new forest (e.g. ``{"max_leaves": 16}``). Not allowed with ``forest``.
+    save_path : str or os.PathLike, optional
+        Save the returned forest here when the run ends, also when it ends by Ctrl-C. The write is atomic:
+        an interrupted save leaves the file that was there before.
 
     Returns
     -------
@@ -397,7 +484,11 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     Ctrl-C stops the loop and returns what the run would have returned so far: the best evaluated forest
     with ``select_best`` (if one was evaluated), else the last forest whose ``partial_fit`` completed
     (``partial_fit`` is transactional, so an interrupted fit leaves the forest as it was). A warning says
-    which one you got.
+    which one you got, and ``save_path`` receives it.
+
+    A teacher that raises or returns non-finite Q-values for a batch does not end the run: that batch is
+    rejected with a :class:`TeacherFaultWarning` and the forest is unchanged
+    (:meth:`OnlineStep.label_and_learn`); three rejections in a row raise ``RuntimeError``.
 
     Examples
     --------
@@ -431,6 +522,8 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
         raise ParameterTypeError(param_message("forest_params", owner, "a dict or None", forest_params))
     if forest is not None and forest_params:
         raise ParameterValueError("distill got both a forest and forest_params; set the parameters on the forest instead.")
+    if save_path is not None and not isinstance(save_path, (str, os.PathLike)):
+        raise ParameterTypeError(param_message("save_path", owner, "a path (str or os.PathLike) or None", save_path))
 
     env_ss, act_ss, forest_ss, eval_ss, hold_ss = np.random.SeedSequence(seed).spawn(5)
     rng = np.random.default_rng(act_ss)
@@ -472,8 +565,10 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
                     extra["episode_reward"] = float(np.mean(runner.finished))
                     runner.finished.clear()
                 due = evaluation.due(collected, n_transitions)
-                metrics = step(X, teacher.q_values(X), step=collected, extra=extra,
-                               after=(lambda f: evaluation(f, collected)) if due else None)
+                metrics = step.label_and_learn(teacher.q_values, X, step=collected, extra=extra,
+                                               after=(lambda f: evaluation(f, collected)) if due else None)
+                if metrics is None:  # the teacher failed on this batch: rejected, nothing learnt
+                    continue
                 bar.set_postfix({k: round(v, 3) for k, v in metrics.items() if k in ("agreement", "n_leaves", "reward")})
                 if callback is not None and callback({"transitions": collected, "batch": step.n_fits,
                                                       "forest": forest, "metrics": metrics}) is False:
@@ -490,7 +585,10 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     finally:
         bar.close()
         step.close()
-    return evaluation.best if evaluation.best is not None else forest
+    result = evaluation.best if evaluation.best is not None else forest
+    if save_path is not None and step.n_fits:
+        result.save(save_path)
+    return result
 
 
 def _acting_policy(teacher, forest, beta: float, epsilon: float, rng: np.random.Generator):

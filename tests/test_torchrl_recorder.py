@@ -15,6 +15,7 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 from torchrl.modules import MLP, QValueActor  # noqa: E402
 
 from qbsp_rl import QBSPForest  # noqa: E402
+from qbsp_rl.online import TeacherFaultWarning  # noqa: E402
 from qbsp_rl.teachers import Teacher, as_teacher  # noqa: E402
 from qbsp_rl.wrappers import QBSPActor, QBSPRecorder  # noqa: E402
 from qbsp_rl.wrappers.torchrl import TorchRLTeacher  # noqa: E402
@@ -193,9 +194,9 @@ def test_recorder_rejects_bad_input_and_misplacement():
     rec = QBSPRecorder(QBSPForest(2, seed=0, **TINY), batch_size=10)
     bad = TensorDict(observation=torch.ones(4, 3), action_value=torch.tensor([[1.0, float("nan")]] * 4),
                      batch_size=[4])
-    with pytest.raises(ValueError, match="non-finite Q-values"):
+    with pytest.warns(TeacherFaultWarning, match="non-finite Q-values"):  # a teacher fault: rejected, run goes on
         rec(bad)
-    assert rec.n_pending == 0
+    assert rec.n_pending == 0 and rec.n_rejected == 4
     with pytest.raises(ValueError, match="Expected Q-vectors of 2 actions. Got 3"):
         rec(TensorDict(observation=torch.ones(4, 3), action_value=torch.ones(4, 3), batch_size=[4]))
     assert rec.n_pending == 0 and rec.forest.n_actions == 2

@@ -1,6 +1,11 @@
 """Distill while (or after) a Stable-Baselines3 DQN trains: :class:`QBSPDistillCallback`."""
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import warnings
+
 import numpy as np
 
 try:
@@ -9,7 +14,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
     raise ImportError('QBSPDistillCallback needs Stable-Baselines3: pip install "qbsp-rl[sb3]"') from exc
 
 from .. import _defaults
-from .._validation import ParameterValueError, check_bool, check_int, check_probability
+from .._validation import ParameterTypeError, ParameterValueError, check_bool, check_int, check_probability, param_message
 from ..online import MetricLogger, OnlineStep, default_forest, forest_hparams, hparams_text
 from ..rollout import evaluate
 from ..preflight import check_q_value_teacher, fill_env_info, preflight
@@ -50,6 +55,8 @@ class QBSPDistillCallback(BaseCallback):
         warm-up) and its ``VecNormalize`` statistics stay fixed. Everything is restored afterwards.
     epsilon : float, optional
         Exploration while ``freeze_teacher``; defaults to the model's ``exploration_final_eps``.
+    save_path : str or os.PathLike, optional
+        Save the forest here (atomically) when training ends, also when it ends by Ctrl-C.
     verbose : int, default=0
 
     Attributes
@@ -75,6 +82,13 @@ class QBSPDistillCallback(BaseCallback):
     It is an ordinary ``BaseCallback``: pass it in a list or a ``CallbackList`` next to an
     ``EvalCallback`` (which evaluates the DQN; this callback evaluates the forest).
 
+    Ctrl-C during ``learn`` (in the main thread) stops training cleanly instead of raising: the first
+    SIGINT is caught, ``learn`` returns after the current step, :attr:`forest` is the last forest whose fit
+    completed (the states still waiting for a fit are dropped) and it is saved to ``save_path``; a second
+    Ctrl-C interrupts at once. :attr:`interrupted` tells. A batch whose labelling fails (the network raises
+    or returns non-finite Q-values) is rejected with a :class:`~qbsp_rl.online.TeacherFaultWarning` and
+    training goes on (:meth:`qbsp_rl.online.OnlineStep.label_and_learn`).
+
     Examples
     --------
     During training:
@@ -93,9 +107,14 @@ class QBSPDistillCallback(BaseCallback):
     def __init__(self, forest=None, *, batch_size: int = _defaults.BATCH_SIZE, eval_env=None,
                  eval_every: int | None = None, eval_episodes: int = _defaults.DISTILL["eval_episodes"],
                  eval_seed: int = _defaults.SEED, freeze_teacher: bool = False, epsilon: float | None = None,
-                 seed: int | None = None, verbose: int = 0):
+                 seed: int | None = None, save_path=None, verbose: int = 0):
         super().__init__(verbose)
         owner = "QBSPDistillCallback"
+        if save_path is not None and not isinstance(save_path, (str, os.PathLike)):
+            raise ParameterTypeError(param_message("save_path", owner, "a path (str or os.PathLike) or None", save_path))
+        self.save_path = save_path
+        self.interrupted = False
+        self._prev_sigint = None
         self.batch_size = check_int(batch_size, "batch_size", owner, low=1)
         self.eval_episodes = check_int(eval_episodes, "eval_episodes", owner, low=1)
         self.eval_seed = check_int(eval_seed, "eval_seed", owner, low=0)
@@ -170,6 +189,9 @@ class QBSPDistillCallback(BaseCallback):
             m.exploration_rate = eps
             if vn is not None:
                 vn.training = False
+        self.interrupted = False
+        if threading.current_thread() is threading.main_thread():
+            self._prev_sigint = signal.signal(signal.SIGINT, self._on_sigint)
         self._step.logger.text("hparams", hparams_text({
             "teacher": repr(self.teacher), "batch_size": self.batch_size, "eval_every": self.eval_every,
             "eval_episodes": self.eval_episodes, "freeze_teacher": self.freeze_teacher, "epsilon": self.epsilon,
@@ -184,16 +206,39 @@ class QBSPDistillCallback(BaseCallback):
         obs = np.asarray(obs)
         return np.array(obs, dtype=np.float64).reshape(obs.shape[0], -1)
 
+    def _on_sigint(self, signum, frame) -> None:
+        # the first Ctrl-C asks learn() to stop after this step; a second one interrupts at once
+        self.interrupted = True
+        self._restore_sigint()
+
+    def _restore_sigint(self) -> None:
+        if self._prev_sigint is not None:
+            signal.signal(signal.SIGINT, self._prev_sigint)
+            self._prev_sigint = None
+
     def _on_step(self) -> bool:
+        if self.interrupted:
+            return False
         x = self._raw_obs()
         self._pending.append(x)
         self._n_pending += x.shape[0]
         if self._n_pending >= self.batch_size:
-            self._fit()
-        return True
+            try:
+                self._fit()
+            except KeyboardInterrupt:  # no handler (not the main thread) or a second Ctrl-C mid-fit
+                self.interrupted = True  # partial_fit is transactional: the forest is the last good one
+        return not self.interrupted
 
     def _on_training_end(self) -> None:
-        if self._n_pending:
+        self._restore_sigint()
+        if self.interrupted:
+            dropped, self._n_pending = self._n_pending, 0
+            self._pending.clear()
+            warnings.warn(f"QBSPDistillCallback interrupted at {self.num_timesteps} timesteps; the forest is the last "
+                          f"one whose fit completed ({self.n_fits} fits), {dropped} unlearnt states dropped"
+                          + (f", saved to {os.fspath(self.save_path)}." if self.save_path and self.n_fits else "."),
+                          RuntimeWarning, stacklevel=2)
+        elif self._n_pending:
             self._fit()
         if self._saved is not None:
             m, s = self.model, self._saved
@@ -207,16 +252,22 @@ class QBSPDistillCallback(BaseCallback):
                 vn.training = s["vn_training"]
             self._saved = None
         self.logger.dump(self.num_timesteps)
+        if self.save_path is not None and self.n_fits:
+            self.forest.save(self.save_path)
 
     # --------------------------------------------------------------------------------- the work
     def _fit(self) -> None:
         X = np.concatenate(self._pending)
-        Q = self.teacher.q_values(X)  # the current network and statistics: no stale (x, Q) pairs
         due = self.eval_every is not None and (
             self.num_timesteps // self.eval_every > self._last_eval // self.eval_every)
-        metrics = self._step(X, Q, step=self.num_timesteps, after=self._evaluate if due else None)
+        # labelled with the current network and statistics: no stale (x, Q) pairs; a failing network
+        # rejects the batch (warning) and training goes on
+        metrics = self._step.label_and_learn(self.teacher.q_values, X, step=self.num_timesteps,
+                                             after=self._evaluate if due else None)
         self._pending.clear()
         self._n_pending = 0
+        if metrics is None:
+            return
         self.n_distilled += X.shape[0]
         if self.verbose:
             shown = ", ".join(f"{k}={v:.3g}" for k, v in metrics.items())

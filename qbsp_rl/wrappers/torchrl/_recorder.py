@@ -12,7 +12,7 @@ from torchrl.envs import Transform
 from ... import _defaults
 from ..._validation import ParameterValueError, check_callable, check_int, check_key
 from ...buffer import TransitionBuffer
-from ...online import OnlineStep, default_forest
+from ...online import OnlineStep, default_forest, teacher_fault
 from ...preflight import check_recorder_rows, check_recorder_spec
 from ...teachers import TorchRLTeacher, as_teacher
 from ._common import _rows
@@ -40,7 +40,10 @@ class QBSPRecorder(Transform):
 
     Rows without teacher output are skipped, not learnt: a tensordict without ``action_value`` (a random
     policy, a reset) and all-zero ``action_value`` rows, which is what collector batches hold during
-    ``init_random_frames``. With ``teacher=`` the recorder labels observations itself instead, so it can
+    ``init_random_frames``. A teacher fault does not stop the run: when the data's ``action_value`` holds
+    NaN or inf, or ``teacher=`` raises or returns non-finite Q-values, the rows of that call are rejected
+    with a :class:`~qbsp_rl.online.TeacherFaultWarning` (counted in :attr:`n_rejected`; three faulty calls
+    in a row raise ``RuntimeError``) and the forest is unchanged. With ``teacher=`` the recorder labels observations itself instead, so it can
     distil from rollouts of any policy (DAgger-style, e.g. with a :class:`QBSPActor` acting).
 
     Parameters
@@ -77,7 +80,7 @@ class QBSPRecorder(Transform):
     history : list of dict
         One entry per fit: ``step`` (frames seen), ``rows``, ``mae``, ``rmse``, ``agreement`` (absent for the
         first fit), ``n_leaves`` (mean per action), ``n_leaves_max``, ``n_leaves_total``, ``fit_seconds``.
-    frames_seen, n_recorded, n_skipped, n_fits : int
+    frames_seen, n_recorded, n_skipped, n_rejected, n_fits : int
 
     Examples
     --------
@@ -107,8 +110,6 @@ class QBSPRecorder(Transform):
         if isinstance(teacher, TensorDictModuleBase):
             teacher = TorchRLTeacher(teacher, n_actions=n_actions, observation_key=self.observation_key)
         elif teacher is not None:
-            from ..teachers import as_teacher
-
             teacher = as_teacher(teacher, n_actions)
         check_callable(on_fit, "on_fit", owner, allow_none=True)
         known = {}
@@ -128,7 +129,7 @@ class QBSPRecorder(Transform):
         self.on_fit = on_fit
         self._online = OnlineStep(forest, logger=logger, prefix=log_prefix, owner=owner)
         self._pending = TransitionBuffer(self.batch_size)
-        self.frames_seen = self.n_recorded = self.n_skipped = 0
+        self.frames_seen = self.n_recorded = self.n_skipped = self.n_rejected = 0
         self._owner_pid = os.getpid()
         if self.forest is None and self.n_actions is not None:
             self._make_forest(self.n_actions)
@@ -175,7 +176,17 @@ class QBSPRecorder(Transform):
         n = x.shape[0]
         self.frames_seen += n
         if self.teacher is not None:
-            q = np.asarray(self.teacher.q_values(x), dtype=np.float64).reshape(n, -1)
+            try:
+                q = self.teacher.q_values(x)
+                fault = teacher_fault(q, n, self.n_actions)
+            except Exception as exc:  # the teacher's own failure (KeyboardInterrupt is not an Exception)
+                q, fault = None, f"the teacher raised {type(exc).__name__}: {exc}"
+            if fault is not None:
+                self.n_rejected += n
+                self._online.reject(n, fault, step=self.frames_seen)
+                return
+            self._online.accept()
+            q = np.asarray(q, dtype=np.float64).reshape(n, -1)
         else:
             av = td.get(self.action_value_key, None)
             if av is None:
@@ -193,9 +204,15 @@ class QBSPRecorder(Transform):
                 x, q = x[keep], q[keep]
         if x.shape[0] == 0:
             return
-        for name, arr in (("observations", x), ("Q-values", q)):
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"QBSPRecorder got non-finite {name} (NaN or inf); nothing from this batch was kept.")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("QBSPRecorder got non-finite observations (NaN or inf); nothing from this batch was kept.")
+        if self.teacher is None:
+            fault = teacher_fault(q, x.shape[0], None)  # a wrong width is a set-up error, raised below
+            if fault is not None:  # the teacher that wrote action_value failed (e.g. in a collector worker)
+                self.n_rejected += x.shape[0]
+                self._online.reject(x.shape[0], fault, step=self.frames_seen)
+                return
+            self._online.accept()
         if self.forest is None:
             self._make_forest(q.shape[1])
         if q.shape[1] != self.n_actions:
@@ -288,4 +305,4 @@ class QBSPRecorder(Transform):
 
     def extra_repr(self) -> str:
         return (f"batch_size={self.batch_size}, n_actions={self.n_actions}, fits={self.n_fits}, "
-                f"recorded={self.n_recorded}, skipped={self.n_skipped}")
+                f"recorded={self.n_recorded}, skipped={self.n_skipped}, rejected={self.n_rejected}")
