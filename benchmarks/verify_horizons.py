@@ -106,8 +106,9 @@ def plot(paths, figure):
 
     fig, ax = plt.subplots(figsize=(7, 4))
     runs = [run for p in paths for run in json.load(open(p))["runs"]]
-    for i, d in enumerate(runs):
-        color, ls = f"C{i // 2 % 10}", "-" if d["box"] >= 0.05 else "--"
+    names = list(dict.fromkeys(d["forest"] for d in runs))
+    for d in runs:
+        color, ls = f"C{names.index(d['forest']) % 10}", "-" if d["box"] >= 0.05 else "--"
         label = f"{os.path.basename(d['forest'])}, box ±{d['box']:g}"
         rows = [r for r in d["scan"] if r["status"] == "verified"]
         ax.plot([r["T"] for r in rows], [r["seconds"] for r in rows], ls, marker="o", ms=3, color=color, label=label)
