@@ -148,7 +148,7 @@ def summarize(record: dict) -> dict:
     if len(after_w) >= 200:
         out["time_ratio_wall_median100"] = float(np.median(after_w[-100:]) / np.median(after_w[:100]))
         out["time_ratio_cpu_median100"] = float(np.median(after_c[-100:]) / np.median(after_c[:100]))
-    if len(after_c) >= 20:
+    if len(after_c) >= 3:
         n = (np.arange(len(after_c)) + full + 1) * batch
         slope = np.polyfit(n, after_c, 1)[0]
         out["cpu_slope_per_100k"] = float(slope * 100_000 / after_c.mean())
