@@ -19,8 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from ._io import atomic_write
 from .flat import FlatForest
+
+if TYPE_CHECKING:  # annotations only (forest imports nothing from here, but keep the layers one way)
+    from .env_info import EnvInfo
+    from .forest import QBSPForest
 
 __all__ = [
     "export_text",
@@ -65,7 +71,7 @@ def _as_flat(forest) -> FlatForest:
     raise TypeError(f"Expected a QBSPForest or a FlatForest. Got {type(forest).__name__} instead.")
 
 
-def env_info_of(forest):
+def env_info_of(forest) -> "EnvInfo":
     """The :class:`~qbsp_rl.EnvInfo` a forest carries (an empty one when it carries none).
 
     A ``QBSPForest`` keeps it in its file; a FlatForest read by :func:`from_json` has the one the JSON records.
@@ -662,7 +668,7 @@ def plot_partition(
 
 
 # ---------------------------------------------------------------------------------------- loading
-def load_forest(path):
+def load_forest(path) -> "QBSPForest | FlatForest":
     """Open a forest file: a :meth:`QBSPForest.save` file, or a JSON file written by :func:`to_json`.
 
     Returns

@@ -145,7 +145,7 @@ def _make(env_id: str, owner: str):
         ) from None
 
 
-def env_spaces(env, owner: str = "distill"):
+def env_spaces(env, owner: str = "distill") -> tuple:
     """``(observation_space, action_space)`` of a gymnasium id, env or SB3 VecEnv (an id is made and closed)."""
     check_env_kind(env, owner)
     if isinstance(env, str):

@@ -225,7 +225,7 @@ class ObsNormalization:
         atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))
 
 
-def as_obs_normalization(value, owner: str = "SB3Teacher"):
+def as_obs_normalization(value, owner: str = "SB3Teacher") -> "ObsNormalization | None":
     """``None``, an :class:`ObsNormalization`, a ``VecNormalize`` or a path -> ``ObsNormalization`` or None."""
     import os
 
@@ -559,7 +559,7 @@ def _is_torchrl_module(obj) -> bool:
     return mod.startswith(("torchrl.", "tensordict.")) or hasattr(obj, "in_keys") and hasattr(obj, "out_keys")
 
 
-def as_teacher(obj, n_actions: int | None = None, *, observation_space=None):
+def as_teacher(obj, n_actions: int | None = None, *, observation_space=None) -> Teacher:
     """Wrap ``obj`` in the matching teacher adapter (a :class:`Teacher` is returned unchanged).
 
     Parameters

@@ -35,6 +35,12 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only: SB3 is imported when a teacher is loaded
+    from stable_baselines3 import DQN
+
+    from ..teachers import SB3Teacher
 
 from ._checkpoint import (_INSTALL_HINT, FORMAT_VERSION, _read_weights, _sha256, _stem,  # noqa: F401
                           load_checkpoint, read_metadata, save_teacher)
@@ -116,7 +122,7 @@ def info(env_id: str) -> dict:
     return read_metadata(_bundled_stem(env_id))
 
 
-def load_teacher(env_id: str, *, env=None):
+def load_teacher(env_id: str, *, env=None) -> "DQN":
     """Load the bundled DQN teacher for ``env_id``.
 
     Parameters
@@ -163,7 +169,8 @@ def _sibling_vec_normalize(zip_path: str):
     return None
 
 
-def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None, *, vec_normalize=None):
+def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None, *,
+                    vec_normalize=None) -> "DQN | SB3Teacher":
     """The one meaning of ``--teacher`` (CLI and benchmarks): a bundled teacher, an SB3 ``.zip`` or a checkpoint.
 
     Parameters

@@ -12,8 +12,12 @@ import os
 import sys
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # annotations only
+    from stable_baselines3 import DQN
 
 from .._io import atomic_write
 
@@ -282,7 +286,7 @@ def save_teacher(
     return meta_path
 
 
-def load_checkpoint(path: str | os.PathLike, *, env=None):
+def load_checkpoint(path: str | os.PathLike, *, env=None) -> "DQN":
     """Rebuild a DQN from a checkpoint written by :func:`save_teacher`.
 
     A fresh ``stable_baselines3.DQN`` is built with the recorded recipe's hyper-parameters (so
