@@ -2,10 +2,17 @@
 
 A certificate names the forest by the SHA-256 of its arrays, and holds the dynamics and the property
 as exact rationals (``"p/q"`` strings), the horizon, the verdict, the method, the trajectory of a
-counterexample, the library and solver versions and the time it took. :func:`check_certificate`
-refuses a forest whose hash differs; it replays a counterexample in float64 through ``forest.act``
-(it must violate the property at the recorded step) and re-runs the proof of a ``verified`` verdict
-(``strategy="smt"`` makes that re-check independent of the set-propagation code, at Z3's cost).
+counterexample, the library and solver versions and the time it took. A proof by set propagation
+(``method`` ``"reach"`` or ``"reach+smt"``) also carries its evidence: the split tree of the initial box
+and, for every claim about a cell, LP-duality multipliers (:mod:`qbsp_rl.verify._evidence`).
+
+:func:`check_certificate` refuses a forest whose hash differs; it replays a counterexample in float64
+through ``forest.act`` (it must violate the property at the recorded step); it checks the evidence of a
+``"reach"`` proof against the forest and the dynamics in exact rational arithmetic, independently of the
+prover (:func:`_check_split_tree`: the tree covers the box, and on every cell and step the recorded
+action is the greedy one and the safety rows hold); and it re-runs a proof that has no evidence (Z3's,
+or a version-1 certificate; ``strategy="smt"`` makes that re-run independent of the set-propagation
+code, at Z3's cost).
 """
 from __future__ import annotations
 
