@@ -109,7 +109,7 @@ def resolve_teacher(spec: str | None, env_id: str | None, vec_normalize: str | N
 def add_env_args(parser: argparse.ArgumentParser) -> None:
     """``--env-module`` and ``--env-kwargs``: reach a user's own gymnasium environment."""
     g = parser.add_argument_group("your own environment")
-    g.add_argument("--env-module", metavar="MODULE", action="append", default=[],
+    g.add_argument("--env-module", metavar="MODULE", action="append", default=None,
                    help="import MODULE first (e.g. my_pkg.envs), so the gymnasium.register calls it makes at import "
                         "time exist before gym.make; repeatable")
     g.add_argument("--env-kwargs", metavar="JSON", default=None,
