@@ -184,7 +184,7 @@ def main(argv=None) -> dict:
                         "steady_frames_per_second": timer.frames_per_second, "stopped": run.stopped,
                         "restarts": run.restarts, "faults": run.faults, "fits": rec.n_fits, "saved": run.saved,
                         "load_avg_end": os.getloadavg()})
-        if forest.n_features_in_ is not None and not args.collect_only:
+        if getattr(forest, "n_features_in_", None) is not None and not args.collect_only:
             mean, std = evaluate(forest, args.env, n_episodes=3 if args.smoke else 20, seed=args.seed)
             summary.update({"forest_reward": mean, "forest_reward_std": std, "n_leaves": np.asarray(
                 forest.n_leaves).tolist()})
