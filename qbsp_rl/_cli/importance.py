@@ -51,7 +51,11 @@ def run(args) -> int:
     info = env_info_of(forest)
     env_id = args.env or info.env_id or (args.teacher if args.teacher in zoo.available() else None)
     if env_id is None:
-        resolve_teacher(args.teacher, None, args.vec_normalize)  # a misspelled bundled id is reported as such
+        import os
+
+        if not (os.sep in args.teacher or args.teacher.endswith((".zip", ".json", ".npz"))
+                or os.path.exists(args.teacher)):
+            resolve_teacher(args.teacher, None, args.vec_normalize)  # a misspelled bundled id is reported as such
         raise UsageError(f"--env is required: {args.forest} records no environment id and --teacher "
                          f"{args.teacher!r} is not a bundled environment id.")
     env = resolve_env(args, env_id)
