@@ -261,3 +261,27 @@ def test_ctrl_c_in_the_sb3_callback_stops_training_and_saves_the_last_good_fores
         assert model.num_timesteps == 700  # stopped at the step the Ctrl-C came in
     np.testing.assert_array_equal(cb.forest.predict(PROBE), snapshots[-1])
     np.testing.assert_array_equal(load(path).predict(PROBE), snapshots[-1])
+
+
+def test_after_learn_fails_ctrl_c_is_a_keyboard_interrupt_again():
+    gym = pytest.importorskip("gymnasium")
+    sb3 = pytest.importorskip("stable_baselines3")
+    from qbsp_rl.callbacks import QBSPDistillCallback
+
+    class Broken(gym.Wrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.t = 0
+
+        def step(self, action):
+            self.t += 1
+            if self.t == 50:
+                raise RuntimeError("the simulator crashed")
+            return self.env.step(action)
+
+    model = sb3.DQN("MlpPolicy", Broken(gym.make("CartPole-v1")), learning_starts=100,
+                    policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
+    with pytest.raises(RuntimeError, match="simulator crashed"):  # _on_training_end never runs
+        model.learn(1_000, callback=QBSPDistillCallback(QBSPForest(2, seed=0, **TINY), batch_size=BATCH))
+    with pytest.raises(KeyboardInterrupt):  # the callback's handler does not swallow a later Ctrl-C
+        signal.raise_signal(signal.SIGINT)

@@ -207,9 +207,21 @@ class QBSPDistillCallback(BaseCallback):
         return np.array(obs, dtype=np.float64).reshape(obs.shape[0], -1)
 
     def _on_sigint(self, signum, frame) -> None:
-        # the first Ctrl-C asks learn() to stop after this step; a second one interrupts at once
-        self.interrupted = True
+        # the first Ctrl-C during this model's learn() asks it to stop after this step (a second one interrupts
+        # at once); outside it (learn() ended by an exception, so _on_training_end never ran) the handler
+        # that was there before gets the signal
+        prev = self._prev_sigint
         self._restore_sigint()
+        f = frame
+        while f is not None:
+            if f.f_code.co_name == "learn" and f.f_locals.get("self") is self.model:
+                self.interrupted = True
+                return
+            f = f.f_back
+        if callable(prev):
+            prev(signum, frame)
+        elif prev != signal.SIG_IGN:
+            raise KeyboardInterrupt
 
     def _restore_sigint(self) -> None:
         if self._prev_sigint is not None:
