@@ -416,8 +416,10 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             ref = Particle.empty(data, max(full_ref.n_nodes, 1))
             sc = data.scratch(ref.a.left.shape[0])
             _rk.truncate(float(b_i), data.win, data.cfg, full_ref.a, ref.a, sc, data.const)
-            ref.a.st[3] = _rk.reference_logw(data.win, data.cfg, full_ref.a, b_prev, float(b_i),
-                                             _stream(entropy, tuple(seed_key) + (i, n_particles)), sc)
+            if weighting != "realised":
+                # the incremental weight (12 % of a CartPole fit) is only read by the normaliser weighting
+                ref.a.st[3] = _rk.reference_logw(data.win, data.cfg, full_ref.a, b_prev, float(b_i),
+                                                 _stream(entropy, tuple(seed_key) + (i, n_particles)), sc)
         else:
             ref = Particle.root(data, cap0)
             ref.a.st[0] = float(b_i)

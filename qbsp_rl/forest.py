@@ -93,9 +93,11 @@ class QBSPForest:
     trees_per_action : int, default 1
         M trees per role; a role's prediction is the average of its M trees, each grown independently
         on the same targets with full-scale priors (the paper's forest, docs/bsp-process.md §6 averaging mode).
-    max_leaves : int or None, default 32
+    max_leaves : int, "auto" or None, default "auto"
         Leaf control: the budget is re-calibrated on every window so that the *prior* mean leaf count
-        is ``max_leaves``, and no tree grows past ``max_leaves`` leaves. ``None`` needs ``budget``.
+        is ``max_leaves``, and no tree grows past ``max_leaves`` leaves. ``"auto"`` is
+        ``max(32, 8 * n_features)``, fixed at the first batch (:attr:`max_leaves_`): 32 for CartPole-v1 and
+        MountainCar-v0, 64 for LunarLander-v3 (docs/algorithm.md §7). ``None`` needs ``budget``.
     budget : float or None, default None
         A fixed budget B (the paper's behaviour). When given, leaf control does not calibrate; a given
         ``max_leaves`` still caps the leaves.
@@ -149,7 +151,7 @@ class QBSPForest:
     ((3, 2), True)
     """
 
-    def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves=32, budget=None,
+    def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates=4, n_particles=4, n_stages=8, ranking_weight=0.9,
                  ranking_temperature=1.0, window=10_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
                  feature_bounds=None, seed=None, n_jobs=1):
@@ -202,7 +204,11 @@ class QBSPForest:
         if self.max_leaves is None and self.budget is None:
             raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1 when 'budget' is None",
                                                     self.max_leaves))
-        check_int(self.max_leaves, "max_leaves", owner, low=1, allow_none=True)
+        if not (isinstance(self.max_leaves, str) and self.max_leaves == "auto"):
+            if isinstance(self.max_leaves, str):
+                raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1, 'auto' or None",
+                                                        self.max_leaves))
+            check_int(self.max_leaves, "max_leaves", owner, low=1, allow_none=True)
         check_float(self.budget, "budget", owner, low=0, low_open=True, allow_none=True)
         check_float(self.ranking_weight, "ranking_weight", owner, low=0, high=1)
         check_float(self.ranking_temperature, "ranking_temperature", owner, low=0, low_open=True)
@@ -215,6 +221,17 @@ class QBSPForest:
             fb = self.feature_bounds
             if not (isinstance(fb, (tuple, list)) and len(fb) == 2):
                 raise ParameterTypeError(param_message("feature_bounds", owner, "a (low, high) pair or None", fb))
+
+    def _resolve_max_leaves(self, n_features):
+        if isinstance(self.max_leaves, str):  # "auto" (validated)
+            return max(32, 8 * int(n_features))
+        return self.max_leaves
+
+    @property
+    def max_leaves_(self):
+        """The leaf cap in use: ``max_leaves``, or what ``"auto"`` resolved to for this forest's features."""
+        self._check_fitted()
+        return self._resolve_max_leaves(self.n_features_in_)
 
     # ------------------------------------------------------------------ environment information
     @property
@@ -379,7 +396,7 @@ class QBSPForest:
             slots = [s.copy() for s in self._slots]
             window = self._window.copy()
         try:
-            state = self._fit_batch(X, Q, slots, window, first=not fitted)
+            state = self._fit_batch(X, Q, slots, window, not fitted, self._resolve_max_leaves(X.shape[1]))
         except BaseException:
             if not fitted:
                 for name in ("_entropy", "_lo", "_scale", "_pairs", "_slots", "_window", "_n_batches"):
@@ -402,7 +419,7 @@ class QBSPForest:
     def _scale_x(self, X):
         return np.ascontiguousarray((X - self._lo) / self._scale)
 
-    def _fit_batch(self, X, Q, slots, window, first):
+    def _fit_batch(self, X, Q, slots, window, first, max_leaves_cap):
         from ._kernels.rng import make_state
 
         entropy = self._entropy
@@ -425,14 +442,16 @@ class QBSPForest:
             contrib.append(s.weight * (vals @ s.amap))
         total = np.sum(contrib, axis=0)
 
-        max_leaves = self.max_leaves if self.max_leaves is not None else 2 * N + 1
+        max_leaves = max_leaves_cap if max_leaves_cap is not None else 2 * N + 1
+        cap = int(min(max_leaves, 256))
+        DXc = DX
         budget, bounds = _smc.prior_schedule(
-            DX, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
+            DXc, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
             n_replicates=_CALIBRATION_REPLICATES,
             rng_state=make_state(np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))),
-            target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * self.max_leaves),
+            target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap),
             budget=None if self.budget is None else float(self.budget),
-            cap=int(min(max_leaves, 256)))
+            cap=cap)
 
         # online expansion of every stored tree (Alg. 2): the references of this batch's SMC
         n_inserted = 0

@@ -334,3 +334,19 @@ def test_format_1_files_load_and_predict_as_saved():
     X = rng.uniform(-1, 1, (100, 3))
     f.partial_fit(X, np.stack([X[:, 0], -X[:, 0]], 1))
     assert f.n_batches_ == 2
+
+
+def test_auto_max_leaves_grows_with_the_features_and_caps_the_trees():
+    """``max_leaves="auto"`` (the default) is max(32, 8 d), fixed at the first batch and saved with the forest."""
+    X3, Q3 = toy(300, d=3)
+    f3 = QBSPForest(2, n_particles=2, n_stages=2, window=600, seed=0).partial_fit(X3, Q3)
+    assert f3.max_leaves == "auto" and f3.max_leaves_ == 32
+    X6, Q6 = toy(300, d=6)
+    f6 = QBSPForest(2, n_particles=2, n_stages=2, window=600, seed=0).partial_fit(X6, Q6)
+    assert f6.max_leaves_ == 48 and np.all(f6.n_leaves <= 48)
+    assert QBSPForest(2, max_leaves=5, **{k: v for k, v in SMALL.items() if k != "max_leaves"}).partial_fit(
+        X6, Q6).max_leaves_ == 5
+    with pytest.raises(ValueError, match=r"The 'max_leaves' parameter of QBSPForest must be an int >= 1, 'auto' or None"):
+        QBSPForest(2, max_leaves="many").partial_fit(X3, Q3)
+    with pytest.raises(NotFittedError):
+        QBSPForest(2).max_leaves_
