@@ -93,7 +93,10 @@ class QBSPActor(TensorDictModuleBase):
         self.tree_kind = flat.tree_kind
         n_nodes = int(flat.left.shape[0])
         if node_capacity is None:
-            max_leaves = getattr(forest, "max_leaves", None)  # a FlatForest has no cap: it does not grow
+            # a FlatForest has no cap (it does not grow); "auto" resolves once the forest is fitted
+            max_leaves = getattr(forest, "max_leaves_", None) if hasattr(forest, "n_features_in_") else None
+            if max_leaves is None and isinstance(getattr(forest, "max_leaves", None), int):
+                max_leaves = forest.max_leaves
             # a QBSPForest never grows a tree past max_leaves leaves (2 * max_leaves - 1 nodes); keep 2x room
             per_tree = 4 * int(max_leaves) if max_leaves else 1024
             node_capacity = max(2 * n_nodes, per_tree * self.n_trees)
