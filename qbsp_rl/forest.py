@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from numbers import Integral
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import _smc
 from ._io import atomic_write
@@ -228,7 +229,7 @@ class QBSPForest:
         return self.max_leaves
 
     @property
-    def max_leaves_(self):
+    def max_leaves_(self) -> int | None:
         """The leaf cap in use: ``max_leaves``, or what ``"auto"`` resolved to for this forest's features."""
         self._check_fitted()
         return self._resolve_max_leaves(self.n_features_in_)
@@ -357,7 +358,7 @@ class QBSPForest:
             return A[:, [action]]
         return A  # shared
 
-    def partial_fit(self, states, q_values):
+    def partial_fit(self, states: ArrayLike, q_values: ArrayLike) -> "QBSPForest":
         """Learn from a batch: extend every tree online, then re-cut the window with Ordered SMC.
 
         Parameters
@@ -593,12 +594,12 @@ class QBSPForest:
         return self.flat_
 
     # ------------------------------------------------------------------ prediction
-    def predict(self, states):
+    def predict(self, states: ArrayLike) -> np.ndarray:
         """Q-value estimates, shape (n, n_actions); a single state (n_features,) gives (n_actions,)."""
         self._check_fitted()
         return self.flat_.predict(self._as_states(states), n_jobs=1 if self.n_jobs == 1 else -1)
 
-    def act(self, states):
+    def act(self, states: ArrayLike) -> int | np.ndarray:
         """Greedy actions (argmax of ``predict``, ties to the lowest index); a single state gives an int."""
         flat = getattr(self, "flat_", None)
         if flat is None:
