@@ -13,6 +13,17 @@ from qbsp_rl import QBSPForest, distill, load
 from qbsp_rl.online import OnlineStep, TeacherFaultWarning
 from qbsp_rl.teachers import CallableTeacher
 
+
+@pytest.fixture(autouse=True)
+def _ctrl_c_is_a_keyboard_interrupt():
+    """A shell that starts the suite in the background sets SIGINT to "ignore" (POSIX), and these tests raise
+    a real SIGINT: give every test Python's default handler, whatever the runner inherited."""
+    previous = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 TINY = dict(max_leaves=6, n_particles=2, n_stages=2, window=1_000)
 PROBE = np.random.default_rng(0).uniform([-1, -1, -0.2, -1], [1, 1, 0.2, 1], size=(300, 4))
 BATCH = 200
