@@ -205,10 +205,10 @@ class QBSPForest:
         if self.max_leaves is None and self.budget is None:
             raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1 when 'budget' is None",
                                                     self.max_leaves))
-        if not (isinstance(self.max_leaves, str) and self.max_leaves == "auto"):
-            if isinstance(self.max_leaves, str):
-                raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1, 'auto' or None",
-                                                        self.max_leaves))
+        if isinstance(self.max_leaves, str) and self.max_leaves != "auto":
+            raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1, 'auto' or None",
+                                                    self.max_leaves))
+        if self.max_leaves != "auto":
             check_int(self.max_leaves, "max_leaves", owner, low=1, allow_none=True)
         check_float(self.budget, "budget", owner, low=0, low_open=True, allow_none=True)
         check_float(self.ranking_weight, "ranking_weight", owner, low=0, high=1)
@@ -445,9 +445,8 @@ class QBSPForest:
 
         max_leaves = max_leaves_cap if max_leaves_cap is not None else 2 * N + 1
         cap = int(min(max_leaves, 256))
-        DXc = DX
         budget, bounds = _smc.prior_schedule(
-            DXc, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
+            DX, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
             n_replicates=_CALIBRATION_REPLICATES,
             rng_state=make_state(np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))),
             target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap),

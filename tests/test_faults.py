@@ -188,21 +188,26 @@ def test_an_interrupted_save_leaves_the_previous_file_intact(tmp_path, monkeypat
     assert sorted(os.listdir(tmp_path)) == ["forest.qbsp"]  # no half-written temporary left behind
 
 
+def _interrupt_fourth_fit(forest, monkeypatch):
+    """A Ctrl-C inside the learner: the forest's 4th ``_fit_batch`` raises KeyboardInterrupt."""
+    real, calls = forest._fit_batch, []
+
+    def interrupted(*a, **k):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(forest, "_fit_batch", interrupted)
+
+
 # ------------------------------------------------------------------------------------------- Ctrl-C
 @pytest.mark.parametrize("where", ["labelling", "partial_fit"])
 def test_ctrl_c_in_distill_returns_and_saves_the_last_good_forest(tmp_path, monkeypatch, where):
     forest = QBSPForest(2, seed=0, **TINY)
     teacher = Faulty(forest, {3: "interrupt"} if where == "labelling" else {})
     if where == "partial_fit":  # Ctrl-C in the middle of the 4th fit, inside the learner
-        real, calls = forest._fit_batch, []
-
-        def interrupted(*a, **k):
-            calls.append(1)
-            if len(calls) == 4:
-                raise KeyboardInterrupt
-            return real(*a, **k)
-
-        monkeypatch.setattr(forest, "_fit_batch", interrupted)
+        _interrupt_fourth_fit(forest, monkeypatch)
     path = tmp_path / "distilled.qbsp"
     with pytest.warns(RuntimeWarning, match="interrupted after 800 transitions; returning the last forest"):
         out = _distill(teacher, forest, 10, save_path=path)
@@ -253,15 +258,7 @@ def test_ctrl_c_in_the_sb3_callback_stops_training_and_saves_the_last_good_fores
     path = tmp_path / "cb.qbsp"
     cb = Recording(forest, batch_size=BATCH, save_path=path)
     if where == "partial_fit":  # Ctrl-C during the 4th fit, where no signal handler runs Python code
-        real, calls = forest._fit_batch, []
-
-        def interrupted(*a, **k):
-            calls.append(1)
-            if len(calls) == 4:
-                raise KeyboardInterrupt
-            return real(*a, **k)
-
-        monkeypatch.setattr(forest, "_fit_batch", interrupted)
+        _interrupt_fourth_fit(forest, monkeypatch)
     previous = signal.getsignal(signal.SIGINT)
     with pytest.warns(RuntimeWarning, match="QBSPDistillCallback interrupted"):
         model.learn(5_000, callback=cb)  # returns: training stopped cleanly, no KeyboardInterrupt

@@ -239,6 +239,9 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     (only g changes) and ρ_j = 0 if a child would hold fewer than ``min_child`` points. Leaves sc.zs
     (sorted projections), sc.order (sorted point ids) and sc.lw (log ρ_j, index j = size of the left
     child) for :func:`sample_offset`. Returns -inf if the points do not span an interval.
+    With the ranking tilt (``w.rk_kappa > 0``, §3.6) each log ρ_j is lowered by κ times the change in the
+    summed rank terms of the leaf's points, both children at their posterior means (Fenwick trees in
+    sc.fen_a / sc.fen_l, left empty on return).
     """
     n = b - a
     if n < 2:
