@@ -38,6 +38,43 @@ def test_hull_degenerate_cases():
     assert len(process.convex_hull(sq)) == 4
 
 
+def _lex_ends(pts):
+    o = np.lexsort((pts[:, 1], pts[:, 0]))
+    return {tuple(pts[o[0]]), tuple(pts[o[-1]])}
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_hull_of_degenerate_projections_with_many_points(seed):
+    """Projections the forest meets on real states (n > 16 takes the pre-filter path): a feature constant in
+    the leaf (points on a line), binary features (a few corners repeated), a thin set whose eight
+    compass extremes are only two points, and points on the boundary of the filter polygon."""
+    rng = np.random.default_rng(seed)
+    n = 500
+    x = rng.normal(size=n)
+    for pts in (np.c_[x, np.zeros(n)], np.c_[np.full(n, 2.0), x], np.c_[x, x]):
+        hull = process.convex_hull(pts)
+        assert {tuple(v) for v in hull} == _lex_ends(pts)
+        assert process.perimeter(hull) == pytest.approx(2 * np.hypot(*np.ptp(pts, axis=0)), rel=1e-12)
+    corners = rng.integers(0, 2, size=(n, 2)).astype(float)
+    assert {tuple(v) for v in process.convex_hull(corners)} == {(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)}
+    legs = np.c_[x, rng.integers(0, 2, size=n).astype(float)]  # continuous against binary: two lines
+    ref = ConvexHull(legs)
+    assert {tuple(v) for v in process.convex_hull(legs)} == {tuple(legs[i]) for i in ref.vertices}
+    # a thin sliver: two extreme points carry all eight compass directions, the rest sit just above the chord
+    t = np.sort(rng.uniform(0.0, 1.0, size=n))
+    thin = np.c_[10.0 * t, 0.01 * t + 1e-3 * np.sin(np.pi * t)]
+    thin[0], thin[-1] = (0.0, 0.0), (10.0, 0.01)
+    ref = ConvexHull(thin)
+    hull = process.convex_hull(thin)
+    assert {tuple(v) for v in hull} == {tuple(thin[i]) for i in ref.vertices}
+    assert process.perimeter(hull) == pytest.approx(ref.area, rel=1e-12)
+    # points on the edges of the filter polygon (a square's sides) are not vertices
+    side = rng.uniform(0.0, 1.0, size=n)
+    sq = np.concatenate([np.c_[side, np.zeros(n)], np.c_[np.ones(n), side], np.c_[side, np.ones(n)],
+                         np.c_[np.zeros(n), side], [[0, 0], [1, 0], [1, 1], [0, 1]], rng.uniform(0.1, 0.9, (n, 2))])
+    assert {tuple(v) for v in process.convex_hull(sq)} == {(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)}
+
+
 def test_width_matches_bruteforce_and_cauchy():
     pts = _random_points(5, 40)
     hull = process.convex_hull(pts)

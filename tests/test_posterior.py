@@ -7,6 +7,7 @@ from scipy import stats
 
 from qbsp_rl import _smc
 from qbsp_rl._kernels import grow as gk
+from qbsp_rl._kernels import layout as _lay
 from qbsp_rl._kernels.rng import make_state
 
 TINY_TAU2 = 1e-300  # τ² → 0: every leaf's g(n, S) is 0 to machine precision, so every ρ is exactly 1
@@ -80,8 +81,11 @@ def _brute_force_z(X, y, d1, d2, c, s, tau2, sigma2, min_child=1):
 
 @pytest.mark.parametrize("min_child", [1, 3])
 def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(min_child):
-    """n = 12 points in 3-D (3 pairs): every candidate is scored exactly, so the weight is
-    Ẑ = (1/M) Σ_j a_j Z_j with a_j = P PE_p / Σ PE, each Z_j a sum over the offset intervals."""
+    """n = 12 points in 3-D (3 pairs), M = K P candidates: the weight is the multiple-try estimate
+    Ẑ = a_k Z_k / (M π_k) of the selected candidate k, π_k ∝ a_k exp(log Z̃_k) from the selection
+    scores, a_j = P PE_p / Σ PE, Z_k a brute-force sum over the offset intervals with the closed-form
+    marginal likelihood; the same stream gives the particle that weight and an offset inside the
+    interval posterior's support."""
     rng = np.random.default_rng(3)
     n = 12
     X = rng.uniform(size=(n, 3))
@@ -94,28 +98,57 @@ def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(
     pe = np.array([stats_hull_perimeter(X[:, list(pr)]) for pr in data.pairs])
     np.testing.assert_allclose(p.pe[0], pe, rtol=1e-12)
     state = make_state(np.random.SeedSequence(4))
-    pair, c, s, lzh, lz = gk.choose_direction(data.win, data.cfg, p.perm, 0, n, p.S[0], p.logm[0], p.pe[0], -1,
-                                              0.0, 0.0, state, sc)
+    pair, c, s, u, lzh, lz, tot = gk.choose_direction(data.win, data.cfg, p.perm, 0, n, p.S[0], p.logm[0],
+                                                      p.pe[0], False, -1, 0.0, 0.0, state, sc)
+    assert tot == pytest.approx(pe.sum(), rel=1e-12)
     P = data.pairs.shape[0]
     M = K * P
-    total = 0.0
-    for j in range(M):
-        pp = sc.cand_p[j]
-        d1, d2 = data.pairs[pp]
-        z = _brute_force_z(X, y, d1, d2, sc.cand_c[j], sc.cand_s[j], 0.5, 0.2, min_child)
-        total += P * pe[pp] / pe.sum() * z
-        if pp == pair and sc.cand_c[j] == c and sc.cand_s[j] == s:
-            assert np.exp(lz) == pytest.approx(z, rel=1e-9)
-    assert np.exp(lzh) == pytest.approx(total / M, rel=1e-9)
     assert [int(np.sum(sc.cand_p[:M] == q)) for q in range(P)] == [K] * P  # stratified over pairs
+    cands = [(int(sc.cand_p[j]), float(sc.cand_c[j]), float(sc.cand_s[j])) for j in range(M)]
+    k = cands.index((pair, c, s))
+    z_k = _brute_force_z(X, y, *data.pairs[pair], c, s, 0.5, 0.2, min_child)
+    assert np.exp(lz) == pytest.approx(z_k, rel=1e-9)
+    # the selection scores, recomputed on the same (whole, m = n) sample
+    sub = np.ascontiguousarray(p.perm[:n])
+    log_a = np.log(P * pe[[q for q, _, _ in cands]] / pe.sum())
+    score = np.array([gk.direction_score(data.win, sub, n, *data.pairs[q], cc, ss, p.S[0], p.logm[0], min_child, sc)
+                      for q, cc, ss in cands])
+    logit = log_a + score
+    log_pi = logit - np.logaddexp.reduce(logit)
+    assert lzh == pytest.approx(log_a[k] + np.log(z_k) - np.log(M) - log_pi[k], rel=1e-9)
     # the particle's incremental weight for that cut is the same number (same stream)
     p2 = _smc.Particle.root(data, 8)
-    _, c2, s2, u, lzh2 = gk.posterior_cut(data.win, data.cfg, p2.a, 0, make_state(np.random.SeedSequence(4)),
-                                          data.scratch(8))
-    assert lzh2 == pytest.approx(lzh, rel=1e-12)
+    _, c2, s2, u2, lzh2 = gk.posterior_cut(data.win, data.cfg, p2.a, 0, make_state(np.random.SeedSequence(4)),
+                                           data.scratch(8))
+    assert (lzh2, u2) == (pytest.approx(lzh, rel=1e-12), u)
     proj = c2 * X[:, data.pairs[pair, 0]] + s2 * X[:, data.pairs[pair, 1]]
     n_left = int(np.sum(proj < u))
     assert min_child <= n_left <= n - min_child
+
+
+def test_selection_score_is_the_binned_interval_sum():
+    """direction_score = log Σ_k (1/B) ρ(points in bins < k) over B equal-width bins of the projections,
+    each ρ from the closed-form marginal likelihood (brute force, n = 200)."""
+    rng = np.random.default_rng(8)
+    n = 200
+    X = rng.uniform(size=(n, 2))
+    y = np.sin(4 * X[:, 0]) + 0.2 * rng.normal(size=n)
+    data = _data(X, y, K=2, min_child=2)
+    p = _smc.Particle.root(data, 8)
+    sc = data.scratch(8)
+    c, s = np.cos(0.7), np.sin(0.7)
+    got = gk.direction_score(data.win, np.arange(n), n, 0, 1, c, s, p.S[0], p.logm[0], 2, sc)
+    z = c * X[:, 0] + s * X[:, 1]
+    B = _lay.SCORE_BINS
+    bins = np.minimum(((z - z.min()) * (B / np.ptp(z))).astype(int), B - 1)
+    ys = y - data.m0[0]
+    logm_p = _closed_form_logm(ys, 0.5, 0.2)
+    terms = []
+    for k in range(1, B):
+        left = bins < k
+        if 2 <= left.sum() <= n - 2:
+            terms.append(_closed_form_logm(ys[left], 0.5, 0.2) + _closed_form_logm(ys[~left], 0.5, 0.2) - logm_p)
+    assert got == pytest.approx(np.logaddexp.reduce(terms) - np.log(B), rel=1e-9)
 
 
 def stats_hull_perimeter(P2):

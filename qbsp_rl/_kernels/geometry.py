@@ -17,18 +17,60 @@ def _cross(ox, oy, ax, ay, bx, by):
     return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _keep_outside(px, py, n, polyi, npoly, work, k0):
+    """Append to work[k0:] the points outside the closed convex CCW polygon ``polyi[:npoly]`` (point
+    ids), then the polygon's own vertices; returns the new count. A point inside or on the boundary
+    that is not a vertex is a convex combination of vertices, so it is never a hull vertex."""
+    ax = np.empty(npoly)
+    ay = np.empty(npoly)
+    ex = np.empty(npoly)
+    ey = np.empty(npoly)
+    for j in range(npoly):
+        jn = (j + 1) % npoly
+        ax[j] = px[polyi[j]]
+        ay[j] = py[polyi[j]]
+        ex[j] = px[polyi[jn]] - ax[j]
+        ey[j] = py[polyi[jn]] - ay[j]
+    k = k0
+    for i in range(n):
+        x = px[i]
+        y = py[i]
+        for j in range(npoly):
+            if ex[j] * (y - ay[j]) - ey[j] * (x - ax[j]) < 0.0:
+                vert = False
+                for q in range(npoly):
+                    vert = vert or polyi[q] == i  # a vertex (rounding on a thin polygon): added below
+                if not vert:
+                    work[k] = i
+                    k += 1
+                break
+    for j in range(npoly):
+        work[k] = polyi[j]
+        k += 1
+    return k
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _lex_less(px, py, i, j):
+    return px[i] < px[j] or (px[i] == px[j] and py[i] < py[j])
+
+
 @njit(cache=True, nogil=True)
 def convex_hull(px, py, n, out_x, out_y, work):
     """Convex hull of points ``(px[:n], py[:n])``; writes CCW vertices to ``out_x/out_y``, returns h.
 
-    Andrew's monotone chain with collinear points dropped; duplicates removed; an Akl-Toussaint
-    octagon pre-filter discards points strictly inside the polygon of 8 extreme points (O(n)) before
-    the O(k log k) sort (§5). ``work`` is an int64 scratch array of length >= n. h = 1 for a single
-    distinct point, h = 2 for collinear points (a segment, whose cyclic perimeter is 2 * length).
+    Andrew's monotone chain with collinear points dropped; duplicates removed. For n > 16 an
+    Akl-Toussaint pre-filter (O(n)) keeps only the points outside the closed polygon of the extreme
+    points in 8 compass directions, so the O(k log k) sort sees the few candidates that can be
+    vertices (§5). When those extremes are collinear (a feature constant in the leaf, binary
+    features), the polygon is rebuilt from the two ends of the line and the farthest point on each side,
+    and a set that is exactly collinear returns its segment at once. ``work`` is an int64 scratch
+    array of length >= n. h = 1 for a single distinct point, h = 2 for collinear points (a segment,
+    whose cyclic perimeter is 2 * length).
     """
     if n == 0:
         return 0
-    k = 0
     if n > 16:
         # support points in the 8 compass directions (explicit scalars: indexing a tuple by a loop
         # variable is slow in numba), in CCW angular order
@@ -62,89 +104,135 @@ def convex_hull(px, py, n, out_x, out_y, work):
                 b7 = x - y
                 e7 = i
         ext = (e0, e1, e2, e3, e4, e5, e6, e7)
-        # dedupe consecutive (cyclic) equal support points
-        polyx = np.empty(8)
-        polyy = np.empty(8)
+        polyi = np.empty(8, np.int64)
         npoly = 0
         for d in range(8):
             e = ext[d]
-            if npoly == 0 or (px[e] != polyx[npoly - 1] or py[e] != polyy[npoly - 1]):
-                polyx[npoly] = px[e]
-                polyy[npoly] = py[e]
+            if npoly == 0 or (px[e] != px[polyi[npoly - 1]] or py[e] != py[polyi[npoly - 1]]):
+                polyi[npoly] = e
                 npoly += 1
-        while npoly > 1 and polyx[npoly - 1] == polyx[0] and polyy[npoly - 1] == polyy[0]:
+        while npoly > 1 and px[polyi[npoly - 1]] == px[polyi[0]] and py[polyi[npoly - 1]] == py[polyi[0]]:
             npoly -= 1
-        if npoly >= 3:
-            # edge j of the octagon as a half-plane: inside iff ex_j * (y - ay_j) - ey_j * (x - ax_j) > 0
-            ax = np.empty(8)
-            ay = np.empty(8)
-            ex = np.empty(8)
-            ey = np.empty(8)
-            for j in range(npoly):
-                jn = (j + 1) % npoly
-                ax[j] = polyx[j]
-                ay[j] = polyy[j]
-                ex[j] = polyx[jn] - polyx[j]
-                ey[j] = polyy[jn] - polyy[j]
-            for i in range(n):
-                x = px[i]
-                y = py[i]
-                inside = True
-                for j in range(npoly):
-                    if ex[j] * (y - ay[j]) - ey[j] * (x - ax[j]) <= 0.0:
-                        inside = False
-                        break
-                if not inside:
-                    work[k] = i
-                    k += 1
+        if npoly == 1:
+            out_x[0] = px[polyi[0]]
+            out_y[0] = py[polyi[0]]
+            return 1
+        area2 = 0.0
+        for j in range(npoly):
+            jn = (j + 1) % npoly
+            area2 += px[polyi[j]] * py[polyi[jn]] - px[polyi[jn]] * py[polyi[j]]
+        if npoly >= 3 and area2 > 0.0:
+            k = _keep_outside(px, py, n, polyi, npoly, work, 0)
         else:
+            # the extremes are collinear: the line through the first support and the one farthest from it
+            ia = polyi[0]
+            ib = polyi[1]
+            best = -1.0
+            for j in range(1, npoly):
+                dd = np.hypot(px[polyi[j]] - px[ia], py[polyi[j]] - py[ia])
+                if dd > best:
+                    best = dd
+                    ib = polyi[j]
+            vx = px[ib] - px[ia]
+            vy = py[ib] - py[ia]
+            cmax = 0.0
+            cmin = 0.0
+            tmax = -np.inf
+            tmin = np.inf
+            ip = im = it_hi = it_lo = ia
             for i in range(n):
-                work[i] = i
-            k = n
+                dx = px[i] - px[ia]
+                dy = py[i] - py[ia]
+                cr = vx * dy - vy * dx
+                t = vx * dx + vy * dy
+                if cr > cmax:
+                    cmax = cr
+                    ip = i
+                if cr < cmin:
+                    cmin = cr
+                    im = i
+                if t > tmax:
+                    tmax = t
+                    it_hi = i
+                if t < tmin:
+                    tmin = t
+                    it_lo = i
+            if cmax == 0.0 and cmin == 0.0:
+                out_x[0] = px[it_lo]
+                out_y[0] = py[it_lo]
+                out_x[1] = px[it_hi]
+                out_y[1] = py[it_hi]
+                return 2
+            # CCW: far end, left side, near end, right side (a side with no point is left out)
+            npoly = 0
+            polyi[npoly] = it_hi
+            npoly += 1
+            if cmax > 0.0:
+                polyi[npoly] = ip
+                npoly += 1
+            polyi[npoly] = it_lo
+            npoly += 1
+            if cmin < 0.0:
+                polyi[npoly] = im
+                npoly += 1
+            k = _keep_outside(px, py, n, polyi, npoly, work, 0)
     else:
         for i in range(n):
             work[i] = i
         k = n
-    cand = work[:k].copy()
-    # lexicographic sort (x, then y) with two stable argsorts
-    ys = np.empty(k)
-    for i in range(k):
-        ys[i] = py[cand[i]]
-    o1 = np.argsort(ys, kind="mergesort")
-    xs = np.empty(k)
-    for i in range(k):
-        xs[i] = px[cand[o1[i]]]
-    o2 = np.argsort(xs, kind="mergesort")
-    sx = np.empty(k)
-    sy = np.empty(k)
+    # lexicographic order (x, then y) of the candidates
+    if k <= 32:
+        for i in range(1, k):
+            v = work[i]
+            j = i
+            while j > 0 and _lex_less(px, py, v, work[j - 1]):
+                work[j] = work[j - 1]
+                j -= 1
+            work[j] = v
+        order = work[:k]
+    else:
+        cand = work[:k].copy()
+        ys = np.empty(k)
+        for i in range(k):
+            ys[i] = py[cand[i]]
+        o1 = np.argsort(ys, kind="mergesort")
+        xs = np.empty(k)
+        for i in range(k):
+            xs[i] = px[cand[o1[i]]]
+        o2 = np.argsort(xs, kind="mergesort")
+        order = np.empty(k, np.int64)
+        for i in range(k):
+            order[i] = cand[o1[o2[i]]]
+    # drop duplicates in place
     m = 0
     for i in range(k):
-        idx = cand[o1[o2[i]]]
-        x = px[idx]
-        y = py[idx]
-        if m > 0 and sx[m - 1] == x and sy[m - 1] == y:
+        idx = order[i]
+        if m > 0 and px[order[m - 1]] == px[idx] and py[order[m - 1]] == py[idx]:
             continue
-        sx[m] = x
-        sy[m] = y
+        order[m] = idx
         m += 1
     if m == 1:
-        out_x[0] = sx[0]
-        out_y[0] = sy[0]
+        out_x[0] = px[order[0]]
+        out_y[0] = py[order[0]]
         return 1
     # monotone chain into out (lower hull then upper hull)
     h = 0
     for i in range(m):
-        while h >= 2 and _cross(out_x[h - 2], out_y[h - 2], out_x[h - 1], out_y[h - 1], sx[i], sy[i]) <= 0.0:
+        x = px[order[i]]
+        y = py[order[i]]
+        while h >= 2 and _cross(out_x[h - 2], out_y[h - 2], out_x[h - 1], out_y[h - 1], x, y) <= 0.0:
             h -= 1
-        out_x[h] = sx[i]
-        out_y[h] = sy[i]
+        out_x[h] = x
+        out_y[h] = y
         h += 1
     lower = h + 1
     for i in range(m - 2, -1, -1):
-        while h >= lower and _cross(out_x[h - 2], out_y[h - 2], out_x[h - 1], out_y[h - 1], sx[i], sy[i]) <= 0.0:
+        x = px[order[i]]
+        y = py[order[i]]
+        while h >= lower and _cross(out_x[h - 2], out_y[h - 2], out_x[h - 1], out_y[h - 1], x, y) <= 0.0:
             h -= 1
-        out_x[h] = sx[i]
-        out_y[h] = sy[i]
+        out_x[h] = x
+        out_y[h] = y
         h += 1
     return h - 1  # the last point repeats the first
 

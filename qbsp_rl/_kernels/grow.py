@@ -18,6 +18,7 @@ from numba import njit
 
 from .geometry import convex_hull, perimeter, sample_cut, sample_theta
 from .rng import categorical, exponential, uniform, uniform_pos
+from .layout import SCORE_BINS
 from .sort import argsort_into
 
 _LOG2PI = np.log(2.0 * np.pi)
@@ -346,26 +347,153 @@ def sample_offset(n, logz, rng, sc):
 
 
 @njit(cache=True, nogil=True)
-def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, fixed_p, fixed_c, fixed_s, rng, sc):
-    """Draw the leaf's candidate directions, select one, and return (pair, c, s, log Ẑ, log Z).
+def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
+    """A cheap estimate of log Z(p, θ) on the subsample ``sub[:m]``, used only to select a candidate.
 
-    Candidates (docs/algorithm.md §3.2): K angles θ ∝ l_p(θ) for every pair p (stratified over pairs,
-    M = K P in all); candidate j carries the prior-to-proposal factor a_j = P PE_p / Σ PE. Each is
-    scored by log Z̃_j on a random subsample of m <= ``cfg.subsample`` points (exact when the leaf has
-    no more points), one is selected with probability π_j ∝ a_j exp((n / m) log Z̃_j), its Z on all n
-    points is computed, and Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the
-    selection rule (multiple-try importance sampling). With ``fixed_p >= 0`` the given direction takes
-    the selected slot (the reference particle's cut: §3.4) and is the one returned.
+    The projections are bucketed into ``SCORE_BINS`` equal-width bins over their range (a counting
+    sort, no comparison sort) and ρ is evaluated at the bin boundaries, each standing for 1 / B of the
+    width: log Z̃ = log Σ_k (1/B) ρ(bins < k). The ranking tilt enters as in :func:`direction_logz`.
+    The multiple-try estimate Ẑ stays unbiased whatever the selection scores are (the selected
+    direction's Z is computed exactly on all points), so only the quality of the choice depends on this
+    approximation (docs/algorithm.md §3.2).
+    """
+    if m < 2:
+        return -np.inf
+    X = w.X
+    zmin = np.inf
+    zmax = -np.inf
+    for i in range(m):
+        q = sub[i]
+        z = c * X[q, d1] + s * X[q, d2]
+        sc.z[i] = z
+        zmin = min(zmin, z)
+        zmax = max(zmax, z)
+    width = zmax - zmin
+    if not width > 0.0:
+        return -np.inf
+    B = SCORE_BINS
+    scale = B / width
+    cnt = sc.bcnt
+    for k in range(B + 1):
+        cnt[k] = 0
+    for i in range(m):
+        bi = int((sc.z[i] - zmin) * scale)
+        if bi >= B:
+            bi = B - 1
+        sc.idx[i] = bi
+        cnt[bi + 1] += 1
+    for k in range(B):
+        cnt[k + 1] += cnt[k]
+    for i in range(m):
+        bi = sc.idx[i]
+        sc.order[cnt[bi]] = sub[i]
+        cnt[bi] += 1
+    # now cnt[k] = end of bin k in sc.order (bins are contiguous)
+    mo = SS.shape[0]
+    for o in range(mo):
+        sc.SL[o] = 0.0
+    lo = max(min_child, 1)
+    tilt = w.rk_kappa > 0.0
+    nb = w.rk_pos.shape[1]
+    t0_all = 0.0
+    t0_left = 0.0
+    r_parent = 0.0
+    if tilt:
+        for i in range(m):
+            q = sc.order[i]
+            t0_all += w.rk_t0[q]
+            for kk in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, kk], w.rk_dlt[q, kk])
+        r_parent = t0_all + fenwick_below(sc.fen_a, w.rk_val, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]))
+    best = -np.inf
+    j = 0
+    for k in range(1, B):
+        while j < cnt[k - 1]:
+            q = sc.order[j]
+            for o in range(mo):
+                sc.SL[o] += w.Y[q, o]
+            if tilt:
+                t0_left += w.rk_t0[q]
+                for kk in range(nb):
+                    fenwick_add(sc.fen_l, w.rk_pos[q, kk], w.rk_dlt[q, kk])
+            j += 1
+        if j < lo or m - j < lo:
+            sc.blw[k] = -np.inf
+            continue
+        for o in range(mo):
+            sc.SR[o] = SS[o] - sc.SL[o]
+        lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(m - j, sc.SR, w.lgn, w.qcoef) - g_sub
+        if tilt:
+            v_l = post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0])
+            v_r = post_mean(m - j, sc.SR[0], w.tau2[0], w.sigma2[0])
+            r_l = t0_left + fenwick_below(sc.fen_l, w.rk_val, v_l)
+            r_r = (t0_all - t0_left) + fenwick_below(sc.fen_a, w.rk_val, v_r) - fenwick_below(sc.fen_l, w.rk_val, v_r)
+            lr -= w.rk_kappa * (r_l + r_r - r_parent)
+        sc.blw[k] = lr
+        if lr > best:
+            best = lr
+    if tilt:
+        for i in range(m):
+            q = sc.order[i]
+            for kk in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, kk], -w.rk_dlt[q, kk])
+                if i < j:
+                    fenwick_add(sc.fen_l, w.rk_pos[q, kk], -w.rk_dlt[q, kk])
+    if best == -np.inf:
+        return -np.inf
+    acc = 0.0
+    for k in range(1, B):
+        if sc.blw[k] != -np.inf:
+            acc += np.exp(sc.blw[k] - best)
+    return best + np.log(acc / B)
+
+
+@njit(cache=True, nogil=True)
+def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed_p, fixed_c, fixed_s, rng, sc):
+    """Draw the leaf's candidate directions, select one, draw its offset; returns
+    (pair, c, s, u, log Ẑ, log Z, Σ PE).
+
+    One hull per pair gives the pair's perimeter (written to ``pe_row`` when ``need_pe``, else read
+    from it) and K angles θ ∝ l_p(θ) (stratified over pairs, M = K P candidates in all); candidate j
+    carries the prior-to-proposal factor a_j = P PE_p / Σ PE. Each is scored by
+    :func:`direction_score` on a random subsample of m <= ``cfg.subsample`` points, one is selected with
+    probability π_j ∝ a_j exp((n / m) log Z̃_j), its Z on all n points is computed exactly, and
+    Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the selection scores
+    (multiple-try importance sampling, docs/algorithm.md §3.2). The offset u is drawn from the selected
+    direction's exact interval posterior. With ``fixed_p >= 0`` the given direction takes the selected
+    slot (the reference particle's cut: §3.4) and is the one returned.
     """
     P = w.pairs.shape[0]
     K = cfg.n_candidates
     M = K * P
     n = b - a
+    if n < 2:
+        if need_pe:
+            for p in range(P):
+                pe_row[p] = 0.0
+        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
+    # one hull per pair: its perimeter and K angles from the prior given the pair
     tot_pe = 0.0
+    j = 0
     for p in range(P):
+        if need_pe or pe_row[p] > 0.0:
+            h = pair_hull(w.X, perm, a, b, w.pairs[p, 0], w.pairs[p, 1], sc)
+            if need_pe:
+                pe_row[p] = perimeter(sc.hx, sc.hy, h)
+        for i in range(K):
+            sc.cand_p[j] = p
+            if pe_row[p] > 0.0:
+                if fixed_p >= 0 and p == fixed_p and i == 0:
+                    sc.cand_c[j] = fixed_c
+                    sc.cand_s[j] = fixed_s
+                else:
+                    theta = sample_theta(sc.hx, sc.hy, h, rng)
+                    sc.cand_c[j] = np.cos(theta)
+                    sc.cand_s[j] = np.sin(theta)
+            j += 1
         tot_pe += pe_row[p]
-    if not tot_pe > 0.0 or n < 2:
-        return -1, 0.0, 0.0, -np.inf, -np.inf
+    if not tot_pe > 0.0:
+        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, tot_pe
     # the subsample (with replacement) and its sufficient statistics
     m = n if n <= cfg.subsample else cfg.subsample
     mo = S_row.shape[0]
@@ -385,40 +513,23 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, fixed_p, fixed
                 sc.SS[o] += w.Y[q, o]
         g_sub = leaf_g(m, sc.SS, w.lgn, w.qcoef)
     beta = n / m
-    j = 0
-    for p in range(P):
+    for j in range(M):
+        p = sc.cand_p[j]
         if pe_row[p] <= 0.0:
-            for i in range(K):
-                sc.cand_lz[j] = -np.inf
-                sc.cand_w[j] = -np.inf
-                sc.cand_p[j] = p
-                j += 1
+            sc.cand_lz[j] = -np.inf
+            sc.cand_w[j] = -np.inf
             continue
-        d1 = w.pairs[p, 0]
-        d2 = w.pairs[p, 1]
-        h = pair_hull(w.X, perm, a, b, d1, d2, sc)
         la = np.log(P * pe_row[p] / tot_pe)
-        for i in range(K):
-            if fixed_p >= 0 and p == fixed_p and i == 0:
-                c = fixed_c
-                s = fixed_s
-            else:
-                theta = sample_theta(sc.hx, sc.hy, h, rng)
-                c = np.cos(theta)
-                s = np.sin(theta)
-            sc.cand_p[j] = p
-            sc.cand_c[j] = c
-            sc.cand_s[j] = s
-            lzs = direction_logz(w, sc.sub, 0, m, d1, d2, c, s, sc.SS, g_sub, cfg.min_child, sc)
-            sc.cand_lz[j] = la + beta * lzs  # log of the unnormalised selection probability
-            sc.cand_w[j] = la
-            j += 1
+        lzs = direction_score(w, sc.sub, m, w.pairs[p, 0], w.pairs[p, 1], sc.cand_c[j], sc.cand_s[j], sc.SS,
+                              g_sub, cfg.min_child, sc)
+        sc.cand_lz[j] = la + beta * lzs  # log of the unnormalised selection probability
+        sc.cand_w[j] = la
     best = -np.inf
     for i in range(M):
         best = max(best, sc.cand_lz[i])
     if best == -np.inf:
         if fixed_p < 0:
-            return -1, 0.0, 0.0, -np.inf, -np.inf
+            return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, tot_pe
         best = 0.0
     tot = 0.0
     for i in range(M):
@@ -440,13 +551,14 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, fixed_p, fixed
     c = sc.cand_c[k]
     s = sc.cand_s[k]
     if not tot > 0.0 or sc.cand_lz[k] == -np.inf:
-        return pp, c, s, -np.inf, -np.inf
+        return pp, c, s, 0.0, -np.inf, -np.inf, tot_pe
     log_pi = sc.cand_lz[k] - best - np.log(tot)
     la_k = sc.cand_w[k]
     lz_k = direction_logz(w, perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], c, s, S_row, g_parent, cfg.min_child, sc)
     if lz_k == -np.inf:
-        return pp, c, s, -np.inf, lz_k
-    return pp, c, s, la_k + lz_k - np.log(M) - log_pi, lz_k
+        return pp, c, s, 0.0, -np.inf, lz_k, tot_pe
+    u = sample_offset(n, lz_k, rng, sc)
+    return pp, c, s, u, la_k + lz_k - np.log(M) - log_pi, lz_k, tot_pe
 
 
 @njit(cache=True, nogil=True)
@@ -455,10 +567,10 @@ def posterior_cut(w, cfg, p, k, rng, sc):
     leaf cannot be cut). Leaf k's perimeters must be in p.pe[k]."""
     a = p.start[k]
     b = p.end[k]
-    pp, c, s, lzh, lz = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], -1, 0.0, 0.0, rng, sc)
+    pp, c, s, u, lzh, lz, tot = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], False, -1, 0.0,
+                                                 0.0, rng, sc)
     if pp < 0 or lzh == -np.inf:
         return -1, 0.0, 0.0, 0.0, -np.inf
-    u = sample_offset(b - a, lz, rng, sc)
     return pp, c, s, u, lzh
 
 
@@ -558,35 +670,33 @@ def grow_stage(w, cfg, p, t_end, rng, sc):
 
 @njit(cache=True, nogil=True)
 def leaf_candidates(w, cfg, p, k, rng, sc):
-    """The exact cut rate of leaf k and, once in the leaf's life, its selected candidate direction and
-    log Ẑ (``p.zhat[k]``; -inf when the leaf cannot be cut)."""
+    """The exact cut rate of leaf k and, once in the leaf's life, its selected candidate cut and log Ẑ
+    (``p.zhat[k]``; -inf when the leaf cannot be cut). One hull per pair serves both."""
     a = p.start[k]
     b = p.end[k]
-    if p.rate[k] < 0.0:
-        tot = node_perimeters(w.X, p.perm, a, b, w.pairs, p.pe[k], sc)
-        p.rate[k] = tot if (b - a) >= cfg.min_leaf else 0.0
+    if (b - a) < cfg.min_leaf:
+        p.rate[k] = 0.0
+        p.zhat[k] = -np.inf
+        return
+    need_pe = p.rate[k] < 0.0
+    pp, c, s, u, lzh, lz, tot = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], need_pe, -1,
+                                                 0.0, 0.0, rng, sc)
+    if need_pe:
+        p.rate[k] = tot
     if p.rate[k] <= 0.0:
         p.zhat[k] = -np.inf
         return
-    pp, c, s, lzh, lz = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], -1, 0.0, 0.0, rng, sc)
     p.cand_p[k] = pp
     p.cand_c[k] = c
     p.cand_s[k] = s
+    p.cand_u[k] = u
     p.zhat[k] = lzh
 
 
 @njit(cache=True, nogil=True)
 def cut_from_candidates(w, cfg, p, k, rng, sc):
-    """(pair, c, s, u): leaf k's selected direction with an offset from its interval posterior."""
-    pp = p.cand_p[k]
-    c = p.cand_c[k]
-    s = p.cand_s[k]
-    a = p.start[k]
-    b = p.end[k]
-    logz = direction_logz(w, p.perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], c, s, p.S[k], p.logm[k],
-                          cfg.min_child, sc)
-    u = sample_offset(b - a, logz, rng, sc)
-    return pp, c, s, u
+    """(pair, c, s, u): leaf k's selected cut (direction and offset drawn with its candidates)."""
+    return p.cand_p[k], p.cand_c[k], p.cand_s[k], p.cand_u[k]
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -24,8 +24,8 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     tsplit (+inf for leaves), start, end (int64 ranges into perm), S (C, mo) sums of shifted targets,
     logm (C,) the partition-dependent part g of the leaf's log marginal likelihood, pe (C, P) projection
     perimeters, rate (C,) cut rate (a negative value -r means "not computed, at most r": thinning),
-    zhat (C,) log Ẑ, the leaf's estimate of E_prior[ρ] (NaN until drawn), cand_p / cand_c / cand_s (C,)
-    the direction (pair, cos θ, sin θ) its candidates selected, perm (N,), pred (N, mo) posterior mean of each
+    zhat (C,) log Ẑ, the leaf's estimate of E_prior[ρ] (NaN until drawn), cand_p / cand_c / cand_s / cand_u (C,)
+    the cut (pair, cos θ, sin θ, offset) its candidates selected, perm (N,), pred (N, mo) posterior mean of each
     point's leaf, rterm (N,) each point's squared rank difference,
     st = [clock, Σ leaf logm, Σ rterm, log weight accumulated in the current stage],
     ist = [n_nodes, n_leaves].
@@ -37,19 +37,21 @@ import numpy as np
 
 from .sort import radix_scratch
 
+SCORE_BINS = 32  # bins of the candidates' selection scores (grow.direction_score)
+
 Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "amapw", "trank", "lgn", "qcoef",
                                "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt"])
 Config = namedtuple("Config", ["min_leaf", "min_child", "max_leaves", "use_rank", "n_candidates", "subsample"])
 Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S",
-                                   "logm", "pe", "rate", "zhat", "cand_p", "cand_c", "cand_s",
+                                   "logm", "pe", "rate", "zhat", "cand_p", "cand_c", "cand_s", "cand_u",
                                    "perm", "pred", "rterm", "st", "ist"])
 Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", "order", "idx", "lw", "SL", "SR",
                                  "cand_p", "cand_c", "cand_s", "cand_lz", "cand_w", "qbuf", "rbuf", "pair_w",
-                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_l", "fen_a"])
+                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_l", "fen_a", "bcnt", "blw"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
 NODE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S", "logm", "pe", "rate", "zhat",
-               "cand_p", "cand_c", "cand_s")
+               "cand_p", "cand_c", "cand_s", "cand_u")
 
 
 def empty_particle(cap: int, N: int, P: int, mo: int) -> Particle:
@@ -58,7 +60,7 @@ def empty_particle(cap: int, N: int, P: int, mo: int) -> Particle:
         cc=np.empty(cap), ss=np.empty(cap), uu=np.empty(cap), tsplit=np.empty(cap),
         start=np.empty(cap, np.int64), end=np.empty(cap, np.int64), S=np.empty((cap, mo)),
         logm=np.empty(cap), pe=np.empty((cap, P)), rate=np.empty(cap), zhat=np.empty(cap),
-        cand_p=np.empty(cap, np.int64), cand_c=np.empty(cap), cand_s=np.empty(cap), perm=np.empty(N, np.int64), pred=np.empty((N, mo)), rterm=np.zeros(N), st=np.zeros(4),
+        cand_p=np.empty(cap, np.int64), cand_c=np.empty(cap), cand_s=np.empty(cap), cand_u=np.empty(cap), perm=np.empty(N, np.int64), pred=np.empty((N, mo)), rterm=np.zeros(N), st=np.zeros(4),
         ist=np.zeros(2, np.int64))
 
 
@@ -74,4 +76,5 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         SL=np.empty(mo), SR=np.empty(mo), cand_p=np.empty(K, np.int64), cand_c=np.empty(K), cand_s=np.empty(K),
         cand_lz=np.empty(K), cand_w=np.empty(K), qbuf=np.empty(m), rbuf=np.empty(m), pair_w=np.empty(P),
         absr=np.empty(cap), rk1=rk1, rk2=rk2, ri2=ri2, rhist=rhist, sub=np.empty(SUBSAMPLE, np.int64),
-        SS=np.empty(mo), fen_l=np.zeros(n_breaks + 1), fen_a=np.zeros(n_breaks + 1))
+        SS=np.empty(mo), fen_l=np.zeros(n_breaks + 1), fen_a=np.zeros(n_breaks + 1),
+        bcnt=np.empty(SCORE_BINS + 1, np.int64), blw=np.empty(SCORE_BINS))

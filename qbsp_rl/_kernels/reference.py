@@ -156,8 +156,8 @@ def reference_logw(w, cfg, f, b_prev, b_time, rng, sc):
         else:
             # a node left whole: fresh candidates (auxiliary variables of the node, drawn once)
             if np.isnan(f.zhat[v]):
-                f.zhat[v] = choose_direction(w, cfg, f.perm, a, b, f.S[v], f.logm[v], f.pe[v], -1, 0.0, 0.0,
-                                             rng, sc)[3]
+                f.zhat[v] = choose_direction(w, cfg, f.perm, a, b, f.S[v], f.logm[v], f.pe[v], False, -1, 0.0,
+                                             0.0, rng, sc)[4]
             lzh = f.zhat[v]
         total += _logaddexp(-r * dt, np.log(ps) + lzh)
     return total
