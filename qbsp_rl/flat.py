@@ -132,12 +132,64 @@ class FlatForest:
                     depth += 1
                 frontier = nxt
             tinfo[t] = (lo, depth)
-        rows_vary = [np.ptp(self.value[self.tree_nodes(t)], axis=1).max() > 0 for t in range(T)]
+        rows_vary = np.array([np.ptp(self.value[self.tree_nodes(t)], axis=1).max() > 0 for t in range(T)],
+                             dtype=bool)
         object.__setattr__(self, "_node_i", node_i)
         object.__setattr__(self, "_node_f", node_f)
         object.__setattr__(self, "_tinfo", tinfo)
         # trees whose every node adds the same amount to all actions cannot change the argmax
-        object.__setattr__(self, "_tinfo_act", np.ascontiguousarray(tinfo[np.array(rows_vary, dtype=bool)]))
+        object.__setattr__(self, "_tinfo_act", np.ascontiguousarray(tinfo[rows_vary]))
+        self._pack_bitvector(rows_vary)
+        # the one-state buffer (features are packed in 16 bits: wider states use the batch path)
+        buf = (_pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary, 0], self.bias, self.n_features)
+               if self.n_features < 1 << 16 else None)
+        object.__setattr__(self, "_act_buf", buf)
+        object.__setattr__(self, "_act1", _pk.act_one)
+
+    def _pack_bitvector(self, rows_vary):
+        """The bit-vector layout (see :mod:`qbsp_rl._kernels.predict`), or None if a tree has > 64 leaves."""
+        T = self.n_trees
+        if np.max(self.n_leaves_per_tree()) > 64:
+            object.__setattr__(self, "_qs", None)
+            return
+        rows_f, rows_i, masks, leaf_rows, tree = [], [], [], [], np.empty((T, 3), np.int64)
+        for t in range(T):
+            lo, hi = int(self.tree_offset[t]), int(self.tree_offset[t + 1])
+            # leaves numbered left to right; span[k] = (first leaf, leaf count) of the subtree at k
+            span = {}
+            first_leaf = len(leaf_rows)
+            stack = [(lo, False)]
+            while stack:
+                k, done = stack.pop()
+                if self.left[k] < 0:
+                    span[k] = (len(leaf_rows), 1)
+                    leaf_rows.append(k)
+                    continue
+                c = int(self.left[k])
+                if done:
+                    span[k] = (span[c][0], span[c][1] + span[c + 1][1])
+                else:
+                    stack += [(k, True), (c + 1, False), (c, False)]
+            tree[t] = (len(masks), 0, first_leaf)
+            for k in range(lo, hi):
+                if self.left[k] >= 0 and k in span:  # (rows no root reaches are left out)
+                    c = int(self.left[k])
+                    start, cnt = span[c]
+                    bits = ((1 << cnt) - 1) << (start - first_leaf)
+                    mask = ~bits & ((1 << 64) - 1)
+                    masks.append(mask - (1 << 64) if mask >= 1 << 63 else mask)
+                    rows_f.append((self.w1[k], self.w2[k], self.b[k]))
+                    rows_i.append((self.f1[k], self.f2[k]))
+            tree[t, 1] = len(masks)
+        qs = dict(
+            qs_f=np.array(rows_f, np.float64).reshape(-1, 3),
+            qs_i=np.array(rows_i, np.int32).reshape(-1, 2),
+            qs_mask=np.array(masks, np.int64),
+            qs_tree=tree,
+            qs_leaf=np.ascontiguousarray(self.value[np.array(leaf_rows, np.int64)]),
+        )
+        object.__setattr__(self, "_qs", qs)
+        object.__setattr__(self, "_qs_tree_act", np.ascontiguousarray(tree[rows_vary]))
 
     # ------------------------------------------------------------------ queries
     @property
@@ -186,7 +238,7 @@ class FlatForest:
         is_leaf = (self.left < 0).astype(np.int64)
         return np.add.reduceat(is_leaf, self.tree_offset[:-1].astype(np.int64))
 
-    def _check(self, X) -> tuple[np.ndarray, bool]:
+    def _states(self, X) -> tuple[np.ndarray, bool]:
         X = np.asarray(X, dtype=np.float64)
         single = X.ndim == 1
         if single:
@@ -195,29 +247,54 @@ class FlatForest:
             raise ValueError(
                 f"Expected states of shape (n, {self.n_features}) or ({self.n_features},). Got {X.shape} instead."
             )
+        return np.ascontiguousarray(X), single
+
+    def _check(self, X) -> tuple[np.ndarray, bool]:
+        X, single = self._states(X)
         if not np.all(np.isfinite(X)):
             raise ValueError("States must be finite. Got NaN or inf.")
-        return np.ascontiguousarray(X), single
+        return X, single
+
+    def _q(self, X, n_jobs, for_act):
+        """Q-estimates of contiguous float64 states X (the kernels check that they are finite); with
+        ``for_act`` only the trees that can change the argmax, summed as :func:`act_one` sums them."""
+        out = np.empty((X.shape[0], self.n_actions))
+        qs = self._qs
+        if qs is not None:
+            kern = _pk.qs_predict_parallel if n_jobs != 1 else _pk.qs_predict_serial
+            bad = kern(X, qs["qs_f"], qs["qs_i"], qs["qs_mask"], self._qs_tree_act if for_act else qs["qs_tree"],
+                       qs["qs_leaf"], self.bias, out)
+        else:
+            kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
+            bad = kern(X, self._node_i, self._node_f, self.value, self._tinfo_act if for_act else self._tinfo,
+                       self.bias, out)
+        if bad:
+            raise ValueError("States must be finite. Got NaN or inf.")
+        return out
 
     def predict(self, X, *, n_jobs: int = 1) -> np.ndarray:
         """Q-estimates, shape (n, n_actions); a single state (d,) gives (n_actions,)."""
-        X, single = self._check(X)
-        out = np.empty((X.shape[0], self.n_actions))
-        kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
-        kern(X, self._node_i, self._node_f, self.value, self._tinfo, self.bias, out)
+        X, single = self._states(X)
+        out = self._q(X, n_jobs, False)
         return out[0] if single else out
 
     def act(self, X, *, n_jobs: int = 1):
-        """Greedy actions (ties to the lowest index); a single state gives an int."""
-        if type(X) is np.ndarray and X.ndim == 1 and X.dtype == np.float64 and X.shape[0] == self.n_features:
-            a = _pk.act_one(X, self._node_i, self._node_f, self.value, self._tinfo_act, self.bias)
-            if a < 0:
+        """Greedy actions (ties to the lowest index); a single state gives an int.
+
+        One state and a batch sum the same trees in the same order, so they agree bit for bit (the value
+        tree of an advantage forest, which adds the same number to every action, is left out of both).
+        """
+        if type(X) is np.ndarray and X.ndim == 1 and self._act_buf is not None:
+            a = self._act1(X if X.dtype == np.float64 else X.astype(np.float64), self._act_buf)
+            if a >= 0:
+                return a
+            if a == -1:
                 raise ValueError("States must be finite. Got NaN or inf.")
-            return int(a)
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim == 1 and X.shape[0] == self.n_features:
-            return self.act(np.ascontiguousarray(X))
-        return np.argmax(self.predict(X, n_jobs=n_jobs), axis=1)
+        X, single = self._states(X)
+        if single and self._act_buf is not None:
+            return self.act(X[0])
+        acts = np.argmax(self._q(X, n_jobs, True), axis=1)
+        return int(acts[0]) if single else acts
 
     def apply(self, X, *, n_jobs: int = 1) -> np.ndarray:
         """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""

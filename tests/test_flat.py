@@ -102,3 +102,143 @@ def test_flat_view_reads_like_the_forest():
         assert flat.n_features_in_ == 3
         assert flat.flat() is flat
         np.testing.assert_array_equal(flat.act(X), f.act(X))
+
+
+# ---------------------------------------------------------------------------- prediction kernels (issue 9)
+def _python_leaf(flat, t, x):
+    """Reference traversal of the public arrays: left child iff w1 x[f1] + w2 x[f2] < b, right = left + 1."""
+    k = int(flat.tree_offset[t])
+    while flat.left[k] >= 0:
+        k = int(flat.left[k]) + (0 if flat.w1[k] * x[flat.f1[k]] + flat.w2[k] * x[flat.f2[k]] < flat.b[k] else 1)
+    return k
+
+
+def _python_q(flat, x, trees):
+    q = flat.bias.copy()
+    for t in trees:
+        q += flat.value[_python_leaf(flat, t, x)]
+    return q
+
+
+def _random_forest(n_leaves, n_trees=3, d=4, m=2, seed=0, depth_first=True, ties=False):
+    """A hand-made FlatForest: unbalanced trees (the deepest leaf is split most of the time), dyadic cuts
+    so that grid states land exactly on cut lines, and leaf values from a small set (frequent Q ties,
+    including ties broken by the last bit; the same bias for every action). Tree 0 is a value tree (a constant row per node)."""
+    rng = np.random.default_rng(seed)
+    cols = {k: [] for k in ("left", "f1", "f2", "w1", "w2", "b")}
+    values, offsets, kinds, actions = [], [0], [], []
+    ulp = np.nextafter(0.25, 1.0) - 0.25
+    pool = np.array([0.0, 0.25, 0.25 + ulp, 0.5, -0.25, 0.25 - ulp])
+    if ties:
+        pool = np.array([0.25, 0.25 + ulp, 0.25 - ulp])
+    for t in range(n_trees):
+        left, depth = [-1], [0]
+        while sum(1 for c in left if c < 0) < n_leaves[t]:
+            leaves = [k for k, c in enumerate(left) if c < 0]
+            k = max(leaves, key=lambda i: depth[i]) if depth_first and rng.random() < 0.8 else rng.choice(leaves)
+            left[k] = len(left)
+            left += [-1, -1]
+            depth += [depth[k] + 1] * 2
+        n = len(left)
+        cols["left"] += left
+        f1 = rng.integers(0, d, n)
+        f2 = rng.integers(0, d, n)
+        cols["f1"] += f1.tolist()
+        cols["f2"] += f2.tolist()
+        cols["w1"] += rng.choice([1.0, -1.0, 0.5, 2.0], n).tolist()
+        cols["w2"] += np.where(rng.random(n) < 0.3, 0.0, rng.choice([1.0, -0.5, 0.25], n)).tolist()
+        cols["b"] += rng.choice([0.0, 0.25, -0.5, 0.75], n).tolist()
+        if t == 0:
+            values.append(np.repeat(rng.choice(pool, (n, 1)), m, axis=1) * 3.0)
+            kinds.append("value")
+            actions.append(-1)
+        else:
+            v = np.zeros((n, m))
+            a = (t - 1) % m
+            v[:, a] = rng.choice(pool, n)
+            values.append(v)
+            kinds.append("advantage")
+            actions.append(a)
+        offsets.append(offsets[-1] + n)
+    glob = np.array(cols["left"])
+    for t in range(n_trees):  # local child indices -> concatenated rows
+        s = slice(offsets[t], offsets[t + 1])
+        glob[s] = np.where(glob[s] >= 0, glob[s] + offsets[t], -1)
+    n = offsets[-1]
+    return FlatForest(n_features=d, n_actions=m, tree_offset=offsets, left=glob, f1=cols["f1"], f2=cols["f2"],
+                      w1=cols["w1"], w2=cols["w2"], b=cols["b"], value=np.vstack(values),
+                      bias=np.full(m, 0.125), n_samples=np.ones(n), sse=np.zeros(n), lo=np.zeros(d),
+                      scale=np.ones(d), tree_kind=tuple(kinds), tree_action=actions)
+
+
+def _grid_states(n, d, seed):
+    rng = np.random.default_rng(seed)
+    return rng.integers(-6, 7, (n, d)) * 0.125  # dyadic: w1 x1 + w2 x2 is exact, often exactly b
+
+
+@pytest.mark.parametrize("n_leaves, m, bitvector", [
+    ((1, 32, 32), 2, True),        # CartPole-sized, a one-leaf value tree
+    ((64, 64, 7, 64), 3, True),    # 64 leaves: the last bit of the mask is a leaf
+    ((20, 100, 30), 2, False),     # > 64 leaves: the traversal kernels
+])
+def test_kernels_match_a_python_traversal_on_unbalanced_trees(n_leaves, m, bitvector):
+    flat = _random_forest(n_leaves, n_trees=len(n_leaves), m=m, seed=len(n_leaves) + m)
+    assert (flat._qs is not None) == bitvector
+    depths = flat._tinfo[:, 1]
+    assert depths.max() >= 12  # unbalanced and deep
+    X = np.vstack([_grid_states(3000, 4, 1), np.random.default_rng(2).normal(size=(1001, 4))])
+    on_a_cut = [flat.w1[k] * x[flat.f1[k]] + flat.w2[k] * x[flat.f2[k]] == flat.b[k]
+                for x in X[:200] for k in np.flatnonzero(flat.left >= 0)]
+    assert np.mean(on_a_cut) > 0.02  # many (state, cut) pairs sit exactly on the line
+    ref = np.array([_python_q(flat, x, range(flat.n_trees)) for x in X])
+    np.testing.assert_array_equal(flat.predict(X), ref)  # bit for bit, summed in tree order
+    np.testing.assert_array_equal(flat.predict(X, n_jobs=2), ref)
+    np.testing.assert_array_equal(flat.predict(X[:77]), ref[:77])  # a partial block
+    leaves = np.array([[_python_leaf(flat, t, x) - flat.tree_offset[t] for t in range(flat.n_trees)] for x in X])
+    np.testing.assert_array_equal(flat.apply(X), leaves)
+
+
+@pytest.mark.parametrize("n_leaves", [(1, 32, 32), (16, 64, 64), (8, 90, 70)])
+def test_batch_act_is_single_state_act_bit_for_bit_at_near_ties(n_leaves):
+    flat = _random_forest(n_leaves, seed=sum(n_leaves), ties=True)
+    X = np.vstack([_grid_states(4000, 4, 3), np.random.default_rng(4).normal(size=(500, 4))])
+    act_trees = [t for t in range(flat.n_trees) if flat.tree_kind[t] != "value"]
+    q = np.array([_python_q(flat, x, act_trees) for x in X])
+    want = np.argmax(q, axis=1)
+    # the test is about near-ties: many states have Q-values equal or 1 ulp apart
+    gap = np.abs(q[:, 0] - q[:, 1])
+    assert np.mean(gap == 0) > 0.05 and np.mean((gap > 0) & (gap < 1e-15)) > 0.05
+    single = np.array([flat.act(x) for x in X])
+    np.testing.assert_array_equal(single, want)
+    np.testing.assert_array_equal(flat.act(X), want)
+    np.testing.assert_array_equal(flat.act(X, n_jobs=2), want)
+    assert [flat.act(list(x)) for x in X[:50]] == want[:50].tolist()  # non-array input
+    assert [flat.act(x.astype(np.float32)) for x in X[:50]] == want[:50].tolist()  # grid values are exact in f32
+    assert all(isinstance(flat.act(x), int) for x in X[:5])
+
+
+def test_act_and_predict_on_a_trained_forest_agree_in_every_form():
+    X, Q = _toy(900)
+    f = QBSPForest(3, seed=2, **SMALL).partial_fit(X[:450], Q[:450]).partial_fit(X[450:], Q[450:])
+    flat = f.flat()
+    Xt = np.vstack([_toy(700, seed=5)[0], X[:300]])
+    single = [f.act(x) for x in Xt]
+    assert single == flat.act(Xt).tolist() == f.act(Xt).tolist()
+    assert single == [flat.act(np.asfortranarray(Xt)[i]) for i in range(len(Xt))]  # a strided row
+    np.testing.assert_array_equal(flat.predict(Xt), _oracle_predict(flat, Xt))
+    np.testing.assert_array_equal(flat.predict(Xt, n_jobs=2), flat.predict(Xt))
+
+
+@pytest.mark.parametrize("n_leaves", [(1, 32, 32), (8, 90, 70)])
+def test_non_finite_states_are_refused_in_every_block(n_leaves):
+    flat = _random_forest(n_leaves)
+    X = _grid_states(300, 4, 0)
+    for i, bad in [(0, np.nan), (150, np.inf), (299, -np.inf)]:
+        Xb = X.copy()
+        Xb[i, 3] = bad
+        for call in (lambda: flat.predict(Xb), lambda: flat.predict(Xb, n_jobs=2), lambda: flat.act(Xb),
+                     lambda: flat.act(Xb[i]), lambda: flat.predict(Xb[i])):
+            with pytest.raises(ValueError, match="finite"):
+                call()
+    with pytest.raises(ValueError, match=r"states of shape \(n, 4\)"):
+        flat.act(np.zeros(5))

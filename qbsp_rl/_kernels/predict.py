@@ -1,35 +1,121 @@
 """Batch and single-state prediction over the frozen, flat view of a forest.
 
-The kernels read a packed form of :class:`qbsp_rl.flat.FlatForest` (built once per view):
+Every kernel takes the same cut decision at a node: go right iff ``w1 * x[f1] + w2 * x[f2] >= b``,
+evaluated in float64 as two products and one sum (no fastmath, no fused multiply-add), so all of them
+reach the same leaf as the plain reading of :class:`qbsp_rl.flat.FlatForest` and as export/Z3. The
+Q-estimate is then ``bias`` plus the trees' leaf rows, added in tree order, so batch and single-state
+results agree bit for bit.
 
-* ``node_i`` (N, 3) int32: ``[next, f1, f2]`` where ``next`` is the left child of an internal node and
-  the node itself for a leaf; ``node_f`` (N, 3) float64: ``[w1, w2, b]``, with ``w1 = w2 = 0, b = 1``
-  for a leaf. One descent step is then branch-free for both kinds of node:
-  ``k = next[k] + (w1 * x[f1] + w2 * x[f2] >= b)`` (a leaf maps to itself), and a tree is traversed
-  with exactly ``depth`` steps. Children sit side by side: the right child is ``left + 1``.
-* ``tinfo`` (T, 2) int64: root row and depth of every tree.
+Three layouts, all built once per view by :meth:`FlatForest._pack`:
 
-Batches are processed tree by tree over blocks of states: the block's descents are independent, so
-the CPU overlaps their memory loads instead of waiting on one chain of dependent loads.
+* **Bit-vector (QuickScorer-style) batch kernels** ``qs_predict_*`` for forests whose trees have at
+  most 64 leaves (every default forest: ``max_leaves="auto"`` is ``max(32, 8 d)``). A tree's leaves are
+  numbered left to right; an internal node ``k`` carries ``mask[k]`` = all leaves except those of its
+  left subtree. A state starts with all 64 bits set and, for every internal node whose cut sends it
+  right, ands in ``mask[k]``; its exit leaf is the lowest bit left (the leftmost leaf not ruled out).
+  Every internal node is evaluated for a block of states at once over the block's transposed
+  features, a loop without dependent loads or branches that the compiler vectorises; the cost is the
+  node count, whatever the trees' shape or depth.
+  ``qs_f`` (Ni, 3) float64 ``[w1, w2, b]``, ``qs_i`` (Ni, 2) int32 ``[f1, f2]``, ``qs_mask`` (Ni,)
+  int64, ``qs_tree`` (T, 3) int64 ``[first internal row, end row, first leaf row]``, ``qs_leaf``
+  (L, m) float64 leaf rows in left-to-right order.
+* **Traversal batch kernels** ``predict_*`` (any tree size): ``node_i`` (N, 3) int32
+  ``[next, f1, f2]`` where ``next`` is the left child of an internal node and the node itself for a
+  leaf; ``node_f`` (N, 3) float64 ``[w1, w2, b]``, with ``w1 = w2 = 0, b = 1`` for a leaf. One descent
+  step is then branch-free for both kinds of node: ``k = next[k] + (w1 * x[f1] + w2 * x[f2] >= b)``
+  (a leaf maps to itself), and a tree is traversed with exactly ``depth`` steps; ``tinfo`` (T, 2)
+  int64 holds the root row and depth of every tree. Blocks of states are interleaved so the CPU
+  overlaps their memory loads.
+* **One packed buffer for a single state** (``act_one``): dispatching a numba call costs about a
+  hundred nanoseconds per array argument, so the state and one float64 buffer are all it takes (see
+  :func:`pack_act_buffer`).
+
+Batch kernels also check that every state is finite (they return the number of rows that are not),
+so the caller makes no extra pass over the states.
 """
 import numpy as np
 from numba import njit, prange
+from numba.cpython.unsafe.numbers import trailing_zeros
 
 _BLOCK = 16
+_QS_BLOCK = 128
 
 
+# ---------------------------------------------------------------------------- bit-vector batch kernels
+def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out):
+    n, d = X.shape
+    m = qs_leaf.shape[1]
+    n_blocks = (n + _QS_BLOCK - 1) // _QS_BLOCK
+    stride = _QS_BLOCK + 8  # padded rows: the feature rows and the masks do not alias modulo 4 KiB
+    bad = 0
+    for blk in prange(n_blocks):
+        i0 = blk * _QS_BLOCK
+        nb = min(n, i0 + _QS_BLOCK) - i0
+        # one scratch allocation per block: transposed features, the running bit masks, the sums
+        work = np.zeros((d + 1 + m) * stride)
+        xt = work[:d * stride].reshape((d, stride))
+        mk = work[d * stride:(d + 1) * stride].view(np.int64)
+        acc = work[(d + 1) * stride:].reshape((m, stride))
+        for j in range(nb):
+            for f in range(d):
+                xt[f, j] = X[i0 + j, f]
+        nbad = 0
+        for f in range(d):
+            for j in range(_QS_BLOCK):
+                nbad += 0 if abs(xt[f, j]) <= 1.7976931348623157e308 else 1  # NaN and inf fail
+        bad += nbad
+        for a in range(m):
+            for j in range(_QS_BLOCK):
+                acc[a, j] = bias[a]
+        for t in range(qs_tree.shape[0]):
+            for j in range(_QS_BLOCK):
+                mk[j] = -1
+            for k in range(qs_tree[t, 0], qs_tree[t, 1]):
+                w1 = qs_f[k, 0]
+                w2 = qs_f[k, 1]
+                b = qs_f[k, 2]
+                f1 = qs_i[k, 0]
+                f2 = qs_i[k, 1]
+                msk = qs_mask[k]
+                for j in range(_QS_BLOCK):
+                    mk[j] &= msk if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1
+            base = qs_tree[t, 2]
+            for j in range(nb):
+                row = base + trailing_zeros(mk[j])
+                for a in range(m):
+                    acc[a, j] += qs_leaf[row, a]
+        for j in range(nb):
+            for a in range(m):
+                out[i0 + j, a] = acc[a, j]
+    return bad
+
+
+# One Python function, two compiled twins (serial / parallel over blocks); results are identical.
+qs_predict_serial = njit(cache=True, nogil=True)(_qs_predict_impl)
+qs_predict_parallel = njit(cache=True, nogil=True, parallel=True)(_qs_predict_impl)
+
+
+# ---------------------------------------------------------------------------- traversal batch kernels
 def _predict_impl(X, node_i, node_f, value, tinfo, bias, out):
-    n = X.shape[0]
+    n, d = X.shape
     m = value.shape[1]
     n_blocks = (n + _BLOCK - 1) // _BLOCK
+    bad = 0
     for blk in prange(n_blocks):
         i0 = blk * _BLOCK
         i1 = min(n, i0 + _BLOCK)
         nb = i1 - i0
         ks = np.empty(_BLOCK, np.int64)
+        nbad = 0
         for j in range(nb):
+            ok = True
+            for f in range(d):
+                ok = ok and np.isfinite(X[i0 + j, f])
+            if not ok:
+                nbad += 1
             for a in range(m):
                 out[i0 + j, a] = bias[a]
+        bad += nbad
         for t in range(tinfo.shape[0]):
             root = tinfo[t, 0]
             for j in range(nb):
@@ -43,32 +129,90 @@ def _predict_impl(X, node_i, node_f, value, tinfo, bias, out):
                 k = ks[j]
                 for a in range(m):
                     out[i0 + j, a] += value[k, a]
+    return bad
 
 
-# One Python function, two compiled twins (serial / parallel over blocks); results are identical.
 predict_serial = njit(cache=True, nogil=True)(_predict_impl)
 predict_parallel = njit(cache=True, nogil=True, parallel=True)(_predict_impl)
 
 
-@njit(cache=True, nogil=True)
-def act_one(x, node_i, node_f, value, tinfo, bias):
-    """Greedy action for one raw state (ties to the lowest index); -1 if x has a non-finite entry.
+# ---------------------------------------------------------------------------- one state
+# Buffer layout (float64, with an int64 view of the same memory):
+#   ints [0:8]   : n_features d, n_actions m, number of trees T, node offset, value offset, bias offset
+#   ints [8:8+T] : root record of every tree that can change the argmax
+#   node record r at node offset + 4 r: [w1, w2, b, (next << 32) | (f1 << 16) | f2]
+#                (a leaf: next = r, so the loop stops there)
+#   value row of record r at value offset + m r; bias at bias offset.
+_HDR = 8
 
-    ``tinfo`` may list only the trees that can change the argmax (value trees add the same number to
-    every action and are left out by the caller).
-    """
-    for j in range(x.shape[0]):
+
+def pack_act_buffer(node_i, node_f, value, roots, bias, n_features):
+    """The single float64 buffer :func:`act_one` reads (``roots``: root rows of the trees to sum)."""
+    n, m = value.shape
+    T = len(roots)
+    node_off = _HDR + T
+    node_off += node_off % 2  # 16-byte aligned records: two per cache line
+    val_off = node_off + 4 * n
+    bias_off = val_off + m * n
+    buf = np.zeros(bias_off + m)
+    bi = buf.view(np.int64)
+    bi[:6] = (n_features, m, T, node_off, val_off, bias_off)
+    bi[_HDR:_HDR + T] = roots
+    rec = buf[node_off:val_off].reshape(n, 4)
+    rec[:, :3] = node_f
+    code = (node_i[:, 0].astype(np.int64) << 32) | (node_i[:, 1].astype(np.int64) << 16) | node_i[:, 2]
+    bi[node_off:val_off].reshape(n, 4)[:, 3] = code
+    buf[val_off:bias_off] = value.ravel()
+    buf[bias_off:] = bias
+    return buf
+
+
+@njit(cache=True, nogil=True)
+def act_one(x, buf):
+    """Greedy action for one raw state (ties to the lowest index); -1 if x has a non-finite entry,
+    -2 if it does not have n_features entries."""
+    bi = buf.view(np.int64)
+    d = bi[0]
+    if x.shape[0] != d:
+        return -2
+    for j in range(d):
         if not np.isfinite(x[j]):
             return -1
-    m = value.shape[1]
-    q = bias.copy()
-    for t in range(tinfo.shape[0]):
-        k = tinfo[t, 0]
-        for _ in range(tinfo[t, 1]):
-            v = node_f[k, 0] * x[node_i[k, 1]] + node_f[k, 1] * x[node_i[k, 2]]
-            k = node_i[k, 0] + (1 if v >= node_f[k, 2] else 0)
+    m = bi[1]
+    node_off = bi[3]
+    val_off = bi[4]
+    bias_off = bi[5]
+    if m == 2:  # the common case without a scratch array
+        q0 = buf[bias_off]
+        q1 = buf[bias_off + 1]
+        for t in range(bi[2]):
+            k = bi[_HDR + t]
+            while True:
+                o = node_off + 4 * k
+                code = bi[o + 3]
+                nxt = code >> 32
+                if nxt == k:
+                    break
+                v = buf[o] * x[(code >> 16) & 0xFFFF] + buf[o + 1] * x[code & 0xFFFF]
+                k = nxt + (1 if v >= buf[o + 2] else 0)
+            q0 += buf[val_off + 2 * k]
+            q1 += buf[val_off + 2 * k + 1]
+        return 1 if q1 > q0 else 0
+    q = np.empty(m)
+    for a in range(m):
+        q[a] = buf[bias_off + a]
+    for t in range(bi[2]):
+        k = bi[_HDR + t]
+        while True:
+            o = node_off + 4 * k
+            code = bi[o + 3]
+            nxt = code >> 32
+            if nxt == k:
+                break
+            v = buf[o] * x[(code >> 16) & 0xFFFF] + buf[o + 1] * x[code & 0xFFFF]
+            k = nxt + (1 if v >= buf[o + 2] else 0)
         for a in range(m):
-            q[a] += value[k, a]
+            q[a] += buf[val_off + m * k + a]
     best = 0
     for a in range(1, m):
         if q[a] > q[best]:
@@ -76,6 +220,7 @@ def act_one(x, node_i, node_f, value, tinfo, bias):
     return best
 
 
+# ---------------------------------------------------------------------------- leaf indices
 def _apply_impl(X, node_i, node_f, tinfo, out):
     for i in prange(X.shape[0]):
         for t in range(tinfo.shape[0]):

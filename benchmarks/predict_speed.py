@@ -1,0 +1,168 @@
+"""Prediction speed: batch predict (1 core and all cores) and single-state act, new kernels against
+the previous traversal kernel measured in the same process.
+
+    python -m benchmarks.predict_speed --forest /tmp/pred_cp.qbsp --states /tmp/probe/CartPole-v1.npz
+
+A forest is trained on the fly (10 batches of 1000 teacher transitions, ~20 s) when ``--forest`` does
+not exist yet, and saved there. The load average is printed beside every figure: the machine may be
+shared. Targets (issue 9): >= 20 M states/s on one core for CartPole, act <= 3 µs.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+from numba import njit
+
+_BLOCK = 16
+
+
+@njit(cache=True, nogil=True)
+def _old_predict(X, node_i, node_f, value, tinfo, bias, out):
+    """The traversal kernel before issue 9 (fixed-depth descent, blocks of 16), for reference."""
+    n = X.shape[0]
+    m = value.shape[1]
+    n_blocks = (n + _BLOCK - 1) // _BLOCK
+    for blk in range(n_blocks):
+        i0 = blk * _BLOCK
+        i1 = min(n, i0 + _BLOCK)
+        nb = i1 - i0
+        ks = np.empty(_BLOCK, np.int64)
+        for j in range(nb):
+            for a in range(m):
+                out[i0 + j, a] = bias[a]
+        for t in range(tinfo.shape[0]):
+            root = tinfo[t, 0]
+            for j in range(nb):
+                ks[j] = root
+            for _ in range(tinfo[t, 1]):
+                for j in range(nb):
+                    k = ks[j]
+                    v = node_f[k, 0] * X[i0 + j, node_i[k, 1]] + node_f[k, 1] * X[i0 + j, node_i[k, 2]]
+                    ks[j] = node_i[k, 0] + (1 if v >= node_f[k, 2] else 0)
+            for j in range(nb):
+                k = ks[j]
+                for a in range(m):
+                    out[i0 + j, a] += value[k, a]
+
+
+@njit(cache=True, nogil=True)
+def _old_act_one(x, node_i, node_f, value, tinfo, bias):
+    """The single-state kernel before issue 9 (6 array arguments, fixed depth), for reference."""
+    for j in range(x.shape[0]):
+        if not np.isfinite(x[j]):
+            return -1
+    m = value.shape[1]
+    q = bias.copy()
+    for t in range(tinfo.shape[0]):
+        k = tinfo[t, 0]
+        for _ in range(tinfo[t, 1]):
+            v = node_f[k, 0] * x[node_i[k, 1]] + node_f[k, 1] * x[node_i[k, 2]]
+            k = node_i[k, 0] + (1 if v >= node_f[k, 2] else 0)
+        for a in range(m):
+            q[a] += value[k, a]
+    best = 0
+    for a in range(1, m):
+        if q[a] > q[best]:
+            best = a
+    return best
+
+
+def _old_predict_flat(flat, X):
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    if not np.all(np.isfinite(X)):
+        raise ValueError("States must be finite.")
+    out = np.empty((X.shape[0], flat.n_actions))
+    _old_predict(X, flat._node_i, flat._node_f, flat.value, flat._tinfo, flat.bias, out)
+    return out
+
+
+def _best(fn, repeat):
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def _load(path: str, states: str):
+    from qbsp_rl import QBSPForest
+
+    z = np.load(states)
+    S, Q = z["S"], z["Q"]
+    if not os.path.exists(path):
+        f = QBSPForest(Q.shape[1], seed=0)
+        for i in range(0, min(10_000, len(S)), 1000):
+            f.partial_fit(S[i:i + 1000], Q[i:i + 1000])
+        f.save(path)
+    return QBSPForest.load(path), np.ascontiguousarray(S, dtype=np.float64)
+
+
+def _la() -> str:
+    return "load %.2f" % os.getloadavg()[0]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--forest", default="/tmp/pred_cp.qbsp")
+    ap.add_argument("--states", default="/tmp/probe/CartPole-v1.npz")
+    ap.add_argument("--n", type=int, default=2_000_000, help="batch size (tiled teacher states)")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--n-act", type=int, default=200_000)
+    args = ap.parse_args(argv)
+
+    forest, S = _load(args.forest, args.states)
+    flat = forest.flat()
+    print(f"forest {args.forest}: trees {list(flat.tree_kind)}, leaves {flat.n_leaves_per_tree().tolist()}, "
+          f"depths {flat._tinfo[:, 1].tolist()}, bit-vector kernel {'yes' if flat._qs is not None else 'no'}")
+    X = np.ascontiguousarray(np.tile(S, (-(-args.n // len(S)), 1))[:args.n])
+    Xs = X[:32768].copy()  # cache-resident batch: the kernels' own speed
+
+    ref = _old_predict_flat(flat, X)
+    assert np.array_equal(forest.predict(X), ref), "new and old kernels disagree"
+    assert np.array_equal(flat.predict(X, n_jobs=-1), ref), "serial and parallel kernels disagree"
+
+    rows = [
+        ("batch predict, 1 core, %d states" % len(X), lambda: _old_predict_flat(flat, X),
+         lambda: flat.predict(X), len(X)),
+        ("batch predict, 1 core, 32768 states", lambda: _old_predict_flat(flat, Xs),
+         lambda: flat.predict(Xs), len(Xs)),
+        ("forest.predict (n_jobs=%s), %d states" % (forest.n_jobs, len(X)), None,
+         lambda: forest.predict(X), len(X)),
+        ("batch predict, n_jobs=-1, %d states" % len(X), None, lambda: flat.predict(X, n_jobs=-1), len(X)),
+        ("batch act, 1 core, %d states" % len(X), None, lambda: flat.act(X), len(X)),
+    ]
+    print(f"{'':<44}{'old M/s':>10}{'new M/s':>10}{'ratio':>8}")
+    for name, old, new, n in rows:
+        tn = _best(new, args.repeat)
+        to = _best(old, args.repeat) if old is not None else np.nan
+        print(f"{name:<44}{n / to / 1e6:>10.2f}{n / tn / 1e6:>10.2f}{tn and to / tn:>8.2f}   {_la()}")
+
+    x = np.ascontiguousarray(S[123])
+    assert forest.act(x) == _old_act_one(x, flat._node_i, flat._node_f, flat.value, flat._tinfo_act, flat.bias)
+
+    def per_call(fn):
+        fn()
+        best = np.inf
+        for _ in range(3):
+            t = time.perf_counter()
+            for _ in range(args.n_act // 3):
+                fn()
+            best = min(best, (time.perf_counter() - t) / (args.n_act // 3))
+        return best * 1e6
+
+    node_i, node_f, value, tinfo, bias = flat._node_i, flat._node_f, flat.value, flat._tinfo_act, flat.bias
+    t_old_k = per_call(lambda: _old_act_one(x, node_i, node_f, value, tinfo, bias))
+    act1, buf = flat._act1, flat._act_buf
+    t_new_k = per_call(lambda: act1(x, buf))
+    t_flat = per_call(lambda: flat.act(x))
+    t_forest = per_call(lambda: forest.act(x))
+    print(f"act kernel call alone: old {t_old_k:.2f} µs, new {t_new_k:.2f} µs   {_la()}")
+    print(f"FlatForest.act(x): {t_flat:.2f} µs; QBSPForest.act(x): {t_forest:.2f} µs   {_la()}")
+
+
+if __name__ == "__main__":
+    main()
