@@ -14,6 +14,7 @@ from ._kernels import predict as _pk
 
 __all__ = ["FlatForest"]
 
+_F64 = np.dtype(np.float64)
 _INT_FIELDS = ("tree_offset", "left", "f1", "f2")
 _FLOAT_FIELDS = ("w1", "w2", "b", "value", "bias", "n_samples", "sse", "lo", "scale")
 
@@ -140,11 +141,11 @@ class FlatForest:
         # trees whose every node adds the same amount to all actions cannot change the argmax
         object.__setattr__(self, "_tinfo_act", np.ascontiguousarray(tinfo[rows_vary]))
         self._pack_bitvector(rows_vary)
-        # the one-state buffer (features are packed in 16 bits: wider states use the batch path)
-        buf = (_pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary, 0], self.bias, self.n_features)
-               if self.n_features < 1 << 16 else None)
-        object.__setattr__(self, "_act_buf", buf)
+        # the one-state buffer (features are packed in 16 bits: wider states take the batch path)
+        object.__setattr__(self, "_act_buf", _pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary],
+                                                                 self.bias, self.n_features))
         object.__setattr__(self, "_act1", _pk.act_one)
+        object.__setattr__(self, "_f64", _F64)
 
     def _pack_bitvector(self, rows_vary):
         """The bit-vector layout (see :mod:`qbsp_rl._kernels.predict`), or None if a tree has > 64 leaves."""
@@ -284,15 +285,13 @@ class FlatForest:
         One state and a batch sum the same trees in the same order, so they agree bit for bit (the value
         tree of an advantage forest, which adds the same number to every action, is left out of both).
         """
-        if type(X) is np.ndarray and X.ndim == 1 and self._act_buf is not None:
-            a = self._act1(X if X.dtype == np.float64 else X.astype(np.float64), self._act_buf)
+        if type(X) is np.ndarray and X.ndim == 1:
+            a = self._act1(X if X.dtype is _F64 else X.astype(np.float64), self._act_buf)
             if a >= 0:
                 return a
             if a == -1:
                 raise ValueError("States must be finite. Got NaN or inf.")
-        X, single = self._states(X)
-        if single and self._act_buf is not None:
-            return self.act(X[0])
+        X, single = self._states(X)  # (raises on a shape mismatch)
         acts = np.argmax(self._q(X, n_jobs, True), axis=1)
         return int(acts[0]) if single else acts
 

@@ -603,8 +603,9 @@ class QBSPForest:
         flat = getattr(self, "flat_", None)
         if flat is None:
             self._check_fitted()
-        if type(states) is np.ndarray and states.dtype == np.float64 and states.ndim == 1:
-            return flat.act(states)  # the one-state fast path (validated inside the kernel)
+        if type(states) is np.ndarray and states.ndim == 1 and states.dtype is flat._f64:
+            a = flat._act1(states, flat._act_buf)  # the one-state kernel (validates the state itself)
+            return a if a >= 0 else flat.act(states)  # (flat.act raises the right error)
         return flat.act(self._as_states(states), n_jobs=1 if self.n_jobs == 1 else -1)
 
     @property

@@ -39,6 +39,7 @@ from numba.cpython.unsafe.numbers import trailing_zeros
 
 _BLOCK = 16
 _QS_BLOCK = 128
+_QS_CHUNK = 64  # blocks per parallel task
 
 
 # ---------------------------------------------------------------------------- bit-vector batch kernels
@@ -46,47 +47,62 @@ def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out):
     n, d = X.shape
     m = qs_leaf.shape[1]
     n_blocks = (n + _QS_BLOCK - 1) // _QS_BLOCK
+    n_chunks = (n_blocks + _QS_CHUNK - 1) // _QS_CHUNK
     stride = _QS_BLOCK + 8  # padded rows: the feature rows and the masks do not alias modulo 4 KiB
     bad = 0
-    for blk in prange(n_blocks):
-        i0 = blk * _QS_BLOCK
-        nb = min(n, i0 + _QS_BLOCK) - i0
-        # one scratch allocation per block: transposed features, the running bit masks, the sums
-        work = np.zeros((d + 1 + m) * stride)
+    for ch in prange(n_chunks):
+        # one scratch allocation per chunk of blocks: the block's transposed features, its bit masks
+        work = np.zeros((d + 1) * stride)
         xt = work[:d * stride].reshape((d, stride))
-        mk = work[d * stride:(d + 1) * stride].view(np.int64)
-        acc = work[(d + 1) * stride:].reshape((m, stride))
-        for j in range(nb):
-            for f in range(d):
-                xt[f, j] = X[i0 + j, f]
+        mk = work[d * stride:].view(np.int64)
         nbad = 0
-        for f in range(d):
-            for j in range(_QS_BLOCK):
-                nbad += 0 if abs(xt[f, j]) <= 1.7976931348623157e308 else 1  # NaN and inf fail
-        bad += nbad
-        for a in range(m):
-            for j in range(_QS_BLOCK):
-                acc[a, j] = bias[a]
-        for t in range(qs_tree.shape[0]):
-            for j in range(_QS_BLOCK):
-                mk[j] = -1
-            for k in range(qs_tree[t, 0], qs_tree[t, 1]):
-                w1 = qs_f[k, 0]
-                w2 = qs_f[k, 1]
-                b = qs_f[k, 2]
-                f1 = qs_i[k, 0]
-                f2 = qs_i[k, 1]
-                msk = qs_mask[k]
-                for j in range(_QS_BLOCK):
-                    mk[j] &= msk if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1
-            base = qs_tree[t, 2]
+        for blk in range(ch * _QS_CHUNK, min(n_blocks, (ch + 1) * _QS_CHUNK)):
+            i0 = blk * _QS_BLOCK
+            nb = min(n, i0 + _QS_BLOCK) - i0
             for j in range(nb):
-                row = base + trailing_zeros(mk[j])
+                for f in range(d):
+                    xt[f, j] = X[i0 + j, f]
+            for f in range(d):
+                for j in range(nb, _QS_BLOCK):
+                    xt[f, j] = 0.0  # a short last block: finite padding
+                for j in range(_QS_BLOCK):
+                    nbad += 0 if abs(xt[f, j]) <= 1.7976931348623157e308 else 1  # NaN and inf fail
+            q = out[i0:i0 + nb]
+            for j in range(nb):
                 for a in range(m):
-                    acc[a, j] += qs_leaf[row, a]
-        for j in range(nb):
-            for a in range(m):
-                out[i0 + j, a] = acc[a, j]
+                    q[j, a] = bias[a]
+            for t in range(qs_tree.shape[0]):
+                for j in range(_QS_BLOCK):
+                    mk[j] = -1
+                # two nodes per pass over the block (half the mask loads and stores)
+                k = qs_tree[t, 0]
+                k1 = qs_tree[t, 1]
+                while k + 1 < k1:
+                    w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
+                    f1, f2, msk = qs_i[k, 0], qs_i[k, 1], qs_mask[k]
+                    u1, u2, c = qs_f[k + 1, 0], qs_f[k + 1, 1], qs_f[k + 1, 2]
+                    g1, g2, msk2 = qs_i[k + 1, 0], qs_i[k + 1, 1], qs_mask[k + 1]
+                    for j in range(_QS_BLOCK):
+                        mk[j] &= ((msk if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1)
+                                  & (msk2 if u1 * xt[g1, j] + u2 * xt[g2, j] >= c else -1))
+                    k += 2
+                if k < k1:
+                    w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
+                    f1, f2, msk = qs_i[k, 0], qs_i[k, 1], qs_mask[k]
+                    for j in range(_QS_BLOCK):
+                        mk[j] &= msk if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1
+                base = qs_tree[t, 2]
+                if m == 2:
+                    for j in range(nb):
+                        row = base + trailing_zeros(mk[j])
+                        q[j, 0] += qs_leaf[row, 0]
+                        q[j, 1] += qs_leaf[row, 1]
+                else:
+                    for j in range(nb):
+                        row = base + trailing_zeros(mk[j])
+                        for a in range(m):
+                            q[j, a] += qs_leaf[row, a]
+        bad += nbad
     return bad
 
 
@@ -138,26 +154,27 @@ predict_parallel = njit(cache=True, nogil=True, parallel=True)(_predict_impl)
 
 # ---------------------------------------------------------------------------- one state
 # Buffer layout (float64, with an int64 view of the same memory):
-#   ints [0:8]   : n_features d, n_actions m, number of trees T, node offset, value offset, bias offset
-#   ints [8:8+T] : root record of every tree that can change the argmax
+#   ints [0:8]         : n_features d (-1: no fast path), n_actions m, number of trees T, node offset,
+#                        value offset, bias offset
+#   ints [8:8+2T]      : root record and depth of every tree that can change the argmax
 #   node record r at node offset + 4 r: [w1, w2, b, (next << 32) | (f1 << 16) | f2]
-#                (a leaf: next = r, so the loop stops there)
+#                        (a leaf: w1 = w2 = 0, b = 1, next = r, so a step stays there)
 #   value row of record r at value offset + m r; bias at bias offset.
 _HDR = 8
 
 
-def pack_act_buffer(node_i, node_f, value, roots, bias, n_features):
-    """The single float64 buffer :func:`act_one` reads (``roots``: root rows of the trees to sum)."""
+def pack_act_buffer(node_i, node_f, value, tinfo, bias, n_features):
+    """The single float64 buffer :func:`act_one` reads (``tinfo``: root and depth of the trees to sum)."""
     n, m = value.shape
-    T = len(roots)
-    node_off = _HDR + T
+    T = tinfo.shape[0]
+    node_off = _HDR + 2 * T
     node_off += node_off % 2  # 16-byte aligned records: two per cache line
     val_off = node_off + 4 * n
     bias_off = val_off + m * n
     buf = np.zeros(bias_off + m)
     bi = buf.view(np.int64)
-    bi[:6] = (n_features, m, T, node_off, val_off, bias_off)
-    bi[_HDR:_HDR + T] = roots
+    bi[:6] = (n_features if n_features < 1 << 16 else -1, m, T, node_off, val_off, bias_off)
+    bi[_HDR:_HDR + 2 * T] = np.asarray(tinfo, np.int64).ravel()
     rec = buf[node_off:val_off].reshape(n, 4)
     rec[:, :3] = node_f
     code = (node_i[:, 0].astype(np.int64) << 32) | (node_i[:, 1].astype(np.int64) << 16) | node_i[:, 2]
@@ -167,10 +184,37 @@ def pack_act_buffer(node_i, node_f, value, roots, bias, n_features):
     return buf
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _step(x, buf, bi, o):
+    code = bi[o + 3]
+    v = buf[o] * x[(code >> 16) & 0xFFFF] + buf[o + 1] * x[code & 0xFFFF]
+    return (code >> 32) + np.int64(v >= buf[o + 2])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _descend_pair(x, buf, bi, t, T):
+    """Leaves (records) of trees t and t + 1 (-1 if t is the last tree), descended side by side."""
+    node_off = bi[3]
+    k = bi[_HDR + 2 * t]
+    if t + 1 < T:
+        k2 = bi[_HDR + 2 * t + 2]
+        for _ in range(max(bi[_HDR + 2 * t + 1], bi[_HDR + 2 * t + 3])):
+            k = _step(x, buf, bi, node_off + 4 * k)
+            k2 = _step(x, buf, bi, node_off + 4 * k2)
+        return k, k2
+    for _ in range(bi[_HDR + 2 * t + 1]):
+        k = _step(x, buf, bi, node_off + 4 * k)
+    return k, -1
+
+
 @njit(cache=True, nogil=True)
 def act_one(x, buf):
     """Greedy action for one raw state (ties to the lowest index); -1 if x has a non-finite entry,
-    -2 if it does not have n_features entries."""
+    -2 if it does not have n_features entries (or the buffer has no fast path).
+
+    Trees are descended two at a time with a fixed number of branch-free steps, so the two chains of
+    dependent loads overlap; their rows are added in tree order, as the batch kernels add them.
+    """
     bi = buf.view(np.int64)
     d = bi[0]
     if x.shape[0] != d:
@@ -179,40 +223,30 @@ def act_one(x, buf):
         if not np.isfinite(x[j]):
             return -1
     m = bi[1]
-    node_off = bi[3]
+    T = bi[2]
     val_off = bi[4]
     bias_off = bi[5]
-    if m == 2:  # the common case without a scratch array
+    if m == 2:  # the common case, without a scratch array
         q0 = buf[bias_off]
         q1 = buf[bias_off + 1]
-        for t in range(bi[2]):
-            k = bi[_HDR + t]
-            while True:
-                o = node_off + 4 * k
-                code = bi[o + 3]
-                nxt = code >> 32
-                if nxt == k:
-                    break
-                v = buf[o] * x[(code >> 16) & 0xFFFF] + buf[o + 1] * x[code & 0xFFFF]
-                k = nxt + (1 if v >= buf[o + 2] else 0)
+        for t in range(0, T, 2):
+            k, k2 = _descend_pair(x, buf, bi, t, T)
             q0 += buf[val_off + 2 * k]
             q1 += buf[val_off + 2 * k + 1]
+            if k2 >= 0:
+                q0 += buf[val_off + 2 * k2]
+                q1 += buf[val_off + 2 * k2 + 1]
         return 1 if q1 > q0 else 0
     q = np.empty(m)
     for a in range(m):
         q[a] = buf[bias_off + a]
-    for t in range(bi[2]):
-        k = bi[_HDR + t]
-        while True:
-            o = node_off + 4 * k
-            code = bi[o + 3]
-            nxt = code >> 32
-            if nxt == k:
-                break
-            v = buf[o] * x[(code >> 16) & 0xFFFF] + buf[o + 1] * x[code & 0xFFFF]
-            k = nxt + (1 if v >= buf[o + 2] else 0)
+    for t in range(0, T, 2):
+        k, k2 = _descend_pair(x, buf, bi, t, T)
         for a in range(m):
             q[a] += buf[val_off + m * k + a]
+        if k2 >= 0:
+            for a in range(m):
+                q[a] += buf[val_off + m * k2 + a]
     best = 0
     for a in range(1, m):
         if q[a] > q[best]:
