@@ -79,12 +79,15 @@ def _old_predict_flat(flat, X):
     return out
 
 
-def _best(fn, repeat):
-    best = np.inf
+def _best(fns, repeat):
+    """Best wall time of every function, the functions taking turns (a shared machine's load then
+    weighs on all of them alike)."""
+    best = [np.inf] * len(fns)
     for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t)
     return best
 
 
@@ -137,29 +140,39 @@ def main(argv=None):
     ]
     print(f"{'':<44}{'old M/s':>10}{'new M/s':>10}{'ratio':>8}")
     for name, old, new, n in rows:
-        tn = _best(new, args.repeat)
-        to = _best(old, args.repeat) if old is not None else np.nan
-        print(f"{name:<44}{n / to / 1e6:>10.2f}{n / tn / 1e6:>10.2f}{tn and to / tn:>8.2f}   {_la()}")
+        if old is None:
+            tn, = _best([new], args.repeat)
+            to = np.nan
+        else:
+            to, tn = _best([old, new], args.repeat)
+        print(f"{name:<44}{n / to / 1e6:>10.2f}{n / tn / 1e6:>10.2f}{to / tn:>8.2f}   {_la()}")
 
     x = np.ascontiguousarray(S[123])
     assert forest.act(x) == _old_act_one(x, flat._node_i, flat._node_f, flat.value, flat._tinfo_act, flat.bias)
-
-    def per_call(fn):
-        fn()
-        best = np.inf
-        for _ in range(3):
-            t = time.perf_counter()
-            for _ in range(args.n_act // 3):
-                fn()
-            best = min(best, (time.perf_counter() - t) / (args.n_act // 3))
-        return best * 1e6
-
     node_i, node_f, value, tinfo, bias = flat._node_i, flat._node_f, flat.value, flat._tinfo_act, flat.bias
-    t_old_k = per_call(lambda: _old_act_one(x, node_i, node_f, value, tinfo, bias))
     act1, buf = flat._act1, flat._act_buf
-    t_new_k = per_call(lambda: act1(x, buf))
-    t_flat = per_call(lambda: flat.act(x))
-    t_forest = per_call(lambda: forest.act(x))
+    n_call = 2000
+
+    def old_kernel():
+        for _ in range(n_call):
+            _old_act_one(x, node_i, node_f, value, tinfo, bias)
+
+    def new_kernel():
+        for _ in range(n_call):
+            act1(x, buf)
+
+    def flat_act():
+        for _ in range(n_call):
+            flat.act(x)
+
+    def forest_act():  # as benchmarks.core_speed times it
+        for _ in range(n_call):
+            forest.act(x)
+
+    fns = [old_kernel, new_kernel, flat_act, forest_act]
+    for fn in fns:
+        fn()
+    t_old_k, t_new_k, t_flat, t_forest = (t / n_call * 1e6 for t in _best(fns, max(1, args.n_act // n_call)))
     print(f"act kernel call alone: old {t_old_k:.2f} µs, new {t_new_k:.2f} µs   {_la()}")
     print(f"FlatForest.act(x): {t_flat:.2f} µs; QBSPForest.act(x): {t_forest:.2f} µs   {_la()}")
 

@@ -258,20 +258,25 @@ class FlatForest:
 
     def _q(self, X, n_jobs, for_act):
         """Q-estimates of contiguous float64 states X (the kernels check that they are finite); with
-        ``for_act`` only the trees that can change the argmax, summed as :func:`act_one` sums them."""
-        out = np.empty((X.shape[0], self.n_actions))
+        ``for_act`` the greedy actions instead, from the trees that can change the argmax summed as
+        :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
+        n, m = X.shape[0], self.n_actions
         qs = self._qs
         if qs is not None:
             kern = _pk.qs_predict_parallel if n_jobs != 1 else _pk.qs_predict_serial
+            out = np.empty((0, m)) if for_act else np.empty((n, m))
+            acts = np.empty(n if for_act else 0, np.int64)
             bad = kern(X, qs["qs_f"], qs["qs_i"], qs["qs_mask"], self._qs_tree_act if for_act else qs["qs_tree"],
-                       qs["qs_leaf"], self.bias, out)
+                       qs["qs_leaf"], self.bias, out, acts)
         else:
             kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
+            out = np.empty((n, m))
             bad = kern(X, self._node_i, self._node_f, self.value, self._tinfo_act if for_act else self._tinfo,
                        self.bias, out)
+            acts = np.argmax(out, axis=1) if for_act else None
         if bad:
             raise ValueError("States must be finite. Got NaN or inf.")
-        return out
+        return acts if for_act else out
 
     def predict(self, X, *, n_jobs: int = 1) -> np.ndarray:
         """Q-estimates, shape (n, n_actions); a single state (d,) gives (n_actions,)."""
@@ -292,7 +297,7 @@ class FlatForest:
             if a == -1:
                 raise ValueError("States must be finite. Got NaN or inf.")
         X, single = self._states(X)  # (raises on a shape mismatch)
-        acts = np.argmax(self._q(X, n_jobs, True), axis=1)
+        acts = self._q(X, n_jobs, True)
         return int(acts[0]) if single else acts
 
     def apply(self, X, *, n_jobs: int = 1) -> np.ndarray:

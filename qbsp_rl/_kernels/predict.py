@@ -43,18 +43,58 @@ _QS_CHUNK = 64  # blocks per parallel task
 
 
 # ---------------------------------------------------------------------------- bit-vector batch kernels
-def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out):
+@njit(cache=True, nogil=True, inline="always")
+def _qs_cuts(mk, off, xt, qs_f, qs_i, qs_mask, k, k1):
+    """And into mk[off:off + _QS_BLOCK] the masks of internal nodes k..k1-1 whose cut sends the
+    block's states right, four (then two, then one) nodes per pass over the block."""
+    while k + 3 < k1:
+        w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
+        f1, f2, m1 = qs_i[k, 0], qs_i[k, 1], qs_mask[k]
+        u1, u2, c = qs_f[k + 1, 0], qs_f[k + 1, 1], qs_f[k + 1, 2]
+        g1, g2, m2 = qs_i[k + 1, 0], qs_i[k + 1, 1], qs_mask[k + 1]
+        v1, v2, e = qs_f[k + 2, 0], qs_f[k + 2, 1], qs_f[k + 2, 2]
+        h1, h2, m3 = qs_i[k + 2, 0], qs_i[k + 2, 1], qs_mask[k + 2]
+        z1, z2, g = qs_f[k + 3, 0], qs_f[k + 3, 1], qs_f[k + 3, 2]
+        l1, l2, m4 = qs_i[k + 3, 0], qs_i[k + 3, 1], qs_mask[k + 3]
+        for j in range(_QS_BLOCK):
+            mk[off + j] &= (((m1 if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1)
+                             & (m2 if u1 * xt[g1, j] + u2 * xt[g2, j] >= c else -1))
+                            & ((m3 if v1 * xt[h1, j] + v2 * xt[h2, j] >= e else -1)
+                               & (m4 if z1 * xt[l1, j] + z2 * xt[l2, j] >= g else -1)))
+        k += 4
+    while k + 1 < k1:
+        w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
+        f1, f2, m1 = qs_i[k, 0], qs_i[k, 1], qs_mask[k]
+        u1, u2, c = qs_f[k + 1, 0], qs_f[k + 1, 1], qs_f[k + 1, 2]
+        g1, g2, m2 = qs_i[k + 1, 0], qs_i[k + 1, 1], qs_mask[k + 1]
+        for j in range(_QS_BLOCK):
+            mk[off + j] &= ((m1 if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1)
+                            & (m2 if u1 * xt[g1, j] + u2 * xt[g2, j] >= c else -1))
+        k += 2
+    if k < k1:
+        w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
+        f1, f2, m1 = qs_i[k, 0], qs_i[k, 1], qs_mask[k]
+        for j in range(_QS_BLOCK):
+            mk[off + j] &= m1 if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1
+
+
+def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out, acts):
+    """Q-estimates into out (n, m); or, if acts has n rows, only the greedy actions (ties to the lowest
+    index) into acts, out then being ignored. Returns the number of non-finite entries of X."""
     n, d = X.shape
     m = qs_leaf.shape[1]
+    T = qs_tree.shape[0]
     n_blocks = (n + _QS_BLOCK - 1) // _QS_BLOCK
     n_chunks = (n_blocks + _QS_CHUNK - 1) // _QS_CHUNK
-    stride = _QS_BLOCK + 8  # padded rows: the feature rows and the masks do not alias modulo 4 KiB
+    stride = _QS_BLOCK + 8  # padded rows: feature rows and mask rows do not alias modulo 4 KiB
+    act = acts.shape[0] == n
     bad = 0
     for ch in prange(n_chunks):
-        # one scratch allocation per chunk of blocks: the block's transposed features, its bit masks
-        work = np.zeros((d + 1) * stride)
+        # one scratch allocation per chunk of blocks: a block's transposed features, every tree's masks
+        work = np.zeros((d + T) * stride + m)
         xt = work[:d * stride].reshape((d, stride))
-        mk = work[d * stride:].view(np.int64)
+        mk = work[d * stride:(d + T) * stride].view(np.int64)
+        qa = work[(d + T) * stride:]
         nbad = 0
         for blk in range(ch * _QS_CHUNK, min(n_blocks, (ch + 1) * _QS_CHUNK)):
             i0 = blk * _QS_BLOCK
@@ -67,41 +107,42 @@ def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out):
                     xt[f, j] = 0.0  # a short last block: finite padding
                 for j in range(_QS_BLOCK):
                     nbad += 0 if abs(xt[f, j]) <= 1.7976931348623157e308 else 1  # NaN and inf fail
-            q = out[i0:i0 + nb]
-            for j in range(nb):
-                for a in range(m):
-                    q[j, a] = bias[a]
-            for t in range(qs_tree.shape[0]):
+            for t in range(T):
+                off = t * stride
                 for j in range(_QS_BLOCK):
-                    mk[j] = -1
-                # two nodes per pass over the block (half the mask loads and stores)
-                k = qs_tree[t, 0]
-                k1 = qs_tree[t, 1]
-                while k + 1 < k1:
-                    w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
-                    f1, f2, msk = qs_i[k, 0], qs_i[k, 1], qs_mask[k]
-                    u1, u2, c = qs_f[k + 1, 0], qs_f[k + 1, 1], qs_f[k + 1, 2]
-                    g1, g2, msk2 = qs_i[k + 1, 0], qs_i[k + 1, 1], qs_mask[k + 1]
-                    for j in range(_QS_BLOCK):
-                        mk[j] &= ((msk if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1)
-                                  & (msk2 if u1 * xt[g1, j] + u2 * xt[g2, j] >= c else -1))
-                    k += 2
-                if k < k1:
-                    w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
-                    f1, f2, msk = qs_i[k, 0], qs_i[k, 1], qs_mask[k]
-                    for j in range(_QS_BLOCK):
-                        mk[j] &= msk if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1
-                base = qs_tree[t, 2]
-                if m == 2:
-                    for j in range(nb):
-                        row = base + trailing_zeros(mk[j])
-                        q[j, 0] += qs_leaf[row, 0]
-                        q[j, 1] += qs_leaf[row, 1]
-                else:
-                    for j in range(nb):
-                        row = base + trailing_zeros(mk[j])
+                    mk[off + j] = -1
+                _qs_cuts(mk, off, xt, qs_f, qs_i, qs_mask, qs_tree[t, 0], qs_tree[t, 1])
+            # exit leaf = lowest bit left; rows added to the bias in tree order
+            if m == 2:
+                for j in range(nb):
+                    s0 = bias[0]
+                    s1 = bias[1]
+                    for t in range(T):
+                        row = qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])
+                        s0 += qs_leaf[row, 0]
+                        s1 += qs_leaf[row, 1]
+                    if act:
+                        acts[i0 + j] = 1 if s1 > s0 else 0
+                    else:
+                        out[i0 + j, 0] = s0
+                        out[i0 + j, 1] = s1
+            else:
+                for j in range(nb):
+                    for a in range(m):
+                        qa[a] = bias[a]
+                    for t in range(T):
+                        row = qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])
                         for a in range(m):
-                            q[j, a] += qs_leaf[row, a]
+                            qa[a] += qs_leaf[row, a]
+                    if act:
+                        best = 0
+                        for a in range(1, m):
+                            if qa[a] > qa[best]:
+                                best = a
+                        acts[i0 + j] = best
+                    else:
+                        for a in range(m):
+                            out[i0 + j, a] = qa[a]
         bad += nbad
     return bad
 
