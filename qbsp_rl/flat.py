@@ -72,6 +72,10 @@ class FlatForest:
     tree_kind: tuple = field(default_factory=tuple)
     tree_action: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
 
+    # the one-state kernel and the dtype it takes, reachable from QBSPForest.act in one attribute look-up
+    _act1 = staticmethod(_pk.act_one)
+    _f64 = _F64
+
     def __post_init__(self):
         for name in _INT_FIELDS:
             object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.int32))
@@ -98,7 +102,9 @@ class FlatForest:
         self._pack()
 
     def _pack(self):
-        """Build the kernels' packed, self-looping form (see :mod:`qbsp_rl._kernels.predict`)."""
+        """Build the kernels' layouts (see :mod:`qbsp_rl._kernels.predict`): the packed, self-looping
+        traversal form, the bit-vector form and the one-state buffer. Private: the public fields and the
+        saved format are unchanged."""
         n = self.left.shape[0]
         internal = self.left >= 0
         node_i = np.empty((n, 3), np.int32)
@@ -144,8 +150,6 @@ class FlatForest:
         # the one-state buffer (features are packed in 16 bits: wider states take the batch path)
         object.__setattr__(self, "_act_buf", _pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary],
                                                                  self.bias, self.n_features))
-        object.__setattr__(self, "_act1", _pk.act_one)
-        object.__setattr__(self, "_f64", _F64)
 
     def _pack_bitvector(self, rows_vary):
         """The bit-vector layout (see :mod:`qbsp_rl._kernels.predict`), or None if a tree has > 64 leaves."""

@@ -13,9 +13,11 @@ Three layouts, all built once per view by :meth:`FlatForest._pack`:
   numbered left to right; an internal node ``k`` carries ``mask[k]`` = all leaves except those of its
   left subtree. A state starts with all 64 bits set and, for every internal node whose cut sends it
   right, ands in ``mask[k]``; its exit leaf is the lowest bit left (the leftmost leaf not ruled out).
-  Every internal node is evaluated for a block of states at once over the block's transposed
-  features, a loop without dependent loads or branches that the compiler vectorises; the cost is the
-  node count, whatever the trees' shape or depth.
+  Every internal node is evaluated for a block of 128 states at once over the block's transposed
+  features, four nodes per pass, a loop without dependent loads or branches that the compiler
+  vectorises; the cost is the node count, whatever the trees' shape or depth (a deep, unbalanced tree
+  costs no more than a balanced one). The same kernel gives the greedy actions directly (batch
+  ``act``), without an (n, m) array.
   ``qs_f`` (Ni, 3) float64 ``[w1, w2, b]``, ``qs_i`` (Ni, 2) int32 ``[f1, f2]``, ``qs_mask`` (Ni,)
   int64, ``qs_tree`` (T, 3) int64 ``[first internal row, end row, first leaf row]``, ``qs_leaf``
   (L, m) float64 leaf rows in left-to-right order.
@@ -26,12 +28,15 @@ Three layouts, all built once per view by :meth:`FlatForest._pack`:
   (a leaf maps to itself), and a tree is traversed with exactly ``depth`` steps; ``tinfo`` (T, 2)
   int64 holds the root row and depth of every tree. Blocks of states are interleaved so the CPU
   overlaps their memory loads.
-* **One packed buffer for a single state** (``act_one``): dispatching a numba call costs about a
+  They serve forests with a tree of more than 64 leaves.
+* **One packed buffer for a single state** (``act_one``): dispatching a numba call costs a few
   hundred nanoseconds per array argument, so the state and one float64 buffer are all it takes (see
-  :func:`pack_act_buffer`).
+  :func:`pack_act_buffer`); node records of 32 bytes, two per cache line, and trees descended two at
+  a time so the two chains of dependent loads overlap.
 
-Batch kernels also check that every state is finite (they return the number of rows that are not),
-so the caller makes no extra pass over the states.
+Batch kernels also check that every state is finite (they return the number of non-finite entries),
+so the caller makes no extra pass over the states. Batch ``act`` and ``act_one`` sum the same trees
+(those that can change the argmax) in the same order, so they agree bit for bit, ties included.
 """
 import numpy as np
 from numba import njit, prange
