@@ -242,3 +242,19 @@ def test_non_finite_states_are_refused_in_every_block(n_leaves):
                 call()
     with pytest.raises(ValueError, match=r"states of shape \(n, 4\)"):
         flat.act(np.zeros(5))
+
+
+def test_states_wider_than_the_one_state_buffer_take_the_batch_path():
+    """The one-state buffer packs feature indices in 16 bits; wider states still act and predict exactly."""
+    d = 70_000
+    flat = FlatForest(n_features=d, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[d - 1, 0, 0],
+                      f2=[3, 0, 0], w1=[1.0, 0, 0], w2=[0.5, 0, 0], b=[0.25, 0, 0], value=[[0, 0], [1, 0], [0, 1]],
+                      bias=[0, 0], n_samples=[2, 1, 1], sse=[0, 0, 0], lo=np.zeros(d), scale=np.ones(d),
+                      tree_kind=("q",), tree_action=[-1])
+    X = np.zeros((3, d))
+    X[:, d - 1] = [0.0, 0.25, 1.0]
+    X[:, 3] = [0.0, 0.0, -2.0]
+    want = [0, 1, 0]  # 0 < 0.25, 0.25 >= 0.25, 1 - 1 < 0.25
+    assert [flat.act(x) for x in X] == want
+    assert flat.act(X).tolist() == want
+    np.testing.assert_array_equal(flat.predict(X), flat.value[[1, 2, 1]])
