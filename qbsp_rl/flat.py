@@ -6,7 +6,7 @@ description that :mod:`qbsp_rl.export` and :mod:`qbsp_rl.verify` read, so none o
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -75,6 +75,14 @@ class FlatForest:
     # the one-state kernel and the dtype it takes, reachable from QBSPForest.act in one attribute look-up
     _act1 = staticmethod(_pk.act_one)
     _f64 = _F64
+
+    def __getstate__(self):  # (pickle / deepcopy) the public fields; the kernels' layouts are rebuilt
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def __setstate__(self, state):
+        for name, v in state.items():
+            object.__setattr__(self, name, v)
+        self.__post_init__()
 
     def __post_init__(self):
         for name in _INT_FIELDS:
@@ -147,9 +155,15 @@ class FlatForest:
         # trees whose every node adds the same amount to all actions cannot change the argmax
         object.__setattr__(self, "_tinfo_act", np.ascontiguousarray(tinfo[rows_vary]))
         self._pack_bitvector(rows_vary)
-        # the one-state buffer (features are packed in 16 bits: wider states take the batch path)
-        object.__setattr__(self, "_act_buf", _pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary],
-                                                                 self.bias, self.n_features))
+        # the one-state buffer (features are packed in 16 bits: wider states take the batch path). value and
+        # bias become views of its value and bias sections, so every kernel reads one copy of them and an
+        # in-place edit of flat.value or flat.bias reaches act and predict alike, as it always did.
+        buf = _pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary], self.bias, self.n_features)
+        val_off, bias_off = (int(v) for v in buf.view(np.int64)[4:6])
+        m = self.n_actions
+        object.__setattr__(self, "_act_buf", buf)
+        object.__setattr__(self, "value", buf[val_off:bias_off].reshape(n, m))
+        object.__setattr__(self, "bias", buf[bias_off:bias_off + m])
 
     def _pack_bitvector(self, rows_vary):
         """The bit-vector layout (see :mod:`qbsp_rl._kernels.predict`), or None if a tree has > 64 leaves."""
@@ -191,7 +205,7 @@ class FlatForest:
             qs_i=np.array(rows_i, np.int32).reshape(-1, 2),
             qs_mask=np.array(masks, np.int64),
             qs_tree=tree,
-            qs_leaf=np.ascontiguousarray(self.value[np.array(leaf_rows, np.int64)]),
+            qs_leaf=np.array(leaf_rows, np.int64),
         )
         object.__setattr__(self, "_qs", qs)
         object.__setattr__(self, "_qs_tree_act", np.ascontiguousarray(tree[rows_vary]))
@@ -271,7 +285,7 @@ class FlatForest:
             out = np.empty((0, m)) if for_act else np.empty((n, m))
             acts = np.empty(n if for_act else 0, np.int64)
             bad = kern(X, qs["qs_f"], qs["qs_i"], qs["qs_mask"], self._qs_tree_act if for_act else qs["qs_tree"],
-                       qs["qs_leaf"], self.bias, out, acts)
+                       qs["qs_leaf"], self.value, self.bias, out, acts)
         else:
             kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
             out = np.empty((n, m))

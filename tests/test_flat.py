@@ -258,3 +258,23 @@ def test_states_wider_than_the_one_state_buffer_take_the_batch_path():
     assert [flat.act(x) for x in X] == want
     assert flat.act(X).tolist() == want
     np.testing.assert_array_equal(flat.predict(X), flat.value[[1, 2, 1]])
+
+
+def test_in_place_edits_of_value_and_bias_reach_every_kernel_and_copies_keep_working():
+    import copy
+    import pickle
+
+    for n_leaves in [(1, 32, 32), (8, 90, 70)]:
+        flat = _random_forest(n_leaves, seed=7)
+        X = _grid_states(500, 4, 8)
+        flat.value[flat.tree_offset[1]:] *= -1.0  # what tests of verify do to a frozen view
+        flat.bias[1] += 0.0625
+        act_trees = [t for t in range(flat.n_trees) if flat.tree_kind[t] != "value"]
+        want = np.argmax([_python_q(flat, x, act_trees) for x in X], axis=1)
+        np.testing.assert_array_equal(flat.predict(X), [_python_q(flat, x, range(flat.n_trees)) for x in X])
+        assert [flat.act(x) for x in X] == flat.act(X).tolist() == want.tolist()
+        for other in (copy.deepcopy(flat), pickle.loads(pickle.dumps(flat))):
+            np.testing.assert_array_equal(other.predict(X), flat.predict(X))
+            other.bias[0] += 10.0
+            assert [other.act(x) for x in X[:20]] == other.act(X[:20]).tolist() == [0] * 20
+            assert flat.act(X[:20]).tolist() == want[:20].tolist()  # the original is untouched

@@ -19,8 +19,8 @@ Three layouts, all built once per view by :meth:`FlatForest._pack`:
   costs no more than a balanced one). The same kernel gives the greedy actions directly (batch
   ``act``), without an (n, m) array.
   ``qs_f`` (Ni, 3) float64 ``[w1, w2, b]``, ``qs_i`` (Ni, 2) int32 ``[f1, f2]``, ``qs_mask`` (Ni,)
-  int64, ``qs_tree`` (T, 3) int64 ``[first internal row, end row, first leaf row]``, ``qs_leaf``
-  (L, m) float64 leaf rows in left-to-right order.
+  int64, ``qs_tree`` (T, 3) int64 ``[first internal row, end row, first leaf]``, ``qs_leaf`` (L,)
+  int64: the node row of every leaf, in left-to-right order (values are read from ``value``).
 * **Traversal batch kernels** ``predict_*`` (any tree size): ``node_i`` (N, 3) int32
   ``[next, f1, f2]`` where ``next`` is the left child of an internal node and the node itself for a
   leaf; ``node_f`` (N, 3) float64 ``[w1, w2, b]``, with ``w1 = w2 = 0, b = 1`` for a leaf. One descent
@@ -83,11 +83,11 @@ def _qs_cuts(mk, off, xt, qs_f, qs_i, qs_mask, k, k1):
             mk[off + j] &= m1 if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1
 
 
-def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out, acts):
+def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, value, bias, out, acts):
     """Q-estimates into out (n, m); or, if acts has n rows, only the greedy actions (ties to the lowest
     index) into acts, out then being ignored. Returns the number of non-finite entries of X."""
     n, d = X.shape
-    m = qs_leaf.shape[1]
+    m = value.shape[1]
     T = qs_tree.shape[0]
     n_blocks = (n + _QS_BLOCK - 1) // _QS_BLOCK
     n_chunks = (n_blocks + _QS_CHUNK - 1) // _QS_CHUNK
@@ -123,9 +123,9 @@ def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out, acts):
                     s0 = bias[0]
                     s1 = bias[1]
                     for t in range(T):
-                        row = qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])
-                        s0 += qs_leaf[row, 0]
-                        s1 += qs_leaf[row, 1]
+                        row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
+                        s0 += value[row, 0]
+                        s1 += value[row, 1]
                     if act:
                         acts[i0 + j] = 1 if s1 > s0 else 0
                     else:
@@ -136,9 +136,9 @@ def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, bias, out, acts):
                     for a in range(m):
                         qa[a] = bias[a]
                     for t in range(T):
-                        row = qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])
+                        row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
                         for a in range(m):
-                            qa[a] += qs_leaf[row, a]
+                            qa[a] += value[row, a]
                     if act:
                         best = 0
                         for a in range(1, m):
