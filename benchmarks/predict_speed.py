@@ -1,10 +1,13 @@
 """Prediction speed: batch predict (1 core and all cores) and single-state act, new kernels against
 the previous traversal kernel measured in the same process.
 
-    python -m benchmarks.predict_speed --forest /tmp/pred_cp.qbsp --states /tmp/probe/CartPole-v1.npz
+    python -m benchmarks.predict_speed [--env CartPole-v1] [--target advantage] [--forest PATH]
+                                       [--states FILE.npz]
 
-A forest is trained on the fly (10 batches of 1000 teacher transitions, ~20 s) when ``--forest`` does
-not exist yet, and saved there. The load average is printed beside every figure: the machine may be
+States: ``--states`` (an .npz with ``S`` states and ``Q`` q-values), else the stream of
+:func:`benchmarks.core_speed._stream` (the bundled zoo teacher's play, or a synthetic stream of the same
+shape). A forest with the defaults (and ``--target``) is trained on the fly on 10 batches of 1000 of
+those transitions (~20 s) when ``--forest`` does not exist yet, and saved there. The load average is printed beside every figure: the machine may be
 shared. Targets (issue 9): >= 20 M states/s on one core for CartPole, act <= 3 µs.
 """
 from __future__ import annotations
@@ -91,13 +94,19 @@ def _best(fns, repeat):
     return best
 
 
-def _load(path: str, states: str):
+def _load(path: str, states: str | None, env: str, target: str):
     from qbsp_rl import QBSPForest
 
-    z = np.load(states)
-    S, Q = z["S"], z["Q"]
+    if states:
+        z = np.load(states)
+        S, Q = z["S"], z["Q"]
+    else:
+        from benchmarks.core_speed import _stream
+
+        S, Q, source = _stream(env, 10_000)
+        print(f"states: {source}")
     if not os.path.exists(path):
-        f = QBSPForest(Q.shape[1], seed=0)
+        f = QBSPForest(Q.shape[1], target=target, seed=0)
         for i in range(0, min(10_000, len(S)), 1000):
             f.partial_fit(S[i:i + 1000], Q[i:i + 1000])
         f.save(path)
@@ -110,14 +119,20 @@ def _la() -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--forest", default="/tmp/pred_cp.qbsp")
-    ap.add_argument("--states", default="/tmp/probe/CartPole-v1.npz")
+    ap.add_argument("--env", default="CartPole-v1")
+    ap.add_argument("--target", default="advantage", help="target of the forest trained when --forest is new")
+    ap.add_argument("--forest", default=None, help="saved forest (default: one per env and target in the temp dir)")
+    ap.add_argument("--states", default=None, help=".npz with S (states) and Q (q-values)")
     ap.add_argument("--n", type=int, default=2_000_000, help="batch size (tiled teacher states)")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--n-act", type=int, default=200_000)
     args = ap.parse_args(argv)
 
-    forest, S = _load(args.forest, args.states)
+    if args.forest is None:
+        import tempfile
+
+        args.forest = os.path.join(tempfile.gettempdir(), f"qbsp_predict_speed_{args.env}_{args.target}.qbsp")
+    forest, S = _load(args.forest, args.states, args.env, args.target)
     flat = forest.flat()
     print(f"forest {args.forest}: trees {list(flat.tree_kind)}, leaves {flat.n_leaves_per_tree().tolist()}, "
           f"depths {flat._tinfo[:, 1].tolist()}, bit-vector kernel {'yes' if flat._qs is not None else 'no'}")
