@@ -6,7 +6,7 @@ description that :mod:`qbsp_rl.export` and :mod:`qbsp_rl.verify` read, so none o
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -14,6 +14,7 @@ from ._kernels import predict as _pk
 
 __all__ = ["FlatForest"]
 
+_F64 = np.dtype(np.float64)
 _INT_FIELDS = ("tree_offset", "left", "f1", "f2")
 _FLOAT_FIELDS = ("w1", "w2", "b", "value", "bias", "n_samples", "sse", "lo", "scale")
 
@@ -71,6 +72,18 @@ class FlatForest:
     tree_kind: tuple = field(default_factory=tuple)
     tree_action: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
 
+    # the one-state kernel and the dtype it takes, reachable from QBSPForest.act in one attribute look-up
+    _act1 = staticmethod(_pk.act_one)
+    _f64 = _F64
+
+    def __getstate__(self):  # (pickle / deepcopy) the public fields; the kernels' layouts are rebuilt
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def __setstate__(self, state):
+        for name, v in state.items():
+            object.__setattr__(self, name, v)
+        self.__post_init__()
+
     def __post_init__(self):
         for name in _INT_FIELDS:
             object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.int32))
@@ -97,7 +110,9 @@ class FlatForest:
         self._pack()
 
     def _pack(self):
-        """Build the kernels' packed, self-looping form (see :mod:`qbsp_rl._kernels.predict`)."""
+        """Build the kernels' layouts (see :mod:`qbsp_rl._kernels.predict`): the packed, self-looping
+        traversal form, the bit-vector form and the one-state buffer. Private: the public fields and the
+        saved format are unchanged."""
         n = self.left.shape[0]
         internal = self.left >= 0
         node_i = np.empty((n, 3), np.int32)
@@ -132,12 +147,68 @@ class FlatForest:
                     depth += 1
                 frontier = nxt
             tinfo[t] = (lo, depth)
-        rows_vary = [np.ptp(self.value[self.tree_nodes(t)], axis=1).max() > 0 for t in range(T)]
+        rows_vary = np.array([np.ptp(self.value[self.tree_nodes(t)], axis=1).max() > 0 for t in range(T)],
+                             dtype=bool)
         object.__setattr__(self, "_node_i", node_i)
         object.__setattr__(self, "_node_f", node_f)
         object.__setattr__(self, "_tinfo", tinfo)
         # trees whose every node adds the same amount to all actions cannot change the argmax
-        object.__setattr__(self, "_tinfo_act", np.ascontiguousarray(tinfo[np.array(rows_vary, dtype=bool)]))
+        object.__setattr__(self, "_tinfo_act", np.ascontiguousarray(tinfo[rows_vary]))
+        self._pack_bitvector(rows_vary)
+        # the one-state buffer (features are packed in 16 bits: wider states take the batch path). value and
+        # bias become views of its value and bias sections, so every kernel reads one copy of them and an
+        # in-place edit of flat.value or flat.bias reaches act and predict alike, as it always did.
+        buf = _pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary], self.bias, self.n_features)
+        val_off, bias_off = (int(v) for v in buf.view(np.int64)[4:6])
+        m = self.n_actions
+        object.__setattr__(self, "_act_buf", buf)
+        object.__setattr__(self, "value", buf[val_off:bias_off].reshape(n, m))
+        object.__setattr__(self, "bias", buf[bias_off:bias_off + m])
+
+    def _pack_bitvector(self, rows_vary):
+        """The bit-vector layout (see :mod:`qbsp_rl._kernels.predict`), or None if a tree has > 64 leaves."""
+        T = self.n_trees
+        if np.max(self.n_leaves_per_tree()) > 64:
+            object.__setattr__(self, "_qs", None)
+            return
+        rows_f, rows_i, masks, leaf_rows, tree = [], [], [], [], np.empty((T, 3), np.int64)
+        for t in range(T):
+            lo, hi = int(self.tree_offset[t]), int(self.tree_offset[t + 1])
+            # leaves numbered left to right; span[k] = (first leaf, leaf count) of the subtree at k
+            span = {}
+            first_leaf = len(leaf_rows)
+            stack = [(lo, False)]
+            while stack:
+                k, done = stack.pop()
+                if self.left[k] < 0:
+                    span[k] = (len(leaf_rows), 1)
+                    leaf_rows.append(k)
+                    continue
+                c = int(self.left[k])
+                if done:
+                    span[k] = (span[c][0], span[c][1] + span[c + 1][1])
+                else:
+                    stack += [(k, True), (c + 1, False), (c, False)]
+            tree[t] = (len(masks), 0, first_leaf)
+            for k in range(lo, hi):
+                if self.left[k] >= 0 and k in span:  # (rows no root reaches are left out)
+                    c = int(self.left[k])
+                    start, cnt = span[c]
+                    bits = ((1 << cnt) - 1) << (start - first_leaf)
+                    mask = ~bits & ((1 << 64) - 1)
+                    masks.append(mask - (1 << 64) if mask >= 1 << 63 else mask)
+                    rows_f.append((self.w1[k], self.w2[k], self.b[k]))
+                    rows_i.append((self.f1[k], self.f2[k]))
+            tree[t, 1] = len(masks)
+        qs = dict(
+            qs_f=np.array(rows_f, np.float64).reshape(-1, 3),
+            qs_i=np.array(rows_i, np.int32).reshape(-1, 2),
+            qs_mask=np.array(masks, np.int64),
+            qs_tree=tree,
+            qs_leaf=np.array(leaf_rows, np.int64),
+        )
+        object.__setattr__(self, "_qs", qs)
+        object.__setattr__(self, "_qs_tree_act", np.ascontiguousarray(tree[rows_vary]))
 
     # ------------------------------------------------------------------ queries
     @property
@@ -186,7 +257,7 @@ class FlatForest:
         is_leaf = (self.left < 0).astype(np.int64)
         return np.add.reduceat(is_leaf, self.tree_offset[:-1].astype(np.int64))
 
-    def _check(self, X) -> tuple[np.ndarray, bool]:
+    def _states(self, X) -> tuple[np.ndarray, bool]:
         X = np.asarray(X, dtype=np.float64)
         single = X.ndim == 1
         if single:
@@ -195,29 +266,57 @@ class FlatForest:
             raise ValueError(
                 f"Expected states of shape (n, {self.n_features}) or ({self.n_features},). Got {X.shape} instead."
             )
+        return np.ascontiguousarray(X), single
+
+    def _check(self, X) -> tuple[np.ndarray, bool]:
+        X, single = self._states(X)
         if not np.all(np.isfinite(X)):
             raise ValueError("States must be finite. Got NaN or inf.")
-        return np.ascontiguousarray(X), single
+        return X, single
+
+    def _q(self, X, n_jobs, for_act):
+        """Q-estimates of contiguous float64 states X (the kernels check that they are finite); with
+        ``for_act`` the greedy actions instead, from the trees that can change the argmax summed as
+        :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
+        n, m = X.shape[0], self.n_actions
+        qs = self._qs
+        if qs is not None:
+            kern = _pk.qs_predict_parallel if n_jobs != 1 else _pk.qs_predict_serial
+            out = np.empty((0, m)) if for_act else np.empty((n, m))
+            acts = np.empty(n if for_act else 0, np.int64)
+            bad = kern(X, qs["qs_f"], qs["qs_i"], qs["qs_mask"], self._qs_tree_act if for_act else qs["qs_tree"],
+                       qs["qs_leaf"], self.value, self.bias, out, acts)
+        else:
+            kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
+            out = np.empty((n, m))
+            bad = kern(X, self._node_i, self._node_f, self.value, self._tinfo_act if for_act else self._tinfo,
+                       self.bias, out)
+            acts = np.argmax(out, axis=1) if for_act else None
+        if bad:
+            raise ValueError("States must be finite. Got NaN or inf.")
+        return acts if for_act else out
 
     def predict(self, X, *, n_jobs: int = 1) -> np.ndarray:
         """Q-estimates, shape (n, n_actions); a single state (d,) gives (n_actions,)."""
-        X, single = self._check(X)
-        out = np.empty((X.shape[0], self.n_actions))
-        kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
-        kern(X, self._node_i, self._node_f, self.value, self._tinfo, self.bias, out)
+        X, single = self._states(X)
+        out = self._q(X, n_jobs, False)
         return out[0] if single else out
 
     def act(self, X, *, n_jobs: int = 1):
-        """Greedy actions (ties to the lowest index); a single state gives an int."""
-        if type(X) is np.ndarray and X.ndim == 1 and X.dtype == np.float64 and X.shape[0] == self.n_features:
-            a = _pk.act_one(X, self._node_i, self._node_f, self.value, self._tinfo_act, self.bias)
-            if a < 0:
+        """Greedy actions (ties to the lowest index); a single state gives an int.
+
+        One state and a batch sum the same trees in the same order, so they agree bit for bit (the value
+        tree of an advantage forest, which adds the same number to every action, is left out of both).
+        """
+        if type(X) is np.ndarray and X.ndim == 1:
+            a = self._act1(X if X.dtype is _F64 else X.astype(np.float64), self._act_buf)
+            if a >= 0:
+                return a
+            if a == -1:
                 raise ValueError("States must be finite. Got NaN or inf.")
-            return int(a)
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim == 1 and X.shape[0] == self.n_features:
-            return self.act(np.ascontiguousarray(X))
-        return np.argmax(self.predict(X, n_jobs=n_jobs), axis=1)
+        X, single = self._states(X)  # (raises on a shape mismatch)
+        acts = self._q(X, n_jobs, True)
+        return int(acts[0]) if single else acts
 
     def apply(self, X, *, n_jobs: int = 1) -> np.ndarray:
         """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""
