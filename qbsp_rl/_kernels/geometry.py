@@ -51,6 +51,72 @@ def _keep_outside(px, py, n, polyi, npoly, work, k0):
     return k
 
 
+@njit(cache=True, nogil=True)
+def _refine(px, py, work, k, D):
+    """Filter the candidates work[:k] again with the polygon of their extreme points in D directions
+    (k θ steps of 2π / D, CCW); returns the new count (the polygon's vertices are kept)."""
+    polyi = np.empty(D, np.int64)
+    best = np.full(D, -np.inf)
+    cs = np.empty(D)
+    sn = np.empty(D)
+    for j in range(D):
+        cs[j] = np.cos(2.0 * np.pi * j / D)
+        sn[j] = np.sin(2.0 * np.pi * j / D)
+    for t in range(k):
+        i = work[t]
+        x = px[i]
+        y = py[i]
+        for j in range(D):
+            v = cs[j] * x + sn[j] * y
+            if v > best[j]:
+                best[j] = v
+                polyi[j] = i
+    npoly = 0
+    for j in range(D):
+        e = polyi[j]
+        if npoly == 0 or (px[e] != px[polyi[npoly - 1]] or py[e] != py[polyi[npoly - 1]]):
+            polyi[npoly] = e
+            npoly += 1
+    while npoly > 1 and px[polyi[npoly - 1]] == px[polyi[0]] and py[polyi[npoly - 1]] == py[polyi[0]]:
+        npoly -= 1
+    if npoly < 3:
+        return k
+    area2 = 0.0
+    for j in range(npoly):
+        jn = (j + 1) % npoly
+        area2 += px[polyi[j]] * py[polyi[jn]] - px[polyi[jn]] * py[polyi[j]]
+    if not area2 > 0.0:
+        return k
+    ax = np.empty(npoly)
+    ay = np.empty(npoly)
+    ex = np.empty(npoly)
+    ey = np.empty(npoly)
+    for j in range(npoly):
+        jn = (j + 1) % npoly
+        ax[j] = px[polyi[j]]
+        ay[j] = py[polyi[j]]
+        ex[j] = px[polyi[jn]] - ax[j]
+        ey[j] = py[polyi[jn]] - ay[j]
+    k2 = 0
+    for t in range(k):
+        i = work[t]
+        x = px[i]
+        y = py[i]
+        for j in range(npoly):
+            if ex[j] * (y - ay[j]) - ey[j] * (x - ax[j]) < 0.0:
+                vert = False
+                for q in range(npoly):
+                    vert = vert or polyi[q] == i
+                if not vert:
+                    work[k2] = i
+                    k2 += 1
+                break
+    for j in range(npoly):
+        work[k2] = polyi[j]
+        k2 += 1
+    return k2
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _lex_less(px, py, i, j):
     return px[i] < px[j] or (px[i] == px[j] and py[i] < py[j])
@@ -180,6 +246,11 @@ def convex_hull(px, py, n, out_x, out_y, work):
         for i in range(n):
             work[i] = i
         k = n
+    # many candidates left (heavy tails, curved boundaries): filter them again with finer polygons
+    D = 16
+    while k > 64 and D <= 64:
+        k = _refine(px, py, work, k, D)
+        D *= 2
     # lexicographic order (x, then y) of the candidates
     if k <= 32:
         for i in range(1, k):
