@@ -451,8 +451,13 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
 
 def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf: int, n_replicates: int,
                    rng_state: np.ndarray, target_leaves: float | None = None, budget: float | None = None,
-                   cap: int = 64) -> tuple[float, np.ndarray]:
-    """(budget B, stage ends B_1 <= ... <= B_S = B) from prior trees grown on X (§1.8).
+                   cap: int = 64, previous: np.ndarray | None = None,
+                   n_fresh: int | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """(budget B, stage ends B_1 <= ... <= B_S = B, split times) from prior trees grown on X (§1.8).
+
+    With ``previous`` (the split times this function returned for the last batch) only ``n_fresh``
+    new prior trees are grown on X and the newest ``n_replicates`` rows are pooled: the calibration
+    follows the window as it turns over at a fraction of the cost (docs/algorithm.md §3.3).
 
     Global-clock trees are nested in time, so one prior growth per replicate gives the whole
     leaves(B) curve; its mean over replicates is non-decreasing. Without a fixed ``budget``, B is the
@@ -467,13 +472,17 @@ def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf:
     data = TreeData(X, np.zeros((N, 1)), pairs, np.zeros(1), np.ones(1), np.ones(1), min_leaf, cap, False,
                     np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), n_candidates=0)
     p = Particle.empty(data, 2 * cap + 1)
-    times = _gk.prior_split_times(data.win, data.cfg, p.a, rng_state, int(n_replicates),
+    reuse = (previous is not None and n_fresh is not None and 0 < n_fresh < n_replicates
+             and previous.ndim == 2 and previous.shape[1] == max(cap - 1, 1))
+    times = _gk.prior_split_times(data.win, data.cfg, p.a, rng_state, int(n_fresh if reuse else n_replicates),
                                   data.scratch(2 * cap + 1))
+    if reuse:
+        times = np.concatenate([times, previous])[:n_replicates]
     finite = np.sort(times[np.isfinite(times)])
     if finite.size == 0:
         # nothing can be cut (too few distinct points): any budget gives one leaf
         B = 1.0 if budget is None else float(budget)
-        return B, B * np.arange(1, n_stages + 1) / n_stages
+        return B, B * np.arange(1, n_stages + 1) / n_stages, times
     # mean leaf count just after each split time
     counts = 1.0 + np.arange(1, finite.size + 1) / times.shape[0]
     if budget is None:
@@ -488,4 +497,4 @@ def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf:
         hit = np.flatnonzero(counts >= goal)
         bounds[i - 1] = min(float(finite[hit[0]]) if hit.size else B, B)
     bounds[n_stages - 1] = B
-    return B, np.maximum.accumulate(bounds)
+    return B, np.maximum.accumulate(bounds), times

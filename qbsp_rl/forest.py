@@ -39,6 +39,7 @@ _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 # cap and the stage quotas share it out): the posterior proposal fills the leaves the data support.
 _PRIOR_LEAF_FRACTION = 1.0
 _CALIBRATION_REPLICATES = 10
+_CALIBRATION_FRESH = 2   # prior trees grown per batch once a calibration exists (the rest are the last batches')
 # SMC selection by the realised gain in log marginal likelihood (docs/algorithm.md §3.5: the
 # normaliser weights picked clones that left their largest leaf whole on 2 of 8 CartPole fits)
 _WEIGHTING = "realised"
@@ -410,6 +411,7 @@ class QBSPForest:
         self.budget_ = state["budget"]
         self.n_features_in_ = X.shape[1]
         self.n_inserted_ = state["n_inserted"]
+        self._calibration = state["calibration"]
         self._structure = {name: getattr(self, name) for name in _STRUCTURAL}
         self.flat_ = self._build_flat()
         return self
@@ -445,13 +447,13 @@ class QBSPForest:
 
         max_leaves = max_leaves_cap if max_leaves_cap is not None else 2 * N + 1
         cap = int(min(max_leaves, 256))
-        budget, bounds = _smc.prior_schedule(
+        budget, bounds, calib = _smc.prior_schedule(
             DX, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
             n_replicates=_CALIBRATION_REPLICATES,
             rng_state=make_state(np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))),
             target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap),
             budget=None if self.budget is None else float(self.budget),
-            cap=cap)
+            cap=cap, previous=None if first else getattr(self, "_calibration", None), n_fresh=_CALIBRATION_FRESH)
 
         # online expansion of every stored tree (Alg. 2): the references of this batch's SMC
         n_inserted = 0
@@ -511,7 +513,7 @@ class QBSPForest:
         finally:
             if pool is not None:
                 pool.shutdown()
-        return {"budget": budget, "n_inserted": n_inserted}
+        return {"budget": budget, "n_inserted": n_inserted, "calibration": calib}
 
     @staticmethod
     def _ols_design(X):
@@ -661,6 +663,8 @@ class QBSPForest:
             "window_states": self._window.states, "window_q": self._window.q_values,
             "window_seen": np.array([self._window.n_seen], np.int64),
         }
+        if getattr(self, "_calibration", None) is not None:
+            arrays["calibration"] = self._calibration  # optional: a file without it recalibrates in full
         for i, s in enumerate(self._slots):
             arrays[f"slot{i}/amap"] = s.amap
             arrays[f"slot{i}/sigma2"] = s.sigma2
@@ -721,6 +725,8 @@ class QBSPForest:
             forest._slots = slots
             forest.budget_ = float(meta["budget"])
             forest.n_inserted_ = int(meta.get("n_inserted", 0))
+            calib = arrays.get("calibration")
+            forest._calibration = None if calib is None else np.asarray(calib, np.float64)
             forest.n_features_in_ = d
             forest._structure = {name: getattr(forest, name) for name in _STRUCTURAL}
             forest.env_info = EnvInfo.from_dict(meta.get("env_info"))  # format <= 2: nothing known
