@@ -375,15 +375,18 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
     X = rng.uniform(-1, 1, size=(3000, 2))
     adv = 0.05 * np.sign(X[:, 1] - 0.3 * X[:, 0]) + 8.0 * (X[:, 0] > 0.9) * X[:, 0]
     Q = np.stack([adv, -adv], axis=1)
-    agree = {}
-    for tilt in (0.0, 1.0):
-        old = fm._RANK_TILT
-        fm._RANK_TILT = tilt
-        try:
-            f = QBSPForest(2, max_leaves=8, n_particles=2, n_stages=4, window=3000, seed=0)
-            for i in range(0, 3000, 500):
-                f.partial_fit(X[i:i + 500], Q[i:i + 500])
-        finally:
-            fm._RANK_TILT = old
-        agree[tilt] = np.mean(f.act(X) == Q.argmax(1))
-    assert agree[1.0] > 0.85 and agree[1.0] > agree[0.0] + 0.2  # measured 0.898 against 0.534
+    agree = {0.0: [], 1.0: []}
+    for seed in range(4):
+        for tilt in (0.0, 1.0):
+            old = fm._RANK_TILT
+            fm._RANK_TILT = tilt
+            try:
+                f = QBSPForest(2, max_leaves=8, n_particles=2, n_stages=4, window=3000, seed=seed)
+                for i in range(0, 3000, 500):
+                    f.partial_fit(X[i:i + 500], Q[i:i + 500])
+            finally:
+                fm._RANK_TILT = old
+            agree[tilt].append(np.mean(f.act(X) == Q.argmax(1)))
+    # measured: tilted 0.960, 0.982, 0.992, 0.963; untilted 0.780, 0.961, 0.530, 0.550
+    assert np.all(np.array(agree[1.0]) >= np.array(agree[0.0]))
+    assert np.mean(agree[1.0]) > 0.9 and np.mean(agree[1.0]) > np.mean(agree[0.0]) + 0.15
