@@ -98,20 +98,22 @@ def _quicksort_pairs(k1, out, n, stack):
 @njit(cache=True, nogil=True)
 def argsort_into(z, n, out, k1, k2, i2, hist):
     """Write into out[:n] a stable argsort of z[:n] (-0.0 sorts before +0.0; no NaN expected)."""
-    if n <= _SMALL:
-        for i in range(n):
-            out[i] = i
-        for i in range(1, n):
-            j = i
-            v = out[i]
-            zv = z[v]
-            while j > 0 and z[out[j - 1]] > zv:
-                out[j] = out[j - 1]
-                j -= 1
-            out[j] = v
-        return
     mask = np.uint64(_NB - 1)
     sign = np.uint64(1) << np.uint64(63)
+    if n <= _SMALL:
+        # insertion sort on the same integer image (so -0.0 < +0.0 here too)
+        zb = z[:n].view(np.uint64)
+        for i in range(n):
+            b = zb[i]
+            kv = ~b if b & sign else b | sign
+            j = i
+            while j > 0 and k1[j - 1] > kv:
+                k1[j] = k1[j - 1]
+                out[j] = out[j - 1]
+                j -= 1
+            k1[j] = kv
+            out[j] = i
+        return
     if n <= _QUICK:
         # below a few thousand keys, clearing and scanning the 6 x 2048 histogram costs more than sorting
         zb = z[:n].view(np.uint64)
