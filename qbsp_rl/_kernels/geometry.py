@@ -18,10 +18,11 @@ def _cross(ox, oy, ax, ay, bx, by):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _keep_outside(px, py, n, polyi, npoly, work, k0):
-    """Append to work[k0:] the points outside the closed convex CCW polygon ``polyi[:npoly]`` (point
-    ids), then the polygon's own vertices; returns the new count. A point inside or on the boundary
-    that is not a vertex is a convex combination of vertices, so it is never a hull vertex."""
+def _keep_outside(px, py, n, polyi, npoly, work, subset):
+    """Write to work[:k] the points outside the closed convex CCW polygon ``polyi[:npoly]`` (point ids),
+    then the polygon's own vertices; returns k. The points are 0..n-1, or the ids in work[:n] when
+    ``subset`` (compacted in place). A point inside or on the boundary that is not a vertex is a convex
+    combination of vertices, so it is never a hull vertex."""
     ax = np.empty(npoly)
     ay = np.empty(npoly)
     ex = np.empty(npoly)
@@ -32,8 +33,9 @@ def _keep_outside(px, py, n, polyi, npoly, work, k0):
         ay[j] = py[polyi[j]]
         ex[j] = px[polyi[jn]] - ax[j]
         ey[j] = py[polyi[jn]] - ay[j]
-    k = k0
-    for i in range(n):
+    k = 0
+    for t in range(n):
+        i = work[t] if subset else t
         x = px[i]
         y = py[i]
         for j in range(npoly):
@@ -87,34 +89,7 @@ def _refine(px, py, work, k, D):
         area2 += px[polyi[j]] * py[polyi[jn]] - px[polyi[jn]] * py[polyi[j]]
     if not area2 > 0.0:
         return k
-    ax = np.empty(npoly)
-    ay = np.empty(npoly)
-    ex = np.empty(npoly)
-    ey = np.empty(npoly)
-    for j in range(npoly):
-        jn = (j + 1) % npoly
-        ax[j] = px[polyi[j]]
-        ay[j] = py[polyi[j]]
-        ex[j] = px[polyi[jn]] - ax[j]
-        ey[j] = py[polyi[jn]] - ay[j]
-    k2 = 0
-    for t in range(k):
-        i = work[t]
-        x = px[i]
-        y = py[i]
-        for j in range(npoly):
-            if ex[j] * (y - ay[j]) - ey[j] * (x - ax[j]) < 0.0:
-                vert = False
-                for q in range(npoly):
-                    vert = vert or polyi[q] == i
-                if not vert:
-                    work[k2] = i
-                    k2 += 1
-                break
-    for j in range(npoly):
-        work[k2] = polyi[j]
-        k2 += 1
-    return k2
+    return _keep_outside(px, py, k, polyi, npoly, work, True)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -188,7 +163,7 @@ def convex_hull(px, py, n, out_x, out_y, work):
             jn = (j + 1) % npoly
             area2 += px[polyi[j]] * py[polyi[jn]] - px[polyi[jn]] * py[polyi[j]]
         if npoly >= 3 and area2 > 0.0:
-            k = _keep_outside(px, py, n, polyi, npoly, work, 0)
+            k = _keep_outside(px, py, n, polyi, npoly, work, False)
         else:
             # the extremes are collinear: the line through the first support and the one farthest from it
             ia = polyi[0]
@@ -241,7 +216,7 @@ def convex_hull(px, py, n, out_x, out_y, work):
             if cmin < 0.0:
                 polyi[npoly] = im
                 npoly += 1
-            k = _keep_outside(px, py, n, polyi, npoly, work, 0)
+            k = _keep_outside(px, py, n, polyi, npoly, work, False)
     else:
         for i in range(n):
             work[i] = i
