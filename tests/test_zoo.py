@@ -18,11 +18,11 @@ from stable_baselines3 import DQN  # noqa: E402
 from qbsp_rl import zoo  # noqa: E402
 from qbsp_rl.cli import main  # noqa: E402
 
-ENVS = ["CartPole-v1", "LunarLander-v3", "MountainCar-v0"]
-# Reward floors of the bundled teachers over their recorded 100 evaluation episodes: CartPole's 475 is
-# gymnasium's reward threshold, LunarLander's 200 the requirement; MountainCar's -130 is just below
+ENVS = ["Acrobot-v1", "CartPole-v1", "LunarLander-v3", "MountainCar-v0"]
+# Reward floors of the bundled teachers over their recorded 100 evaluation episodes: CartPole's 475 and
+# Acrobot's -100 are gymnasium's reward thresholds, LunarLander's 200 the requirement; MountainCar's -130 is just below
 # what the recipe gives (-127.1; a few episodes time out at -200), so a worse re-trained teacher is caught.
-FLOORS = {"CartPole-v1": 475.0, "LunarLander-v3": 200.0, "MountainCar-v0": -130.0}
+FLOORS = {"Acrobot-v1": -100.0, "CartPole-v1": 475.0, "LunarLander-v3": 200.0, "MountainCar-v0": -130.0}
 # A tiny, fast training run that still performs gradient updates (the CartPole recipe waits 1000 steps).
 TINY = {"learning_starts": 50, "train_freq": 16, "gradient_steps": 4}
 
@@ -160,10 +160,10 @@ def test_bundled_evaluation_reproduces(env_id):
 
 
 def test_unknown_env_lists_available():
-    with pytest.raises(ValueError, match=r"Available: \['CartPole-v1'"):
+    with pytest.raises(ValueError, match=r"Available: \['Acrobot-v1', 'CartPole-v1'"):
         zoo.load_teacher("Pong-v5")
-    with pytest.raises(ValueError, match="No recipe for env_id 'Acrobot-v1'"):
-        zoo.train_teacher("Acrobot-v1")
+    with pytest.raises(ValueError, match="No recipe for env_id 'Pendulum-v1'"):
+        zoo.train_teacher("Pendulum-v1")
     with pytest.raises(ValueError, match="bundled teacher"):
         zoo.info("CartPole-v0")
     with pytest.raises(TypeError, match="must be a str"):

@@ -83,7 +83,7 @@ def available() -> list[str]:
     --------
     >>> from qbsp_rl import zoo
     >>> zoo.available()
-    ['CartPole-v1', 'LunarLander-v3', 'MountainCar-v0']
+    ['Acrobot-v1', 'CartPole-v1', 'LunarLander-v3', 'MountainCar-v0']
     """
     return sorted(
         env_id

@@ -45,7 +45,7 @@ def recipes() -> list[str]:
     --------
     >>> from qbsp_rl import zoo
     >>> zoo.recipes()
-    ['CartPole-v1', 'LunarLander-v3', 'MountainCar-v0']
+    ['Acrobot-v1', 'CartPole-v1', 'LunarLander-v3', 'MountainCar-v0']
     """
     return sorted(_recipes_doc()["recipes"])
 
