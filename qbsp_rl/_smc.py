@@ -15,7 +15,6 @@ from ._kernels import extend as _ek
 from ._kernels import grow as _gk
 from ._kernels import layout as _lay
 from ._kernels import reference as _rk
-from ._kernels.rng import make_state
 
 _STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "hx", "hy", "hlen",
                        "mu", "cnt", "sse")
@@ -270,10 +269,15 @@ class StoredTree:
     def extend(self, Xnew: np.ndarray, order: np.ndarray, budget: float, pairs: np.ndarray,
                rng_state: np.ndarray) -> int:
         """Online expansion with the new (scaled) points; returns how many cuts were inserted."""
-        self.ensure_nodes(2 * len(order))
-        n_ins = _ek.extend_batch(
-            Xnew, order, float(budget), pairs, rng_state, self.left, self.right, self.parent, self.pair,
-            self.cc, self.ss, self.uu, self.tsplit, self.hx, self.hy, self.hlen, self.tst)
+        n_ins = 0
+        done = 0
+        while done < len(order):
+            # room for a fraction of the worst case (2 nodes per point); the kernel stops when it is used up
+            self.ensure_nodes(2 * max(32, (len(order) - done) // 8))
+            ins, done = _ek.extend_batch(
+                Xnew, order, done, float(budget), pairs, rng_state, self.left, self.right, self.parent,
+                self.pair, self.cc, self.ss, self.uu, self.tsplit, self.hx, self.hy, self.hlen, self.tst)
+            n_ins += ins
         self.compact()
         return int(n_ins)
 
@@ -358,8 +362,14 @@ def _softmax(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _stream(entropy, key) -> np.ndarray:
-    return make_state(np.random.SeedSequence(entropy, spawn_key=tuple(int(k) for k in key)))
+def _streams(entropy, key, n_stages, n_streams) -> np.ndarray:
+    """(n_stages, n_streams, 4) xoshiro states for one tree's SMC, from one SeedSequence keyed by ``key``
+    (a SeedSequence per particle and stage cost a third of a millisecond each)."""
+    s = np.random.SeedSequence(entropy, spawn_key=tuple(int(k) for k in key)).generate_state(
+        4 * n_stages * n_streams, np.uint64).reshape(n_stages, n_streams, 4)
+    zero = ~s.any(axis=2)
+    s[zero, 0] = np.uint64(1)  # never an all-zero state (probability 2**-256 per stream)
+    return s
 
 
 def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, n_particles: int,
@@ -393,6 +403,7 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
     if bounds is None:
         bounds = budget * np.arange(1, n_stages + 1) / n_stages  # the paper's equal time intervals
     b_prev = 0.0
+    states = _streams(entropy, tuple(seed_key) + (1 << 19,), len(bounds), n_particles + 1)
     for i, b_i in enumerate(bounds):
         # the winner is left alone as the stage's no-change candidate would be a clone; clones get
         # their own arrays (a clone's growth rewrites perm / pred / rterm in place)
@@ -404,7 +415,7 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
         quota = int(np.ceil((i + 1) * data.max_leaves / n_stages))
 
         def run(r):
-            clones[r].grow(data, float(b_i), _stream(entropy, tuple(seed_key) + (i, r)), quota,
+            clones[r].grow(data, float(b_i), states[i, r], quota,
                            prior_cuts=r < n_prior)
 
         if pool is not None:
@@ -419,7 +430,7 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             if weighting != "realised":
                 # the incremental weight (12 % of a CartPole fit) is only read by the normaliser weighting
                 ref.a.st[3] = _rk.reference_logw(data.win, data.cfg, full_ref.a, b_prev, float(b_i),
-                                                 _stream(entropy, tuple(seed_key) + (i, n_particles)), sc)
+                                                 states[i, n_particles], sc)
         else:
             ref = Particle.root(data, cap0)
             ref.a.st[0] = float(b_i)

@@ -135,15 +135,18 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
 
 
 @njit(cache=True, nogil=True)
-def extend_batch(Xnew, order, budget, pairs, rng,
+def extend_batch(Xnew, order, start, budget, pairs, rng,
                  left, right, parent, pair, cc, ss, uu, tsplit, hx, hy, hlen, tst):
-    """ExtendBSP (§4.3) for the rows of Xnew in the given order, one point at a time.
+    """ExtendBSP (§4.3) for the rows Xnew[order[start:]], one point at a time.
 
     At each node on a point's path: the hulls grow to include it; with probability
     1 - exp(-ΔPE (t_k - t_parent)) a new cut is inserted *above* the node (the subtree is kept), the cut
     separating the point from the old hull of a pair drawn ∝ its perimeter increase (§4.4), with a new
-    leaf for the point. ΔPE is the exact perimeter increase of the stored polygons. Node arrays need room
-    for 2 * len(order) more nodes (the caller ensures it). Returns the number of insertions.
+    leaf for the point. ΔPE is the exact perimeter increase of the stored polygons.
+
+    A point can add at most 2 nodes; the kernel stops before a point when fewer than 2 are free.
+    Returns (insertions, index into ``order`` of the first point not processed): the caller enlarges
+    the node arrays and calls again from there (the random state carries over).
     """
     P = pairs.shape[0]
     H = HULL_MAX
@@ -160,7 +163,10 @@ def extend_batch(Xnew, order, budget, pairs, rng,
     oy = np.empty(H + 3)
     work = np.empty(H + 1, np.int64)
     n_inserted = 0
-    for oi in range(order.shape[0]):
+    node_cap = left.shape[0]
+    for oi in range(start, order.shape[0]):
+        if tst[0] + 2 > node_cap:
+            return n_inserted, oi
         x = Xnew[order[oi]]
         k = 0
         t_par = 0.0
@@ -256,4 +262,4 @@ def extend_batch(Xnew, order, budget, pairs, rng,
                 k = left[k]
             else:
                 k = right[k]
-    return n_inserted
+    return n_inserted, order.shape[0]
