@@ -122,3 +122,36 @@ def test_stored_hulls_stay_bounded_on_points_of_a_circle():
     tree.extend(X[2000:], seed=2)
     assert t.hlen.max() <= HULL_MAX
     assert t.nbytes / t.n_nodes <= before * 1.01  # per-node storage is fixed, whatever the points
+
+
+def test_online_expansion_resumes_when_node_room_runs_out():
+    """The expansion kernel stops before a point when fewer than 2 nodes are free and resumes from there:
+    room added in small steps gives exactly the tree of one call with room for every point."""
+    from qbsp_rl._kernels import extend as ek
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(1500, 3))
+    base = process.sample_tree(X[:300], 2.0, seed=4)
+    X_new = X[300:] * 3.0  # far outside the hulls: many insertions
+    order = np.arange(X_new.shape[0], dtype=np.int64)
+    fields = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "hx", "hy", "hlen")
+
+    def run(step):
+        t = base._tree.copy()
+        state = process._rng_state(7)
+        done, calls, inserted = 0, 0, 0
+        while done < len(order):
+            t.ensure_nodes(step)
+            ins, done = ek.extend_batch(X_new, order, done, float(base.budget), base._pairs, state,
+                                        *(getattr(t, f) for f in fields), t.tst)
+            inserted += ins
+            calls += 1
+        t.compact()
+        return t, inserted, calls
+
+    whole, n_whole, calls_whole = run(2 * len(order))
+    stepped, n_stepped, calls_stepped = run(2)
+    assert calls_whole == 1 and calls_stepped >= 3 and n_whole > 50  # (room doubles at each call)
+    assert n_stepped == n_whole and stepped.n_nodes == whole.n_nodes
+    for f in fields + ("mu", "cnt", "sse"):
+        assert np.array_equal(getattr(stepped, f), getattr(whole, f)), f
