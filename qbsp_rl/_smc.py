@@ -13,6 +13,7 @@ import numpy as np
 
 from ._kernels import extend as _ek
 from ._kernels import grow as _gk
+from ._kernels import posterior as _pk
 from ._kernels import layout as _lay
 from ._kernels import reference as _rk
 
@@ -187,7 +188,7 @@ class Particle:
         ``prior_cuts`` makes a posterior-path particle draw its cuts from the prior)."""
         if data.cfg.n_candidates > 0:
             q = int(data.max_leaves if quota is None else min(quota, data.max_leaves))
-            while _gk.grow_stage_posterior(data.win, data.cfg, self.a, float(t_end), q, rng_state,
+            while _pk.grow_stage_posterior(data.win, data.cfg, self.a, float(t_end), q, rng_state,
                                            data.scratch(1), bool(prior_cuts)) == 1:
                 self.enlarge()
             return

@@ -7,6 +7,7 @@ from scipy import stats
 
 from qbsp_rl import _smc
 from qbsp_rl._kernels import grow as gk
+from qbsp_rl._kernels import posterior as pk
 from qbsp_rl._kernels import layout as _lay
 from qbsp_rl._kernels.rng import make_state
 
@@ -98,7 +99,7 @@ def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(
     pe = np.array([stats_hull_perimeter(X[:, list(pr)]) for pr in data.pairs])
     np.testing.assert_allclose(p.pe[0], pe, rtol=1e-12)
     state = make_state(np.random.SeedSequence(4))
-    pair, c, s, u, lzh, lz, tot = gk.choose_direction(data.win, data.cfg, p.perm, 0, n, p.S[0], p.logm[0],
+    pair, c, s, u, lzh, lz, tot = pk.choose_direction(data.win, data.cfg, p.perm, 0, n, p.S[0], p.logm[0],
                                                       p.pe[0], False, -1, 0.0, 0.0, state, sc)
     assert tot == pytest.approx(pe.sum(), rel=1e-12)
     P = data.pairs.shape[0]
@@ -111,14 +112,14 @@ def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(
     # the selection scores, recomputed on the same (whole, m = n) sample
     sub = np.ascontiguousarray(p.perm[:n])
     log_a = np.log(P * pe[[q for q, _, _ in cands]] / pe.sum())
-    score = np.array([gk.direction_score(data.win, sub, n, *data.pairs[q], cc, ss, p.S[0], p.logm[0], min_child, sc)
+    score = np.array([pk.direction_score(data.win, sub, n, *data.pairs[q], cc, ss, p.S[0], p.logm[0], min_child, sc)
                       for q, cc, ss in cands])
     logit = log_a + score
     log_pi = logit - np.logaddexp.reduce(logit)
     assert lzh == pytest.approx(log_a[k] + np.log(z_k) - np.log(M) - log_pi[k], rel=1e-9)
     # the particle's incremental weight for that cut is the same number (same stream)
     p2 = _smc.Particle.root(data, 8)
-    _, c2, s2, u2, lzh2 = gk.posterior_cut(data.win, data.cfg, p2.a, 0, make_state(np.random.SeedSequence(4)),
+    _, c2, s2, u2, lzh2 = pk.posterior_cut(data.win, data.cfg, p2.a, 0, make_state(np.random.SeedSequence(4)),
                                            data.scratch(8))
     assert (lzh2, u2) == (pytest.approx(lzh, rel=1e-12), u)
     proj = c2 * X[:, data.pairs[pair, 0]] + s2 * X[:, data.pairs[pair, 1]]
@@ -137,7 +138,7 @@ def test_selection_score_is_the_binned_interval_sum():
     p = _smc.Particle.root(data, 8)
     sc = data.scratch(8)
     c, s = np.cos(0.7), np.sin(0.7)
-    got = gk.direction_score(data.win, np.arange(n), n, 0, 1, c, s, p.S[0], p.logm[0], 2, sc)
+    got = pk.direction_score(data.win, np.arange(n), n, 0, 1, c, s, p.S[0], p.logm[0], 2, sc)
     z = c * X[:, 0] + s * X[:, 1]
     B = _lay.SCORE_BINS
     bins = np.minimum(((z - z.min()) * (B / np.ptp(z))).astype(int), B - 1)
@@ -174,7 +175,7 @@ def test_mean_weight_is_unbiased_for_the_exact_normaliser():
     draws = []
     for r in range(4000):
         p = _smc.Particle.root(data, 8)
-        draws.append(np.exp(gk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(r)),
+        draws.append(np.exp(pk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(r)),
                                              data.scratch(8))[4]))
     draws = np.array(draws)
     se = draws.std(ddof=1) / np.sqrt(draws.size)
@@ -213,7 +214,7 @@ def test_posterior_with_uninformative_likelihood_keeps_the_theta_density_and_uni
     thetas, us = [], []
     for s in range(1500):
         p = _smc.Particle.root(data, 8)
-        _, c, sn, u, lz = gk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(s)),
+        _, c, sn, u, lz = pk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(s)),
                                            data.scratch(8))
         thetas.append(np.arctan2(sn, c) % np.pi)
         proj = c * X[:, 0] + sn * X[:, 1]
@@ -240,7 +241,7 @@ def test_posterior_proposal_finds_the_step():
     hits = 0
     for s in range(50):
         p = _smc.Particle.root(data, 8)
-        pair, c, sn, u, lz = gk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(s)),
+        pair, c, sn, u, lz = pk.posterior_cut(data.win, data.cfg, p.a, 0, make_state(np.random.SeedSequence(s)),
                                               data.scratch(8))
         left = (c * X[:, data.pairs[pair, 0]] + sn * X[:, data.pairs[pair, 1]]) < u
         purity = max(np.mean(left == (X[:, 0] < 0.37)), np.mean(left != (X[:, 0] < 0.37)))
@@ -343,12 +344,12 @@ def test_tilted_interval_scores_equal_brute_force(m):
     S = np.array([y.sum()])
     g_par = gk.leaf_g(N, S, data.win.lgn, data.win.qcoef)
     c, s = np.cos(0.4), np.sin(0.4)
-    lz = gk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc)
+    lz = pk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc)
     lw = sc.lw[:N].copy()
     order = sc.order[:N].copy()
     assert np.all(sc.fen_l == 0.0) and np.all(sc.fen_a == 0.0)
     sc0 = flat.scratch(16)
-    gk.direction_logz(flat.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc0)
+    pk.direction_logz(flat.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc0)
     tau2, sigma2 = data.tau2[0], data.sigma2[0]
 
     def rank_of(idx):

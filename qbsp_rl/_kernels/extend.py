@@ -86,9 +86,14 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
         left[k] = p_left[k]
         right[k] = p_right[k]
         pair[k] = p_pair[k]
-        cc[k] = p_cc[k]
-        ss[k] = p_ss[k]
-        uu[k] = p_uu[k]
+        if p_left[k] >= 0:
+            cc[k] = p_cc[k]
+            ss[k] = p_ss[k]
+            uu[k] = p_uu[k]
+        else:  # a particle's leaves carry no cut (their arrays are not initialised there)
+            cc[k] = 0.0
+            ss[k] = 0.0
+            uu[k] = 0.0
         tsplit[k] = p_tsplit[k]
         parent[k] = -1
     for k in range(n_nodes):

@@ -37,7 +37,7 @@ import numpy as np
 
 from .sort import radix_scratch
 
-SCORE_BINS = 32  # bins of the candidates' selection scores (grow.direction_score)
+SCORE_BINS = 32  # bins of the candidates' selection scores (posterior.direction_score)
 
 Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "amapw", "trank", "lgn", "qcoef",
                                "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt"])

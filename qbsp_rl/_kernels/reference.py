@@ -7,8 +7,8 @@ the posterior proposal's scoring come from :mod:`.grow` (this module only reads 
 import numpy as np
 from numba import njit
 
-from .grow import (_logaddexp, choose_direction, direction_logz, node_perimeters, partition_range, post_mean,
-                   rank_total, set_leaf)
+from .grow import node_perimeters, partition_range, post_mean, rank_total, set_leaf
+from .posterior import _logaddexp, choose_direction, direction_logz
 
 
 @njit(cache=True, nogil=True)

@@ -1,0 +1,518 @@
+"""The posterior ("locally optimal") cut proposal of docs/algorithm.md §3 and growth with it.
+
+A leaf's candidates: K prior angles per dimension pair from one hull per pair, selection scores on a
+subsample (binned, with the ranking tilt), the selected direction's exact integral over the offset and
+an offset drawn from its interval posterior (:func:`choose_direction`); the per-leaf split / no-split
+decisions of a stage, best first (:func:`grow_stage_posterior`). The leaf statistics, the prior proposal
+and the global-clock growth they share are in :mod:`.grow`.
+"""
+import numpy as np
+from numba import njit
+
+from .geometry import perimeter, sample_cut, sample_theta
+from .grow import leaf_g, node_perimeters, pair_hull, post_mean, split_leaf
+from .layout import SCORE_BINS
+from .rng import categorical, uniform, uniform_pos
+from .sort import argsort_into
+
+
+@njit(cache=True, nogil=True, inline="always")
+def fenwick_add(tree, pos, delta):
+    """Add ``delta`` at 0-based position ``pos`` of a Fenwick (binary indexed) tree."""
+    i = pos + 1
+    n = tree.shape[0]
+    while i < n:
+        tree[i] += delta
+        i += i & (-i)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def fenwick_below(tree, vals, v):
+    """Sum of the entries whose breakpoint (sorted ``vals``) is < v."""
+    i = np.searchsorted(vals, v)
+    t = 0.0
+    while i > 0:
+        t += tree[i]
+        i -= i & (-i)
+    return t
+
+
+@njit(cache=True, nogil=True)
+def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
+    """log Z(p, θ) = log E_u[ρ | p, θ] for the points perm[a:b] (docs/algorithm.md §3.2).
+
+    Projects the points on (cos θ, sin θ) = (c, s), sorts them, and scores every interval between
+    consecutive distinct projections: Z = Σ_j (gap_j / width) ρ_j, where ρ_j = m(L_j) m(R_j) / m(P)
+    (only g changes) and ρ_j = 0 if a child would hold fewer than ``min_child`` points. Leaves sc.zs
+    (sorted projections), sc.order (sorted point ids) and sc.lw (log ρ_j, index j = size of the left
+    child) for :func:`sample_offset`. Returns -inf if the points do not span an interval.
+    With the ranking tilt (``w.rk_kappa > 0``, §3.6) each log ρ_j is lowered by κ times the change in the
+    summed rank terms of the leaf's points, both children at their posterior means (Fenwick trees in
+    sc.fen_a / sc.fen_l, left empty on return).
+    """
+    n = b - a
+    if n < 2:
+        return -np.inf
+    X = w.X
+    for i in range(n):
+        q = perm[a + i]
+        sc.z[i] = c * X[q, d1] + s * X[q, d2]
+    argsort_into(sc.z, n, sc.idx, sc.rk1, sc.rk2, sc.ri2, sc.rhist)
+    for i in range(n):
+        oi = sc.idx[i]
+        sc.order[i] = perm[a + oi]
+        sc.zs[i] = sc.z[oi]
+    width = sc.zs[n - 1] - sc.zs[0]
+    if not width > 0.0:
+        return -np.inf
+    mo = S_row.shape[0]
+    for o in range(mo):
+        sc.SL[o] = 0.0
+    lo = max(min_child, 1)
+    tilt = w.rk_kappa > 0.0
+    nb = w.rk_pos.shape[1]
+    t0_all = 0.0
+    t0_left = 0.0
+    r_parent = 0.0
+    if tilt:
+        # the leaf's rank terms as step functions of its value: all of them in fen_a, the left child's
+        # (growing with j) in fen_l; a child's rank loss is t0 + (sum of increments below its value)
+        for i in range(n):
+            q = sc.order[i]
+            t0_all += w.rk_t0[q]
+            for k in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, k], w.rk_dlt[q, k])
+        v_par = post_mean(n, S_row[0], w.tau2[0], w.sigma2[0])
+        r_parent = t0_all + fenwick_below(sc.fen_a, w.rk_val, v_par)
+    # first pass: log ρ_j of every admissible interval and their maximum; second: Σ gap_j e^(log ρ_j - max)
+    best = -np.inf
+    for j in range(1, n):
+        q = sc.order[j - 1]
+        for o in range(mo):
+            sc.SL[o] += w.Y[q, o]
+        if tilt:
+            t0_left += w.rk_t0[q]
+            for k in range(nb):
+                fenwick_add(sc.fen_l, w.rk_pos[q, k], w.rk_dlt[q, k])
+        if sc.zs[j] <= sc.zs[j - 1] or j < lo or n - j < lo:
+            sc.lw[j] = -np.inf
+            continue
+        for o in range(mo):
+            sc.SR[o] = S_row[o] - sc.SL[o]
+        lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(n - j, sc.SR, w.lgn, w.qcoef) - g_parent
+        if tilt:
+            v_l = post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0])
+            v_r = post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0])
+            r_l = t0_left + fenwick_below(sc.fen_l, w.rk_val, v_l)
+            r_r = (t0_all - t0_left) + fenwick_below(sc.fen_a, w.rk_val, v_r) - fenwick_below(sc.fen_l, w.rk_val, v_r)
+            lr -= w.rk_kappa * (r_l + r_r - r_parent)
+        sc.lw[j] = lr
+        if lr > best:
+            best = lr
+    if tilt:
+        # undo (the increments are multiples of 1/4: exact in floating point)
+        for i in range(n):
+            q = sc.order[i]
+            for k in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, k], -w.rk_dlt[q, k])
+                if i < n - 1:
+                    fenwick_add(sc.fen_l, w.rk_pos[q, k], -w.rk_dlt[q, k])
+    if best == -np.inf:
+        return -np.inf
+    acc = 0.0
+    for j in range(1, n):
+        if sc.lw[j] != -np.inf:
+            acc += (sc.zs[j] - sc.zs[j - 1]) * np.exp(sc.lw[j] - best)
+    return best + np.log(acc / width)
+
+
+@njit(cache=True, nogil=True)
+def sample_offset(n, logz, rng, sc):
+    """u from the interval posterior left by :func:`direction_logz`: j ∝ gap_j ρ_j, u uniform inside."""
+    width = sc.zs[n - 1] - sc.zs[0]
+    shift = logz + np.log(width)
+    target = uniform(rng)
+    acc = 0.0
+    j_pick = -1
+    for j in range(1, n):
+        v = sc.lw[j]
+        if v == -np.inf:
+            continue
+        acc += (sc.zs[j] - sc.zs[j - 1]) * np.exp(v - shift)
+        j_pick = j
+        if target < acc:
+            break
+    lo = sc.zs[j_pick - 1]
+    hi = sc.zs[j_pick]
+    u = lo + uniform_pos(rng) * (hi - lo)
+    if u <= lo:
+        u = np.nextafter(lo, np.inf)
+    if u > hi:
+        u = hi
+    return u
+
+
+@njit(cache=True, nogil=True)
+def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
+    """A cheap estimate of log Z(p, θ) on the subsample ``sub[:m]``, used only to select a candidate.
+
+    The projections are bucketed into ``SCORE_BINS`` equal-width bins over their range (a counting
+    sort, no comparison sort) and ρ is evaluated at the bin boundaries, each standing for 1 / B of the
+    width: log Z̃ = log Σ_k (1/B) ρ(bins < k). The ranking tilt enters as in :func:`direction_logz`.
+    The multiple-try estimate Ẑ stays unbiased whatever the selection scores are (the selected
+    direction's Z is computed exactly on all points), so only the quality of the choice depends on this
+    approximation (docs/algorithm.md §3.2).
+    """
+    if m < 2:
+        return -np.inf
+    X = w.X
+    zmin = np.inf
+    zmax = -np.inf
+    for i in range(m):
+        q = sub[i]
+        z = c * X[q, d1] + s * X[q, d2]
+        sc.z[i] = z
+        zmin = min(zmin, z)
+        zmax = max(zmax, z)
+    width = zmax - zmin
+    if not width > 0.0:
+        return -np.inf
+    B = SCORE_BINS
+    scale = B / width
+    cnt = sc.bcnt
+    for k in range(B + 1):
+        cnt[k] = 0
+    for i in range(m):
+        bi = int((sc.z[i] - zmin) * scale)
+        if bi >= B:
+            bi = B - 1
+        sc.idx[i] = bi
+        cnt[bi + 1] += 1
+    for k in range(B):
+        cnt[k + 1] += cnt[k]
+    for i in range(m):
+        bi = sc.idx[i]
+        sc.order[cnt[bi]] = sub[i]
+        cnt[bi] += 1
+    # now cnt[k] = end of bin k in sc.order (bins are contiguous)
+    mo = SS.shape[0]
+    for o in range(mo):
+        sc.SL[o] = 0.0
+    lo = max(min_child, 1)
+    tilt = w.rk_kappa > 0.0
+    nb = w.rk_pos.shape[1]
+    t0_all = 0.0
+    t0_left = 0.0
+    r_parent = 0.0
+    if tilt:
+        for i in range(m):
+            q = sc.order[i]
+            t0_all += w.rk_t0[q]
+            for kk in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, kk], w.rk_dlt[q, kk])
+        r_parent = t0_all + fenwick_below(sc.fen_a, w.rk_val, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]))
+    best = -np.inf
+    j = 0
+    for k in range(1, B):
+        while j < cnt[k - 1]:
+            q = sc.order[j]
+            for o in range(mo):
+                sc.SL[o] += w.Y[q, o]
+            if tilt:
+                t0_left += w.rk_t0[q]
+                for kk in range(nb):
+                    fenwick_add(sc.fen_l, w.rk_pos[q, kk], w.rk_dlt[q, kk])
+            j += 1
+        if j < lo or m - j < lo:
+            sc.blw[k] = -np.inf
+            continue
+        for o in range(mo):
+            sc.SR[o] = SS[o] - sc.SL[o]
+        lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(m - j, sc.SR, w.lgn, w.qcoef) - g_sub
+        if tilt:
+            v_l = post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0])
+            v_r = post_mean(m - j, sc.SR[0], w.tau2[0], w.sigma2[0])
+            r_l = t0_left + fenwick_below(sc.fen_l, w.rk_val, v_l)
+            r_r = (t0_all - t0_left) + fenwick_below(sc.fen_a, w.rk_val, v_r) - fenwick_below(sc.fen_l, w.rk_val, v_r)
+            lr -= w.rk_kappa * (r_l + r_r - r_parent)
+        sc.blw[k] = lr
+        if lr > best:
+            best = lr
+    if tilt:
+        for i in range(m):
+            q = sc.order[i]
+            for kk in range(nb):
+                fenwick_add(sc.fen_a, w.rk_pos[q, kk], -w.rk_dlt[q, kk])
+                if i < j:
+                    fenwick_add(sc.fen_l, w.rk_pos[q, kk], -w.rk_dlt[q, kk])
+    if best == -np.inf:
+        return -np.inf
+    acc = 0.0
+    for k in range(1, B):
+        if sc.blw[k] != -np.inf:
+            acc += np.exp(sc.blw[k] - best)
+    return best + np.log(acc / B)
+
+
+@njit(cache=True, nogil=True)
+def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed_p, fixed_c, fixed_s, rng, sc):
+    """Draw the leaf's candidate directions, select one, draw its offset; returns
+    (pair, c, s, u, log Ẑ, log Z, Σ PE).
+
+    One hull per pair gives the pair's perimeter (written to ``pe_row`` when ``need_pe``, else read
+    from it) and K angles θ ∝ l_p(θ) (stratified over pairs, M = K P candidates in all); candidate j
+    carries the prior-to-proposal factor a_j = P PE_p / Σ PE. Each is scored by
+    :func:`direction_score` on a random subsample of m <= ``cfg.subsample`` points, one is selected with
+    probability π_j ∝ a_j exp((n / m) log Z̃_j), its Z on all n points is computed exactly, and
+    Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the selection scores
+    (multiple-try importance sampling, docs/algorithm.md §3.2). The offset u is drawn from the selected
+    direction's exact interval posterior. With ``fixed_p >= 0`` the given direction takes the selected
+    slot (the reference particle's cut: §3.4) and is the one returned.
+    """
+    P = w.pairs.shape[0]
+    K = cfg.n_candidates
+    M = K * P
+    n = b - a
+    if n < 2:
+        if need_pe:
+            for p in range(P):
+                pe_row[p] = 0.0
+        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
+    # one hull per pair: its perimeter and K angles from the prior given the pair
+    tot_pe = 0.0
+    j = 0
+    for p in range(P):
+        if need_pe or pe_row[p] > 0.0:
+            h = pair_hull(w.X, perm, a, b, w.pairs[p, 0], w.pairs[p, 1], sc)
+            if need_pe:
+                pe_row[p] = perimeter(sc.hx, sc.hy, h)
+        for i in range(K):
+            sc.cand_p[j] = p
+            if pe_row[p] > 0.0:
+                if fixed_p >= 0 and p == fixed_p and i == 0:
+                    sc.cand_c[j] = fixed_c
+                    sc.cand_s[j] = fixed_s
+                else:
+                    theta = sample_theta(sc.hx, sc.hy, h, rng)
+                    sc.cand_c[j] = np.cos(theta)
+                    sc.cand_s[j] = np.sin(theta)
+            j += 1
+        tot_pe += pe_row[p]
+    if not tot_pe > 0.0:
+        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, tot_pe
+    # the subsample (with replacement) and its sufficient statistics
+    m = n if n <= cfg.subsample else cfg.subsample
+    mo = S_row.shape[0]
+    if m == n:
+        for i in range(n):
+            sc.sub[i] = perm[a + i]
+        for o in range(mo):
+            sc.SS[o] = S_row[o]
+        g_sub = g_parent
+    else:
+        for o in range(mo):
+            sc.SS[o] = 0.0
+        for i in range(m):
+            q = perm[a + int(uniform(rng) * n)]
+            sc.sub[i] = q
+            for o in range(mo):
+                sc.SS[o] += w.Y[q, o]
+        g_sub = leaf_g(m, sc.SS, w.lgn, w.qcoef)
+    beta = n / m
+    for j in range(M):
+        p = sc.cand_p[j]
+        if pe_row[p] <= 0.0:
+            sc.cand_lz[j] = -np.inf
+            sc.cand_w[j] = -np.inf
+            continue
+        la = np.log(P * pe_row[p] / tot_pe)
+        lzs = direction_score(w, sc.sub, m, w.pairs[p, 0], w.pairs[p, 1], sc.cand_c[j], sc.cand_s[j], sc.SS,
+                              g_sub, cfg.min_child, sc)
+        sc.cand_lz[j] = la + beta * lzs  # log of the unnormalised selection probability
+        sc.cand_w[j] = la
+    best = -np.inf
+    for i in range(M):
+        best = max(best, sc.cand_lz[i])
+    if best == -np.inf:
+        if fixed_p < 0:
+            return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, tot_pe
+        best = 0.0
+    tot = 0.0
+    for i in range(M):
+        tot += np.exp(sc.cand_lz[i] - best)
+    if fixed_p >= 0:
+        k = fixed_p * K
+    else:
+        target = uniform(rng) * tot
+        acc = 0.0
+        k = -1
+        for i in range(M):
+            v = np.exp(sc.cand_lz[i] - best)
+            if v > 0.0:
+                k = i
+                acc += v
+                if target < acc:
+                    break
+    pp = sc.cand_p[k]
+    c = sc.cand_c[k]
+    s = sc.cand_s[k]
+    if not tot > 0.0 or sc.cand_lz[k] == -np.inf:
+        return pp, c, s, 0.0, -np.inf, -np.inf, tot_pe
+    log_pi = sc.cand_lz[k] - best - np.log(tot)
+    la_k = sc.cand_w[k]
+    lz_k = direction_logz(w, perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], c, s, S_row, g_parent, cfg.min_child, sc)
+    if lz_k == -np.inf:
+        return pp, c, s, 0.0, -np.inf, lz_k, tot_pe
+    u = sample_offset(n, lz_k, rng, sc)
+    return pp, c, s, u, la_k + lz_k - np.log(M) - log_pi, lz_k, tot_pe
+
+
+@njit(cache=True, nogil=True)
+def posterior_cut(w, cfg, p, k, rng, sc):
+    """Draw a cut of leaf k from the posterior proposal; returns (pair, c, s, u, log Ẑ) (pair -1 if the
+    leaf cannot be cut). Leaf k's perimeters must be in p.pe[k]."""
+    a = p.start[k]
+    b = p.end[k]
+    pp, c, s, u, lzh, lz, tot = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], False, -1, 0.0,
+                                                 0.0, rng, sc)
+    if pp < 0 or lzh == -np.inf:
+        return -1, 0.0, 0.0, 0.0, -np.inf
+    return pp, c, s, u, lzh
+
+
+@njit(cache=True, nogil=True)
+def leaf_candidates(w, cfg, p, k, rng, sc):
+    """The exact cut rate of leaf k and, once in the leaf's life, its selected candidate cut and log Ẑ
+    (``p.zhat[k]``; -inf when the leaf cannot be cut). One hull per pair serves both."""
+    a = p.start[k]
+    b = p.end[k]
+    if (b - a) < cfg.min_leaf:
+        p.rate[k] = 0.0
+        p.zhat[k] = -np.inf
+        return
+    need_pe = p.rate[k] < 0.0
+    pp, c, s, u, lzh, lz, tot = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], need_pe, -1,
+                                                 0.0, 0.0, rng, sc)
+    if need_pe:
+        p.rate[k] = tot
+    if p.rate[k] <= 0.0:
+        p.zhat[k] = -np.inf
+        return
+    p.cand_p[k] = pp
+    p.cand_c[k] = c
+    p.cand_s[k] = s
+    p.cand_u[k] = u
+    p.zhat[k] = lzh
+
+
+@njit(cache=True, nogil=True)
+def cut_from_candidates(w, cfg, p, k, rng, sc):
+    """(pair, c, s, u): leaf k's selected cut (direction and offset drawn with its candidates)."""
+    return p.cand_p[k], p.cand_c[k], p.cand_s[k], p.cand_u[k]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _logaddexp(x, y):
+    if x == -np.inf:
+        return y
+    if y == -np.inf:
+        return x
+    m = max(x, y)
+    return m + np.log(np.exp(x - m) + np.exp(y - m))
+
+
+@njit(cache=True, nogil=True)
+def prior_cut_of(w, p, k, rng, sc):
+    """(pair, c, s, u) from the prior for leaf k (pair ∝ PE, θ ∝ l(θ), u uniform); p.pe[k] must be exact."""
+    P = w.pairs.shape[0]
+    for q in range(P):
+        sc.pair_w[q] = p.pe[k, q]
+    pp = categorical(rng, sc.pair_w, P)
+    h = pair_hull(w.X, p.perm, p.start[k], p.end[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
+    theta, c, s, u = sample_cut(sc.hx, sc.hy, h, rng)
+    return pp, c, s, u
+
+
+@njit(cache=True, nogil=True)
+def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts=False):
+    """Grow the particle up to time t1 with the posterior proposal (docs/algorithm.md §3.3).
+
+    The per-node form of the process (§1.3b): a leaf whose no-split is settled up to ``tdec`` (its
+    birth time, or the end of the stage where it last stayed whole) splits within (tdec, t1] with prior
+    probability p = 1 - exp(-r (t1 - tdec)). The proposal decides split / no split ∝ (p Ẑ, 1 - p), Ẑ
+    the leaf's candidate estimate of E_prior[ρ]; the split time follows the prior given a split, the cut
+    the candidates' posterior. Each decision multiplies the particle's weight by its normaliser
+    1 - p + p Ẑ (added to st[3] in logs). Leaves are decided best first (largest Ẑ), children as soon as
+    they are born, until the tree holds ``quota`` leaves; leaves left undecided keep their ``tdec``.
+
+    Returns 0 when every leaf is decided, 1 when the node arrays are full (the caller enlarges them and
+    calls again: the state is in the particle), 2 when the quota stopped the stage.
+
+    With ``prior_cuts`` the particle follows the prior instead (the same per-node decisions with
+    probability p, in node order, cuts from the prior, weight Σ log ρ): the paper's proposal in the
+    per-node form, used for a share of the particles of trees with a ranking loss (docs/algorithm.md §3.6).
+    """
+    cap = p.left.shape[0]
+    while True:
+        if p.ist[1] >= quota or p.ist[1] >= cfg.max_leaves:
+            p.st[0] = t1
+            return 2
+        if p.ist[0] + 2 > cap:
+            return 1
+        # the undecided eligible leaf with the largest Ẑ (the first one, for prior cuts)
+        k = -1
+        best = -np.inf
+        for q in range(p.ist[0]):
+            if p.left[q] >= 0 or p.tsplit[q] >= t1 or p.end[q] - p.start[q] < cfg.min_leaf:
+                continue
+            if prior_cuts:
+                if p.rate[q] < 0.0:
+                    tot = node_perimeters(w.X, p.perm, p.start[q], p.end[q], w.pairs, p.pe[q], sc)
+                    p.rate[q] = tot
+                if p.rate[q] <= 0.0:
+                    p.tsplit[q] = np.inf
+                    continue
+                k = q
+                break
+            if p.rate[q] < 0.0 or np.isnan(p.zhat[q]):
+                leaf_candidates(w, cfg, p, q, rng, sc)
+            if p.rate[q] <= 0.0:
+                p.tsplit[q] = np.inf  # can never be cut
+                continue
+            if k < 0 or p.zhat[q] > best:
+                k = q
+                best = p.zhat[q]
+        if k < 0:
+            p.st[0] = t1
+            return 0
+        tb = p.tsplit[k]
+        r = p.rate[k]
+        dt = t1 - tb
+        ps = -np.expm1(-r * dt)
+        if prior_cuts:
+            if not uniform(rng) < ps:
+                p.tsplit[k] = t1
+                continue
+            t = tb - np.log1p(-uniform(rng) * ps) / r
+            if not t <= t1:
+                t = t1
+            pp, c, s, u = prior_cut_of(w, p, k, rng, sc)
+            p.st[3] += split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
+            p.zhat[p.left[k]] = np.nan
+            p.tsplit[p.left[k]] = t
+            p.tsplit[p.right[k]] = t
+            continue
+        l_no = -r * dt
+        l_sp = np.log(ps) + p.zhat[k]
+        lw = _logaddexp(l_no, l_sp)
+        p.st[3] += lw
+        if not uniform(rng) < np.exp(l_sp - lw):
+            p.tsplit[k] = t1                                  # whole up to t1
+            continue
+        t = tb - np.log1p(-uniform(rng) * ps) / r             # the prior's split time given a split
+        if not t <= t1:
+            t = t1
+        pp, c, s, u = cut_from_candidates(w, cfg, p, k, rng, sc)
+        split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
+        p.tsplit[p.left[k]] = t
+        p.tsplit[p.right[k]] = t
