@@ -39,6 +39,7 @@ _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 # cap and the stage quotas share it out): the posterior proposal fills the leaves the data support.
 _PRIOR_LEAF_FRACTION = 1.0
 _CALIBRATION_REPLICATES = 10
+_AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algorithm.md §7.1)
 _CALIBRATION_FRESH = 2   # prior trees grown per batch once a calibration exists (the rest are the last batches')
 # SMC selection by the realised gain in log marginal likelihood (docs/algorithm.md §3.5: the
 # normaliser weights picked clones that left their largest leaf whole on 2 of 8 CartPole fits)
@@ -112,8 +113,11 @@ class QBSPForest:
         equal leaves on the CartPole-v1 stream (window 30,000) against 1.4-2.3 x for the prior.
     n_candidates : int, default 4
         K: candidate angles per dimension pair for each leaf (``proposal="posterior"``); M = K P in all.
-    n_particles : int, default 4
-        Free SMC particles R per stage.
+    n_particles : int or "auto", default "auto"
+        Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
+        proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
+        2 or 4 with the posterior proposal (fidelity and play, docs/algorithm.md §7.1) at a quarter of
+        the cost of 4: the candidates do the searching that many blind particles did.
     n_stages : int, default 8
         SMC stages S. Stage i ends where the prior mean leaf count reaches 1 + i (L - 1) / S, and
         with the posterior proposal it may grow the tree to ceil(i max_leaves / S) leaves.
@@ -154,7 +158,7 @@ class QBSPForest:
     """
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
-                 proposal="posterior", n_candidates=4, n_particles=4, n_stages=8, ranking_weight=0.9,
+                 proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
                  ranking_temperature=1.0, window=10_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
                  feature_bounds=None, seed=None, n_jobs=1):
         self.n_actions = n_actions
@@ -200,9 +204,15 @@ class QBSPForest:
         check_int(self.n_actions, "n_actions", owner, low=1)
         check_option(self.target, "target", owner, _TARGETS)
         check_option(self.proposal, "proposal", owner, _PROPOSALS)
-        for name in ("trees_per_action", "n_candidates", "n_particles", "n_stages", "window", "min_leaf_samples",
+        for name in ("trees_per_action", "n_candidates", "n_stages", "window", "min_leaf_samples",
                      "min_child_samples", "n_sweeps"):
             check_int(getattr(self, name), name, owner, low=1)
+        if isinstance(self.n_particles, str):
+            if self.n_particles != "auto":
+                raise ParameterValueError(param_message("n_particles", owner, "an int >= 1 or 'auto'",
+                                                        self.n_particles))
+        else:
+            check_int(self.n_particles, "n_particles", owner, low=1)
         if self.max_leaves is None and self.budget is None:
             raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1 when 'budget' is None",
                                                     self.max_leaves))
@@ -223,6 +233,11 @@ class QBSPForest:
             fb = self.feature_bounds
             if not (isinstance(fb, (tuple, list)) and len(fb) == 2):
                 raise ParameterTypeError(param_message("feature_bounds", owner, "a (low, high) pair or None", fb))
+
+    def _resolve_particles(self) -> int:
+        if isinstance(self.n_particles, str):  # "auto" (validated)
+            return _AUTO_PARTICLES[self.proposal]
+        return int(self.n_particles)
 
     def _resolve_max_leaves(self, n_features):
         if isinstance(self.max_leaves, str):  # "auto" (validated)
@@ -495,7 +510,7 @@ class QBSPForest:
                         min_child=int(self.min_child_samples),
                         rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0)
                     winner = _smc.ordered_smc(
-                        data, s.tree, budget=budget, bounds=bounds, n_particles=self.n_particles,
+                        data, s.tree, budget=budget, bounds=bounds, n_particles=self._resolve_particles(),
                         n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
                         ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
                         seed_key=self._seed_key(t, sweep), entropy=entropy, pool=pool)

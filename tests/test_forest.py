@@ -116,6 +116,7 @@ def test_empty_batch_is_a_noop(fitted):
 
 @pytest.mark.parametrize("kw,match", [
     ({"n_particles": 0}, r"The 'n_particles' parameter of QBSPForest must be an int >= 1. Got 0 instead."),
+    ({"n_particles": "many"}, r"The 'n_particles' parameter of QBSPForest must be an int >= 1 or 'auto'. Got 'many'"),
     ({"target": "value"}, r"The 'target' parameter of QBSPForest must be one of"),
     ({"ranking_weight": 1.5}, r"The 'ranking_weight' parameter of QBSPForest must be a float in \[0, 1\]"),
     ({"max_leaves": None}, r"The 'max_leaves' parameter of QBSPForest must be an int >= 1 when 'budget' is None"),
@@ -141,6 +142,15 @@ def test_wrong_parameter_types_raise_type_error(kw, match):
     with pytest.raises(TypeError, match=match) as info:
         QBSPForest(2, **{**SMALL, **kw}).partial_fit(X, Q)
     assert isinstance(info.value, InvalidParameterError)
+
+
+def test_auto_particles_follow_the_proposal():
+    """n_particles="auto": one free particle with the posterior proposal, the paper's 20 with the prior;
+    the setting is kept as given (and saved as such)."""
+    assert QBSPForest(2)._resolve_particles() == 1
+    assert QBSPForest(2, proposal="prior")._resolve_particles() == 20
+    assert QBSPForest(2, n_particles=3, proposal="prior")._resolve_particles() == 3
+    assert QBSPForest(2).get_params()["n_particles"] == "auto"
 
 
 def test_env_info_is_saved_checked_and_reloaded(tmp_path):
