@@ -43,6 +43,7 @@ SYSTEMS = {
     "qbsp-tree": ("Q-BSP tree (defaults: advantage, 1 tree/action)", True, False),
     "qbsp-tree-q": ('Q-BSP tree, paper reading (target="q")', True, False),
     "qbsp-forest": ("Q-BSP forest (3 trees/action)", True, False),
+    "qbsp-prior": ("Q-BSP tree, the paper's prior proposal (R = 20, S = 10)", True, False),
     "qbsp-dagger": ("Q-BSP tree, qbsp-rl DAgger mode", True, True),
     "qbsp-dagger-best": ("Q-BSP tree, DAgger + best-iterate selection", True, True),
     "hoeffding": ("river HoeffdingTreeRegressor, model leaves (FIMT-DD stand-in)", True, False),
@@ -53,6 +54,7 @@ SYSTEMS = {
 }
 
 _QBSP_KWARGS = {"qbsp-tree": {}, "qbsp-tree-q": {"target": "q"}, "qbsp-forest": {"trees_per_action": 3},
+                "qbsp-prior": {"proposal": "prior", "n_particles": 20, "n_stages": 10},
                 "qbsp-dagger": {}, "qbsp-dagger-best": {}}
 
 

@@ -68,6 +68,7 @@ FULL_SEEDS = {
     "qbsp-tree": {"*": 5, "LunarLander-v3": 3},
     "qbsp-tree-q": {"*": 5, "LunarLander-v3": 1},
     "qbsp-forest": {"*": 3, "LunarLander-v3": 1},
+    "qbsp-prior": {"*": 3, "LunarLander-v3": 1},
     "qbsp-dagger": {"*": 5, "LunarLander-v3": 3},
     "qbsp-dagger-best": {"*": 5, "LunarLander-v3": 3},
     "hoeffding": {"*": 5, "LunarLander-v3": 3},
@@ -77,7 +78,7 @@ FULL_SEEDS = {
     "viper": {"*": 5, "LunarLander-v3": 3},
 }
 #: Rough cost in seconds of one job on a loaded 2-core machine (for longest-first scheduling only).
-COST = {"qbsp-tree": 60, "qbsp-tree-q": 55, "qbsp-forest": 180, "qbsp-dagger": 80, "qbsp-dagger-best": 100, "hoeffding": 15, "amf": 200,
+COST = {"qbsp-tree": 60, "qbsp-tree-q": 55, "qbsp-forest": 180, "qbsp-prior": 150, "qbsp-dagger": 80, "qbsp-dagger-best": 100, "hoeffding": 15, "amf": 200,
         "cart": 3, "qgap-cart": 3, "viper": 60}
 ENV_COST = {"CartPole-v1": 1.0, "MountainCar-v0": 1.1, "LunarLander-v3": 3.5}
 
@@ -501,7 +502,7 @@ def _mib(b):
     return b / 2**20
 
 
-ORDER = ("qbsp-tree", "qbsp-tree-q", "qbsp-forest", "qbsp-dagger", "qbsp-dagger-best", "hoeffding", "amf", "cart", "qgap-cart", "viper")
+ORDER = ("qbsp-tree", "qbsp-tree-q", "qbsp-forest", "qbsp-prior", "qbsp-dagger", "qbsp-dagger-best", "hoeffding", "amf", "cart", "qgap-cart", "viper")
 
 
 def render(cfg, summary, figs, meta, md_path: Path) -> str:
