@@ -419,12 +419,11 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             clones[r].grow(data, float(b_i), states[i, r], quota,
                            prior_cuts=r < n_prior)
 
-        if pool is not None:
-            list(pool.map(run, range(n_particles)))
-        else:
-            for r in range(n_particles):
-                run(r)
-        if full_ref is not None:
+        def reference_at(b_i=b_i, b_prev=b_prev, i=i):
+            if full_ref is None:
+                ref = Particle.root(data, cap0)
+                ref.a.st[0] = float(b_i)
+                return ref
             ref = Particle.empty(data, max(full_ref.n_nodes, 1))
             sc = data.scratch(ref.a.left.shape[0])
             _rk.truncate(float(b_i), data.win, data.cfg, full_ref.a, ref.a, sc, data.const)
@@ -432,9 +431,17 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
                 # the incremental weight (12 % of a CartPole fit) is only read by the normaliser weighting
                 ref.a.st[3] = _rk.reference_logw(data.win, data.cfg, full_ref.a, b_prev, float(b_i),
                                                  states[i, n_particles], sc)
+            return ref
+
+        if pool is not None:
+            # the reference is truncated beside the clones' growth (independent work, per-thread scratch)
+            pending = pool.submit(reference_at)
+            list(pool.map(run, range(n_particles)))
+            ref = pending.result()
         else:
-            ref = Particle.root(data, cap0)
-            ref.a.st[0] = float(b_i)
+            for r in range(n_particles):
+                run(r)
+            ref = reference_at()
         cands = clones + [ref]
         if weighting == "realised":
             # the stage's gain in log marginal likelihood of each particle's own tree

@@ -446,7 +446,6 @@ class QBSPForest:
         DX = self._scale_x(window.states)
         DQ = window.q_values
         N = DX.shape[0]
-        m = self.n_actions
         pairs = self._pairs
 
         # contributions of every tree to Q̂ on the window, from the trees as they were (docs/bsp-process.md §6)
@@ -470,12 +469,35 @@ class QBSPForest:
             budget=None if self.budget is None else float(self.budget),
             cap=cap, previous=None if first else getattr(self, "_calibration", None), n_fresh=_CALIBRATION_FRESH)
 
-        # online expansion of every stored tree (Alg. 2): the references of this batch's SMC
-        n_inserted = 0
-        for t, s in enumerate(slots if not first else ()):  # the first batch has no tree to extend
+        n_jobs = os.cpu_count() if self.n_jobs == -1 else self.n_jobs
+        pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
+        try:
+            return self._fit_window(X, Q, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves,
+                                    first, pool)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+
+    def _fit_window(self, X, Q, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves, first,
+                    pool):
+        """Extend every tree with the batch, then re-cut the window tree by tree (Gauss-Seidel)."""
+        from ._kernels.rng import make_state
+
+        entropy = self._entropy
+        pairs = self._pairs
+        N = DX.shape[0]
+        m = self.n_actions
+
+        # online expansion of every stored tree (Alg. 2): the references of this batch's SMC. Trees are
+        # extended independently (own arrays, own random stream), side by side with n_jobs > 1
+        def extend(t):
+            s = slots[t]
             ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, 1 << 22))
             order = np.random.default_rng(ss).permutation(X.shape[0]).astype(np.int64)
-            n_inserted += s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
+            return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
+
+        todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
+        n_inserted = int(sum(pool.map(extend, todo) if pool is not None else map(extend, todo)))
 
         # teacher ranks (average ranks on ties, 1 = best)
         gt = (DQ[:, None, :] > DQ[:, :, None]).sum(axis=2)
@@ -483,51 +505,45 @@ class QBSPForest:
         trank = np.ascontiguousarray(1.0 + gt + 0.5 * eq, dtype=np.float64)
 
         ols = self._ols_design(DX)
-        n_jobs = os.cpu_count() if self.n_jobs == -1 else self.n_jobs
-        pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
-        try:
-            for sweep in range(self.n_sweeps):
-                for t, s in enumerate(slots):
-                    if s.kind == "value" and sweep > 0:
-                        continue
-                    y = self._targets(s.kind, s.action, DQ)
-                    y_lo, y_hi = y.min(axis=0), y.max(axis=0)
-                    m0 = 0.5 * (y_lo + y_hi)
-                    tau = (y_hi - y_lo) / (2.0 * _BART_K)
-                    tau2 = np.maximum(tau * tau, 1e-12 * (1.0 + m0 * m0))
-                    sig_hat = self._ols_residual_variance(ols, y)
-                    if first and sweep == 0:
-                        s.sigma2 = sig_hat.copy()
-                    sigma2 = np.maximum(s.sigma2, 1e-12 * (1.0 + tau2))
-                    use_rank = s.kind != "value" and self.ranking_weight > 0 and m > 1
-                    # particles predict y - m0 (shifted units): their m0 goes into the base
-                    base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
-                    data = _smc.TreeData(
-                        X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
-                        min_leaf=int(self.min_leaf_samples), max_leaves=int(max_leaves), use_rank=use_rank,
-                        base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
-                        n_candidates=int(self.n_candidates) if self.proposal == "posterior" else 0,
-                        min_child=int(self.min_child_samples),
-                        rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0)
-                    winner = _smc.ordered_smc(
-                        data, s.tree, budget=budget, bounds=bounds, n_particles=self._resolve_particles(),
-                        n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
-                        ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
-                        seed_key=self._seed_key(t, sweep), entropy=entropy, pool=pool)
-                    s.tree = _smc.StoredTree.from_particle(winner, data)
-                    fit = winner.pred + m0
-                    contrib[t] = s.weight * (fit @ s.amap)
-                    total = np.sum(contrib, axis=0)
-                    # σ² Gibbs step (docs/bsp-process.md §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
-                    ssr = np.sum((y - fit) ** 2, axis=0)
-                    g = np.random.default_rng(np.random.SeedSequence(
-                        entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
-                    shape = _SIGMA_SHAPE + 0.5 * N
-                    rate = _SIGMA_B0_FACTOR * sig_hat + 0.5 * ssr
-                    s.sigma2 = rate / g.gamma(shape, 1.0, size=rate.shape)
-        finally:
-            if pool is not None:
-                pool.shutdown()
+        for sweep in range(self.n_sweeps):
+            for t, s in enumerate(slots):
+                if s.kind == "value" and sweep > 0:
+                    continue
+                y = self._targets(s.kind, s.action, DQ)
+                y_lo, y_hi = y.min(axis=0), y.max(axis=0)
+                m0 = 0.5 * (y_lo + y_hi)
+                tau = (y_hi - y_lo) / (2.0 * _BART_K)
+                tau2 = np.maximum(tau * tau, 1e-12 * (1.0 + m0 * m0))
+                sig_hat = self._ols_residual_variance(ols, y)
+                if first and sweep == 0:
+                    s.sigma2 = sig_hat.copy()
+                sigma2 = np.maximum(s.sigma2, 1e-12 * (1.0 + tau2))
+                use_rank = s.kind != "value" and self.ranking_weight > 0 and m > 1
+                # particles predict y - m0 (shifted units): their m0 goes into the base
+                base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
+                data = _smc.TreeData(
+                    X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
+                    min_leaf=int(self.min_leaf_samples), max_leaves=int(max_leaves), use_rank=use_rank,
+                    base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
+                    n_candidates=int(self.n_candidates) if self.proposal == "posterior" else 0,
+                    min_child=int(self.min_child_samples),
+                    rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0)
+                winner = _smc.ordered_smc(
+                    data, s.tree, budget=budget, bounds=bounds, n_particles=self._resolve_particles(),
+                    n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
+                    ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
+                    seed_key=self._seed_key(t, sweep), entropy=entropy, pool=pool)
+                s.tree = _smc.StoredTree.from_particle(winner, data)
+                fit = winner.pred + m0
+                contrib[t] = s.weight * (fit @ s.amap)
+                total = np.sum(contrib, axis=0)
+                # σ² Gibbs step (docs/bsp-process.md §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
+                ssr = np.sum((y - fit) ** 2, axis=0)
+                g = np.random.default_rng(np.random.SeedSequence(
+                    entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
+                shape = _SIGMA_SHAPE + 0.5 * N
+                rate = _SIGMA_B0_FACTOR * sig_hat + 0.5 * ssr
+                s.sigma2 = rate / g.gamma(shape, 1.0, size=rate.shape)
         return {"budget": budget, "n_inserted": n_inserted, "calibration": calib}
 
     @staticmethod
