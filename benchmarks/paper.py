@@ -83,6 +83,17 @@ COST = {"qbsp-tree": 60, "qbsp-tree-q": 55, "qbsp-forest": 180, "qbsp-prior": 15
 ENV_COST = {"CartPole-v1": 1.0, "MountainCar-v0": 1.1, "LunarLander-v3": 3.5}
 
 
+def _library_default(name):
+    import inspect
+
+    from qbsp_rl import QBSPForest
+
+    return inspect.signature(QBSPForest).parameters[name].default
+
+
+_DEFAULT_WINDOW = _library_default("window")
+
+
 def config(quick: bool) -> dict:
     if quick:
         tiny = {"window": 600, "n_particles": 4, "n_stages": 3, "max_leaves": 8}
@@ -536,7 +547,7 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
       "for every system; cells are mean ± std over seeds of the per-seed mean reward. The DAgger systems "
       "(qbsp-rl DAgger, VIPER) do not train on the shared stream alone: they query the teacher on states the "
       f"student visits (same budget, {cfg['n_train']:,} labelled states), and are tested on the same test transitions.\n")
-    window = cfg["forest"].get("window", 10_000)
+    window = cfg["forest"].get("window", _DEFAULT_WINDOW)
     n_train, batch = cfg["n_train"], cfg["batch"]
     over = f" overridden by {cfg['forest']}" if cfg["forest"] else ""
     w(f"Systems: **Q-BSP tree** = `QBSPForest(m)` with the library defaults{over} (advantage targets, one tree per "
@@ -705,7 +716,7 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
         w(_table(["system", "stream length", "state MiB", "traced MiB", "traced peak MiB", "process peak RSS MiB"], rows))
         w("")
         q = summary["memory"].get("qbsp-tree")
-        win = cfg["forest"].get("window", 10_000)
+        win = cfg["forest"].get("window", _DEFAULT_WINDOW)
         after = [r["state_bytes"] for r in (q or []) if r["n"] >= win]
         if len(after) >= 2:
             w(f"Q-BSP state once the stream exceeds the {win:,}-row window: {_mib(min(after)):.2f}–"
@@ -797,7 +808,7 @@ def closing_note(cfg, summary) -> list[str]:
                        f"{S['amf']['n_train']:,} transitions.")
     mem = summary["memory"]
     if "qbsp-tree" in mem and len(mem["qbsp-tree"]) >= 2:
-        win = cfg["forest"].get("window", 10_000)
+        win = cfg["forest"].get("window", _DEFAULT_WINDOW)
         qrows = [r for r in mem["qbsp-tree"] if r["n"] >= win] or mem["qbsp-tree"]
         grow = [f"{k} {_mib(v[0]['state_bytes']):.2f} → {_mib(v[-1]['state_bytes']):.2f} MiB" for k, v in mem.items()
                 if k != "qbsp-tree" and len(v) >= 2]

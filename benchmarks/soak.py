@@ -12,7 +12,7 @@ The stream: the bundled zoo teacher plays 8 copies of its environment ε-greedil
 0.05, so the stream is not one orbit; ``--n-envs``) and every visited state is labelled with the teacher's full
 Q-vector, one batch of ``--batch`` states at a time, generated as the soak goes (the stream is never held whole
 in memory). The
-forest has the library's defaults (window 10,000) unless overridden.
+forest has the library's defaults (window 30,000 since the one-particle default; 10,000 before) unless overridden.
 
 Every ``--every`` batches a checkpoint records: the process's current RSS (``/proc/self/statm``) and peak
 RSS, tracemalloc's current and peak bytes (tracemalloc traces NumPy and numba's allocations), the wall and

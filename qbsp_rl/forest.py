@@ -127,9 +127,11 @@ class QBSPForest:
         best on CartPole-v1 under DAgger (docs/algorithm.md, "How the defaults were chosen").
     ranking_temperature : float > 0, default 1.0
         η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight.
-    window : int, default 10000
+    window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
-        batch size reproduces the paper's literal "the buffer is cleared" reading.
+        batch size reproduces the paper's literal "the buffer is cleared" reading. The cost per batch grows
+        as about window^0.46; 30,000 (the paper's whole stream) regressed CartPole-v1 with 0.90x CART's
+        RMSE where 10,000 gave 1.15x, and played LunarLander-v3 22 points better (docs/algorithm.md §7.1).
     min_leaf_samples : int, default 6
         A leaf holding fewer points is never cut (its cut rate is 0).
     min_child_samples : int, default 1
@@ -159,7 +161,7 @@ class QBSPForest:
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
-                 ranking_temperature=1.0, window=10_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
+                 ranking_temperature=1.0, window=30_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
                  feature_bounds=None, seed=None, n_jobs=1):
         self.n_actions = n_actions
         self.target = target
