@@ -1,7 +1,7 @@
 """Core speed: act latency, batch predict throughput and partial_fit cost, side by side with
 sklearn's DecisionTreeRegressor and river's HoeffdingTreeRegressor on the same data.
 
-Run:  python -m benchmarks.core_speed [--quick] [--json PATH]
+Run:  python -m benchmarks.core_speed [--quick] [--envs ENV ...] [--forest JSON ...] [--json PATH]
 
 Data: CartPole-shaped (d = 4, m = 2) and LunarLander-shaped (d = 8, m = 4) streams. When the bundled
 zoo teacher for the environment is available, the stream is that teacher's own play (states and full
@@ -63,7 +63,17 @@ def _time(fn, repeat=3):
     return best
 
 
-def bench_env(env_id: str, n_stream: int, batch: int, quick: bool) -> dict:
+def _qbsp_stream_s(S, Q, batch: int, params: dict) -> tuple[float, object]:
+    from qbsp_rl import QBSPForest
+
+    t = time.perf_counter()
+    forest = QBSPForest(Q.shape[1], seed=0, **params)
+    for i in range(0, S.shape[0], batch):
+        forest.partial_fit(S[i:i + batch], Q[i:i + batch])
+    return time.perf_counter() - t, forest
+
+
+def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=()) -> dict:
     from sklearn.tree import DecisionTreeRegressor
 
     from qbsp_rl import QBSPForest
@@ -75,11 +85,7 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool) -> dict:
     # --- Q-BSP: distil the whole stream with the defaults, batch by batch
     forest = QBSPForest(m, seed=0)
     forest.partial_fit(S[:batch], Q[:batch])  # includes numba compilation on a fresh clone
-    t = time.perf_counter()
-    forest = QBSPForest(m, seed=0)
-    for i in range(0, n_stream, batch):
-        forest.partial_fit(S[i:i + batch], Q[i:i + batch])
-    out["qbsp_stream_s"] = time.perf_counter() - t
+    out["qbsp_stream_s"], forest = _qbsp_stream_s(S, Q, batch, {})
     out["qbsp_fit_per_1k_s"] = out["qbsp_stream_s"] / (n_stream / 1000)
     out["qbsp_leaves_per_action"] = float(forest.n_leaves.mean())
 
@@ -105,6 +111,10 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool) -> dict:
         int(np.argmax([c.predict(x[None])[0] for c in carts]))
     out["cart_act_us"] = (time.perf_counter() - t) / (n_act // 10) * 1e6
     out["cart_predict_Mps"] = Xb.shape[0] / _time(lambda: [c.predict(Xb) for c in carts], 1) / 1e6
+
+    # --- other forest settings on the same stream, in the same process (ratios against river below)
+    out["qbsp_alternatives"] = [{"params": dict(p), "stream_s": _qbsp_stream_s(S, Q, batch, dict(p))[0]}
+                                for p in alternatives]
 
     # --- river HoeffdingTreeRegressor per action, online over the same stream
     try:
@@ -140,12 +150,15 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="a short stream (CI smoke)")
     ap.add_argument("--batch", type=int, default=1000, help="transitions per partial_fit (default 1000)")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--forest", action="append", default=[], metavar="JSON", type=json.loads,
+                    help="also time the stream with these QBSPForest parameters (repeatable), e.g. "
+                         "'{\"window\": 10000}'")
     ap.add_argument("--envs", nargs="+", default=None,
                     help="environments (default: CartPole-v1 and LunarLander-v3; CartPole-v1 with --quick)")
     args = ap.parse_args(argv)
     n = 3000 if args.quick else 30_000
     envs = args.envs or (["CartPole-v1"] if args.quick else ["CartPole-v1", "LunarLander-v3"])
-    rows = [bench_env(e, n, min(args.batch, n), args.quick) for e in envs]
+    rows = [bench_env(e, n, min(args.batch, n), args.quick, args.forest) for e in envs]
     print(f"cpu count {os.cpu_count()}, python {sys.version.split()[0]}")
     hdr = f"{'env':<16}{'system':<26}{'act µs':>9}{'predict M/s':>13}{'fit s / 1k':>12}{'stream s':>10}"
     print(hdr)
@@ -154,6 +167,9 @@ def main(argv=None) -> int:
         nk = r["n_stream"] / 1000
         print(f"{r['env']:<16}{'Q-BSP (defaults)':<26}{r['qbsp_act_us']:>9.2f}{r['qbsp_predict_Mps']:>13.2f}"
               f"{r['qbsp_fit_per_1k_s']:>12.3f}{r['qbsp_stream_s']:>10.1f}")
+        for alt in r["qbsp_alternatives"]:
+            label = "Q-BSP " + ", ".join(f"{k}={v}" for k, v in alt["params"].items())
+            print(f"{'':<16}{label[:25]:<26}{'':>9}{'':>13}{alt['stream_s'] / nk:>12.3f}{alt['stream_s']:>10.1f}")
         print(f"{'':<16}{'sklearn CART (offline)':<26}{r['cart_act_us']:>9.2f}{r['cart_predict_Mps']:>13.2f}"
               f"{r['cart_fit_stream_s'] / nk:>12.3f}{r['cart_fit_stream_s']:>10.1f}")
         if np.isfinite(r.get("river_stream_s", np.nan)):
@@ -161,6 +177,12 @@ def main(argv=None) -> int:
                   f"{r['river_stream_s'] / nk:>12.3f}{r['river_stream_s']:>10.1f}")
         print(f"{'':<16}data: {r['source']}; batch {r['batch']}; Q-BSP leaves/action "
               f"{r['qbsp_leaves_per_action']:.1f}")
+        if np.isfinite(r.get("river_stream_s", np.nan)):
+            ratios = [("defaults", r["qbsp_stream_s"])] + [(json.dumps(a["params"]), a["stream_s"])
+                                                           for a in r["qbsp_alternatives"]]
+            print(f"{'':<16}stream time / river's: " + "; ".join(f"{k} {v / r['river_stream_s']:.2f}x"
+                                                               for k, v in ratios))
+    print(f"load average at the end: {os.getloadavg()[0]:.2f}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)

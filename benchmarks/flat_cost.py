@@ -1,12 +1,13 @@
 """Cost and memory per batch once the window is full: partial_fit time and peak RSS per batch of 1,000.
 
-Run:  python -m benchmarks.flat_cost [--env Acrobot-v1] [--batches 40] [--window 10000] [--json PATH]
+Run:  python -m benchmarks.flat_cost [--env Acrobot-v1] [--batches N] [--window W] [--json PATH]
 
 The stream is the environment played by an epsilon-greedy policy on a fixed random Q-network (a
 smooth stand-in for a teacher: the point is the state distribution, e.g. Acrobot's cos/sin features
 whose points all lie on their pair's hull, not the teacher's quality). A bundled zoo teacher is used
 instead when one exists for the environment. Prints per-batch seconds and peak RSS, and the ratio of the
-mean time of the last 10 batches to batches 11-20 (the issue's flatness criterion: <= 1.2).
+mean time of the last 10 batches to the first 10 once the window is full (batches 11-20 for a window of
+10,000: the issue's flatness criterion, <= 1.2).
 """
 from __future__ import annotations
 
@@ -63,12 +64,20 @@ def _peak_rss_mb() -> float:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="Acrobot-v1")
-    ap.add_argument("--batches", type=int, default=40)
-    ap.add_argument("--window", type=int, default=10_000)
+    ap.add_argument("--batches", type=int, default=None,
+                    help="batches of 1,000 (default: the window's batches + 20)")
+    ap.add_argument("--window", type=int, default=None, help="default: the library's")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from qbsp_rl import QBSPForest
 
+    import inspect
+
+    if args.window is None:
+        args.window = inspect.signature(QBSPForest).parameters["window"].default
+    full = -(-args.window // 1000)  # batches until the window is full
+    if args.batches is None:
+        args.batches = full + 20
     S, Q, source = _stream(args.env, 1000 * args.batches)
     forest = QBSPForest(Q.shape[1], window=args.window, seed=0)
     rows = []
@@ -81,9 +90,13 @@ def main(argv=None):
               f"leaves/action {rows[-1]['leaves']:.1f}", flush=True)
     sec = np.array([r["seconds"] for r in rows])
     out = {"env": args.env, "source": source, "window": args.window, "rows": rows}
-    if args.batches >= 30:
-        out["ratio_last10_vs_11_20"] = float(sec[-10:].mean() / sec[10:20].mean())
-        print(f"time per batch, last 10 / batches 11-20: {out['ratio_last10_vs_11_20']:.2f}")
+    if args.batches >= full + 20:
+        # the issue's criterion: the last 10 batches against the first 10 once the window is full
+        # (batches 11-20 for a window of 10,000)
+        out["first_full_batches"] = [full + 1, full + 10]
+        out["ratio_last10_vs_first10_full"] = float(sec[-10:].mean() / sec[full:full + 10].mean())
+        print(f"time per batch, last 10 / batches {full + 1}-{full + 10}: "
+              f"{out['ratio_last10_vs_first10_full']:.2f}")
     print(f"peak RSS {rows[-1]['peak_rss_mb']:.0f} MB ({source})")
     if args.json:
         from qbsp_rl._io import atomic_write
