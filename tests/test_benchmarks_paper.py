@@ -22,7 +22,7 @@ pytest.importorskip("sklearn")
 pytest.importorskip("matplotlib")
 pytest.importorskip("stable_baselines3")
 
-SYSTEMS = ("qbsp-tree", "qbsp-tree-q", "qbsp-forest", "qbsp-dagger", "qbsp-dagger-best", "hoeffding", "amf", "cart", "qgap-cart", "viper")
+SYSTEMS = ("qbsp-tree", "qbsp-tree-q", "qbsp-forest", "qbsp-prior", "qbsp-dagger", "qbsp-dagger-best", "hoeffding", "amf", "cart", "qgap-cart", "viper")
 
 
 @pytest.fixture(scope="module")
