@@ -399,7 +399,6 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
     cap0 = int(min(max(2 * data.max_leaves + 1, 8), 2 * N + 1, 4096))
     winner = Particle.root(data, cap0)
     full_ref = reference.materialize(data) if reference is not None and reference.n_nodes > 1 else None
-    ref_prev_ll = winner.loglik
     pick_rng = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=tuple(seed_key) + (1 << 20,)))
     if bounds is None:
         bounds = budget * np.arange(1, n_stages + 1) / n_stages  # the paper's equal time intervals
@@ -444,8 +443,12 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             ref = reference_at()
         cands = clones + [ref]
         if weighting == "realised":
-            # the stage's gain in log marginal likelihood of each particle's own tree
-            ell = np.array([c.loglik - winner.loglik for c in clones] + [ref.loglik - ref_prev_ll])
+            # the log marginal likelihood each candidate reaches at the stage end, against the common base of
+            # the stage's starting tree. (The reference used to be scored by its own gain over the stage: a
+            # reference whose split times lie mostly beyond this batch's budget catches up by many cuts in
+            # one stage and out-gained a clone that fitted far better, and the forest kept a 12-leaf tree;
+            # docs/algorithm.md §3.5.)
+            ell = np.array([c.loglik - winner.loglik for c in clones] + [ref.loglik - winner.loglik])
         else:
             ell = np.array([c.stage_logw for c in cands])
         over = np.array([c.n_leaves > data.max_leaves for c in cands])
@@ -459,7 +462,6 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             W = np.where(over, 0.0, 1.0)
         W = W / W.sum()
         w = int(pick_rng.choice(len(cands), p=W))
-        ref_prev_ll = ref.loglik
         winner = cands[w]
         # the winner's leaves get exact rates once here rather than in each of the next R clones
         if data.cfg.n_candidates <= 0:
