@@ -130,8 +130,9 @@ class QBSPForest:
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
         batch size reproduces the paper's literal "the buffer is cleared" reading. The cost per batch grows
-        as about window^0.46; 30,000 (the paper's whole stream) regressed CartPole-v1 with 0.90x CART's
-        RMSE where 10,000 gave 1.15x, and played LunarLander-v3 22 points better (docs/algorithm.md §7.1).
+        as about window^0.46; with 30,000 (the paper's whole stream) the defaults regress CartPole-v1 with
+        0.88x CART's RMSE at equal leaves (10,000 gave 1.15x before the selection fix of docs/algorithm.md
+        §3.5; §7.1).
     min_leaf_samples : int, default 6
         A leaf holding fewer points is never cut (its cut rate is 0).
     min_child_samples : int, default 1
@@ -474,13 +475,13 @@ class QBSPForest:
         n_jobs = os.cpu_count() if self.n_jobs == -1 else self.n_jobs
         pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
         try:
-            return self._fit_window(X, Q, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves,
+            return self._fit_window(Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves,
                                     first, pool)
         finally:
             if pool is not None:
                 pool.shutdown()
 
-    def _fit_window(self, X, Q, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves, first,
+    def _fit_window(self, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves, first,
                     pool):
         """Extend every tree with the batch, then re-cut the window tree by tree (Gauss-Seidel)."""
         from ._kernels.rng import make_state
@@ -495,7 +496,7 @@ class QBSPForest:
         def extend(t):
             s = slots[t]
             ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, 1 << 22))
-            order = np.random.default_rng(ss).permutation(X.shape[0]).astype(np.int64)
+            order = np.random.default_rng(ss).permutation(Xn.shape[0]).astype(np.int64)
             return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
 
         todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
