@@ -380,8 +380,9 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
 
     ``bounds`` are the stage ends B_1..B_S (default: equal time intervals of ``budget``).
     ``weighting="normaliser"`` weighs a particle by its incremental importance weight (the SMC of the
-    paper); ``"realised"`` by the gain in log marginal likelihood of its own tree over the stage, which
-    selects the best-fitting clone (docs/algorithm.md §3.5).
+    paper); ``"realised"`` by the log marginal likelihood its tree reaches at the stage end, every candidate
+    (the reference too) against the stage's starting tree, which selects the best-fitting candidate
+    (docs/algorithm.md §3.5).
 
     Every stage clones the last winner R times, grows each clone on (B_{i-1}, B_i] and weighs it by the
     log incremental weights of its new cuts (log ρ under the prior proposal, log Ẑ under the posterior
