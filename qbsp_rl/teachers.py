@@ -242,8 +242,9 @@ def as_obs_normalization(value, owner: str = "SB3Teacher") -> "ObsNormalization 
 class SB3Teacher(_TeacherBase):
     """A Stable-Baselines3 Q-learning model as a teacher.
 
-    The network is called exactly as SB3 calls it: ``policy.obs_to_tensor`` (dtype, device, image
-    transposition) then ``q_net(obs)`` (SB3's own ``preprocess_obs`` and features extractor). Each call
+    The network is called as SB3 calls it: the observations become a tensor on the network's device
+    (through ``policy.obs_to_tensor`` for image spaces, which transposes channel-last images), then
+    ``q_net(obs)`` (SB3's own ``preprocess_obs`` and features extractor), in eval mode. Each call
     reads the model's *current* weights, so a teacher built on a model that is still training follows it.
 
     Parameters
@@ -300,8 +301,11 @@ class SB3Teacher(_TeacherBase):
             raise TypeError(
                 f"SB3Teacher supports Box and Discrete observation spaces (a forest reads flat vectors). Got {obs_space}."
             )
+        from stable_baselines3.common.preprocessing import is_image_space
+
         self.model = model
         self.policy = policy
+        self._image = bool(is_image_space(obs_space))
         self.vec_normalize = vec_normalize
         self.n_actions = int(action_space.n)
         self.observation_space = obs_space
@@ -327,17 +331,28 @@ class SB3Teacher(_TeacherBase):
         if vn is not None and type(self.observation_space).__name__ == "Box":
             obs = vn.normalize_obs(obs)
         net = getattr(self.policy, self._net_name)
-        was_training = net.training
-        net.train(False)  # dropout / batch-norm teachers must label in eval mode
+        # dropout / batch-norm teachers must label in eval mode. ``train()`` walks every submodule and
+        # costs more than a small network's forward pass, so it is only called when some module is in
+        # training mode (during SB3 training, or a net the user left in train mode).
+        training = [mod for mod in net.modules() if mod.training]
+        if training:
+            net.train(False)
         try:
             with torch.no_grad():
-                obs_t, _ = self.policy.obs_to_tensor(obs)
+                if self._image:
+                    obs_t, _ = self.policy.obs_to_tensor(obs)  # channel-last images are transposed there
+                else:
+                    # what obs_to_tensor does for flat spaces, without its per-call device lookup (it
+                    # iterates the parameters); the net's features extractor preprocesses the tensor
+                    param = next(net.parameters(), None)
+                    obs_t = torch.as_tensor(obs, device=param.device if param is not None else None)
                 out = net(obs_t)
                 if self._quantiles:
                     out = out.mean(dim=1)  # (n, n_quantiles, m) -> (n, m)
                 q = out.detach().cpu().numpy()
         finally:
-            net.train(was_training)
+            for mod in training:
+                mod.training = True
         return self._check_q(q, n)
 
     def __repr__(self):

@@ -91,6 +91,20 @@ def test_sb3_teacher_follows_the_current_weights():
     np.testing.assert_allclose(t.q_values(STATES) - before, np.tile([3.0, -1.0], (7, 1)), atol=1e-5)
 
 
+def test_sb3_teacher_labels_in_eval_mode_and_restores_each_module_mode():
+    model = DQN("MlpPolicy", "CartPole-v1", seed=0, device="cpu")
+    seq = model.q_net.q_net
+    model.q_net.q_net = torch.nn.Sequential(seq[0], torch.nn.Dropout(p=0.9), *list(seq)[1:])
+    eval_q = SB3Teacher(model).q_values(STATES)        # the net is in eval mode after DQN()
+    model.q_net.train()
+    model.q_net.q_net[0].train(False)                   # a mixed state, to be restored as it was
+    modes = [mod.training for mod in model.q_net.modules()]
+    q = SB3Teacher(model).q_values(STATES)
+    # Dropout with p=0.9 changes almost every output in training mode: labelling ran in eval mode.
+    np.testing.assert_array_equal(q, eval_q)
+    assert [mod.training for mod in model.q_net.modules()] == modes
+
+
 def test_sb3_teacher_normalises_raw_states_with_vecnormalize():
     venv = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=0), norm_reward=False)
     venv.reset()
