@@ -278,3 +278,69 @@ def test_in_place_edits_of_value_and_bias_reach_every_kernel_and_copies_keep_wor
             other.bias[0] += 10.0
             assert [other.act(x) for x in X[:20]] == other.act(X[:20]).tolist() == [0] * 20
             assert flat.act(X[:20]).tolist() == want[:20].tolist()  # the original is untouched
+
+
+def _screened(flat, X):
+    """(Q, info) from the float32-screened kernel called directly (info[1] = trees redone in float64)."""
+    from qbsp_rl._kernels import predict as pk
+
+    qs = flat._qs
+    qs_f32, qs_d, qs_m32 = qs["screen"]
+    out = np.empty((len(X), flat.n_actions))
+    info = np.zeros(2, np.int64)
+    pk.sc_predict_serial(np.ascontiguousarray(X, np.float64), qs["qs_f"], qs_f32, qs_d, qs["qs_i"], qs_m32,
+                         qs["qs_tree"], qs["qs_leaf"], flat.value, flat.bias, out, np.empty(0, np.int64), info)
+    return out, info
+
+
+def test_float32_screen_decides_off_the_cuts_and_defers_to_float64_near_them():
+    flat = _random_forest((1, 32, 32), seed=7)
+    assert flat._qs["screen"] is not None  # trees of <= 32 leaves take the screened kernel
+    n_blocks = lambda n: -(-n // 256)  # noqa: E731
+    T = flat.n_trees
+    rng = np.random.default_rng(8)
+    # states off the cut lines: the float32 margin decides nearly every (tree, block)
+    X = rng.normal(size=(256 * 40, 4)) * 3.0
+    q, info = _screened(flat, X)
+    np.testing.assert_array_equal(q, _oracle_predict(flat, X))
+    assert info[0] == 0 and info[1] < 0.25 * T * n_blocks(len(X))
+    # states 1e-12 (relative) to either side of a cut: float32 cannot tell the sides apart, the float64 rule
+    # can; the kernel must hand the tree back to float64 and agree with it bit for bit. One tree, one cut
+    # every state meets (non-dyadic coefficients, so the float32 roundings do not cancel)
+    w1, w2, b = 0.7, -1.3, 0.37
+    one = FlatForest(n_features=4, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[2, 0, 0],
+                     f2=[1, 0, 0], w1=[w1, 0, 0], w2=[w2, 0, 0], b=[b, 0, 0], value=[[0, 0], [1, 0], [0, 1]],
+                     bias=[0, 0], n_samples=[2, 1, 1], sse=[0, 0, 0], lo=np.zeros(4), scale=np.ones(4),
+                     tree_kind=("q",), tree_action=[-1])
+    near = rng.normal(size=(40 * 256, 4))
+    near[:, 1] = (b - w1 * near[:, 2]) / w2 * (1.0 + rng.choice([1e-12, -1e-12], len(near)))
+    # keep the states whose float32 margin (as the kernel computes it) is non-zero and on the wrong side
+    f32 = np.float32
+    a32 = (f32(w1) * near[:, 2].astype(f32) + f32(w2) * near[:, 1].astype(f32)) - f32(b)
+    right = w1 * near[:, 2] + w2 * near[:, 1] >= b
+    near = near[(a32 != 0) & ((a32 > 0) != right)][:4 * 256]
+    assert len(near) == 4 * 256
+    margin = w1 * near[:, 2] + w2 * near[:, 1] - b
+    assert np.mean(margin >= 0) > 0.1 and np.mean(margin < 0) > 0.1
+    assert np.all(np.abs(margin) < 1e-9)  # far inside float32's error
+    q, info = _screened(one, near)
+    np.testing.assert_array_equal(q, _oracle_predict(one, near))
+    assert info[1] == n_blocks(len(near))  # every block was redone
+    np.testing.assert_array_equal(one.predict(near), _oracle_predict(one, near))
+    np.testing.assert_array_equal(one.act(near), (w1 * near[:, 2] + w2 * near[:, 1] >= b).astype(int))
+    # grid states lie exactly on many cuts; huge (finite) features leave float32's range: float64 decides
+    G = _grid_states(2000, 4, 9)
+    G[700:900, 2] = 1e200
+    np.testing.assert_array_equal(_screened(flat, G)[0], _oracle_predict(flat, G))
+    np.testing.assert_array_equal(flat.act(G), np.array([flat.act(x) for x in G]))
+
+
+def test_cut_coefficients_outside_float32_range_take_the_float64_bit_vector_kernel():
+    flat = _random_forest((1, 8, 8), seed=3)
+    w1 = flat.w1.copy()
+    w1[np.flatnonzero(flat.left >= 0)[2]] = 1e-35
+    meta, arrays = flat.to_arrays()
+    tiny = FlatForest.from_arrays(meta, dict(arrays, w1=w1))
+    assert tiny._qs is not None and tiny._qs["screen"] is None
+    X = np.random.default_rng(0).normal(size=(600, 4))
+    np.testing.assert_array_equal(tiny.predict(X), _oracle_predict(tiny, X))

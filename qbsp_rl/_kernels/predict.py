@@ -6,7 +6,13 @@ reach the same leaf as the plain reading of :class:`qbsp_rl.flat.FlatForest` and
 Q-estimate is then ``bias`` plus the trees' leaf rows, added in tree order, so batch and single-state
 results agree bit for bit.
 
-Three layouts, all built once per view by :meth:`FlatForest._pack`:
+Four layouts, all built once per view by :meth:`FlatForest._pack`:
+
+* **Screened bit-vector kernels** ``sc_predict_*`` for forests whose trees have at most 32 leaves
+  (CartPole's default forest): the bit-vector scheme below with 32-bit masks, every cut first decided
+  from float32 margins (eight states per 256-bit vector) and a tree redone in float64 for any block in
+  which a state lies within the float32 error bound of one of its cuts, so the decisions are exactly
+  the float64 rule's (the bound is derived beside the kernels).
 
 * **Bit-vector (QuickScorer-style) batch kernels** ``qs_predict_*`` for forests whose trees have at
   most 64 leaves (every default forest: ``max_leaves="auto"`` is ``max(32, 8 d)``). A tree's leaves are
@@ -155,6 +161,175 @@ def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, value, bias, out,
 # One Python function, two compiled twins (serial / parallel over blocks); results are identical.
 qs_predict_serial = njit(cache=True, nogil=True)(_qs_predict_impl)
 qs_predict_parallel = njit(cache=True, nogil=True, parallel=True)(_qs_predict_impl)
+
+
+# ---------------------------------------------------------------------------- screened bit-vector kernels
+# Forests whose trees have at most 32 leaves (CartPole's default forest) take 32-bit masks and a float32
+# screen of every cut, eight states per 256-bit vector instead of four. A cut's float32 margin
+# a = w1' x1' + w2' x2' - b' (primes: float32 roundings) differs from the exact w1 x1 + w2 x2 - b by at most
+# 5u (|w1 x1| + |w2 x2| + |b|) + u |a| plus underflow terms (u = 2^-24, two products, two sums and four
+# roundings to float32). Where |a| exceeds delta = 8u (|w1| M1 + |w2| M2 + |b|) + (|w1| + |w2| + 4) 2^-140
+# (M_f = the block's largest |x_f|), a has the sign of the exact margin and that margin is far larger than
+# float64's own rounding, so the float64 rule decides the same. A tree whose block has any state inside the
+# bound is redone in float64 from the states themselves (rare: a state within ~1e-7 relative of a cut),
+# and so is every tree of a block with a feature beyond 1e30 in magnitude; the result is always the
+# float64 rule's. ``qs_d`` (Ni, 4) holds |w1|, |w2|, |b| and the absolute term of every internal node.
+_SC_BLOCK = 256
+_SC_CHUNK = 32
+_SC_REL = 8.0 * 2.0 ** -24
+_SC_ABS = 2.0 ** -140
+_SC_BIG = 1e30
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sc_delta(qs_d, M, k, f1, f2):
+    return np.float32(_SC_REL * (qs_d[k, 0] * M[f1] + qs_d[k, 1] * M[f2] + qs_d[k, 2]) + qs_d[k, 3])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sc_cuts(mk, off, xt, qs_f32, qs_i, qs_m32, qs_d, M, k, k1):
+    """And into mk[off:off + _SC_BLOCK] the 32-bit masks of nodes k..k1-1 from the float32 margins;
+    True if some state's margin is inside the error bound (the caller then redoes the tree exactly)."""
+    neg = np.int32(-1)
+    zero = np.float32(0.0)
+    unsure = False
+    while k + 3 < k1:
+        w1, w2, b = qs_f32[k, 0], qs_f32[k, 1], qs_f32[k, 2]
+        f1, f2, m1 = qs_i[k, 0], qs_i[k, 1], qs_m32[k]
+        d1 = _sc_delta(qs_d, M, k, f1, f2)
+        u1, u2, c = qs_f32[k + 1, 0], qs_f32[k + 1, 1], qs_f32[k + 1, 2]
+        g1, g2, m2 = qs_i[k + 1, 0], qs_i[k + 1, 1], qs_m32[k + 1]
+        d2 = _sc_delta(qs_d, M, k + 1, g1, g2)
+        v1, v2, e = qs_f32[k + 2, 0], qs_f32[k + 2, 1], qs_f32[k + 2, 2]
+        h1, h2, m3 = qs_i[k + 2, 0], qs_i[k + 2, 1], qs_m32[k + 2]
+        d3 = _sc_delta(qs_d, M, k + 2, h1, h2)
+        z1, z2, g = qs_f32[k + 3, 0], qs_f32[k + 3, 1], qs_f32[k + 3, 2]
+        l1, l2, m4 = qs_i[k + 3, 0], qs_i[k + 3, 1], qs_m32[k + 3]
+        d4 = _sc_delta(qs_d, M, k + 3, l1, l2)
+        for j in range(_SC_BLOCK):
+            a1 = w1 * xt[f1, j] + w2 * xt[f2, j] - b
+            a2 = u1 * xt[g1, j] + u2 * xt[g2, j] - c
+            a3 = v1 * xt[h1, j] + v2 * xt[h2, j] - e
+            a4 = z1 * xt[l1, j] + z2 * xt[l2, j] - g
+            mk[off + j] &= (((m1 if a1 >= zero else neg) & (m2 if a2 >= zero else neg))
+                            & ((m3 if a3 >= zero else neg) & (m4 if a4 >= zero else neg)))
+            unsure |= ((abs(a1) <= d1) | (abs(a2) <= d2)) | ((abs(a3) <= d3) | (abs(a4) <= d4))
+        k += 4
+    while k < k1:
+        w1, w2, b = qs_f32[k, 0], qs_f32[k, 1], qs_f32[k, 2]
+        f1, f2, m1 = qs_i[k, 0], qs_i[k, 1], qs_m32[k]
+        d1 = _sc_delta(qs_d, M, k, f1, f2)
+        for j in range(_SC_BLOCK):
+            a1 = w1 * xt[f1, j] + w2 * xt[f2, j] - b
+            mk[off + j] &= m1 if a1 >= zero else neg
+            unsure |= abs(a1) <= d1
+        k += 1
+    return unsure
+
+
+def _sc_predict_impl(X, qs_f, qs_f32, qs_d, qs_i, qs_m32, qs_tree, qs_leaf, value, bias, out, acts, info):
+    """As :func:`_qs_predict_impl` for trees of at most 32 leaves, with the float32 screen; the same
+    results bit for bit. info[0] = non-finite entries of X, info[1] = (tree, block) pairs redone in float64."""
+    n, d = X.shape
+    m = value.shape[1]
+    T = qs_tree.shape[0]
+    n_blocks = (n + _SC_BLOCK - 1) // _SC_BLOCK
+    n_chunks = (n_blocks + _SC_CHUNK - 1) // _SC_CHUNK
+    stride = _SC_BLOCK + 16  # padded rows: feature rows and mask rows do not alias modulo 4 KiB
+    act = acts.shape[0] == n
+    bad = 0
+    redone = 0
+    for ch in prange(n_chunks):
+        xt = np.zeros((d, stride), np.float32)
+        mk = np.empty(T * stride, np.int32)
+        M = np.empty(d)
+        qa = np.empty(m)
+        nbad = 0
+        nredo = 0
+        for blk in range(ch * _SC_CHUNK, min(n_blocks, (ch + 1) * _SC_CHUNK)):
+            i0 = blk * _SC_BLOCK
+            nb = min(n, i0 + _SC_BLOCK) - i0
+            exact = False
+            for f in range(d):
+                top = 0.0
+                nf = 0
+                for j in range(nb):
+                    x = X[i0 + j, f]
+                    ax = abs(x)
+                    nf += 0 if ax <= 1.7976931348623157e308 else 1  # NaN and inf fail
+                    top = ax if ax > top else top
+                    xt[f, j] = np.float32(x)
+                for j in range(nb, _SC_BLOCK):
+                    xt[f, j] = np.float32(0.0)  # a short last block: finite padding
+                M[f] = top
+                nbad += nf
+                exact = exact or nf > 0 or not (top < _SC_BIG)
+            for t in range(T):
+                off = t * stride
+                for j in range(_SC_BLOCK):
+                    mk[off + j] = -1
+                if exact or _sc_cuts(mk, off, xt, qs_f32, qs_i, qs_m32, qs_d, M, qs_tree[t, 0], qs_tree[t, 1]):
+                    nredo += 1
+                    for j in range(_SC_BLOCK):
+                        mk[off + j] = -1
+                    for k in range(qs_tree[t, 0], qs_tree[t, 1]):
+                        w1, w2, b = qs_f[k, 0], qs_f[k, 1], qs_f[k, 2]
+                        f1, f2, m1 = qs_i[k, 0], qs_i[k, 1], qs_m32[k]
+                        for j in range(nb):
+                            if w1 * X[i0 + j, f1] + w2 * X[i0 + j, f2] >= b:
+                                mk[off + j] &= m1
+            # exit leaf = lowest bit left; rows added to the bias in tree order
+            if m == 2:
+                for j in range(nb):
+                    s0 = bias[0]
+                    s1 = bias[1]
+                    for t in range(T):
+                        row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
+                        s0 += value[row, 0]
+                        s1 += value[row, 1]
+                    if act:
+                        acts[i0 + j] = 1 if s1 > s0 else 0
+                    else:
+                        out[i0 + j, 0] = s0
+                        out[i0 + j, 1] = s1
+            else:
+                for j in range(nb):
+                    for a in range(m):
+                        qa[a] = bias[a]
+                    for t in range(T):
+                        row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
+                        for a in range(m):
+                            qa[a] += value[row, a]
+                    if act:
+                        best = 0
+                        for a in range(1, m):
+                            if qa[a] > qa[best]:
+                                best = a
+                        acts[i0 + j] = best
+                    else:
+                        for a in range(m):
+                            out[i0 + j, a] = qa[a]
+        bad += nbad
+        redone += nredo
+    info[0] = bad
+    info[1] = redone
+
+
+sc_predict_serial = njit(cache=True, nogil=True)(_sc_predict_impl)
+sc_predict_parallel = njit(cache=True, nogil=True, parallel=True)(_sc_predict_impl)
+
+
+def screen_arrays(qs_f, qs_mask):
+    """(qs_f32, qs_d, qs_m32) of the screened kernels from the bit-vector arrays, or None when a cut's
+    coefficient is outside float32's comfortable range (1e-30 < |w| < 1e30, or 0)."""
+    a = np.abs(qs_f)
+    if np.any((a != 0) & ((a <= 1e-30) | (a >= 1e30))):
+        return None
+    qs_d = np.empty((qs_f.shape[0], 4))
+    qs_d[:, :3] = a
+    qs_d[:, 3] = (a[:, 0] + a[:, 1] + 4.0) * _SC_ABS
+    qs_m32 = (np.asarray(qs_mask, np.int64) & 0xFFFFFFFF).astype(np.uint32).view(np.int32)
+    return np.ascontiguousarray(qs_f.astype(np.float32)), qs_d, np.ascontiguousarray(qs_m32)
 
 
 # ---------------------------------------------------------------------------- traversal batch kernels
