@@ -39,20 +39,11 @@ def rank_breakpoints(base, amapw, trank):
         return None
     a = int(nz[0])
     wa = float(amapw[0, a])
-    others = [b for b in range(m) if b != a]
-    c = np.sort((base[:, others] - base[:, [a]]) / wa, axis=1)             # (N, B)
     B = m - 1
-    # one v inside every segment: below all, between consecutive breakpoints, above all
-    span = 1.0 + np.abs(c).max(axis=1, keepdims=True)
-    reps = np.concatenate([c[:, :1] - span, 0.5 * (c[:, 1:] + c[:, :-1]), c[:, -1:] + span], axis=1)  # (N, m)
-    q = np.repeat(base[:, None, :], m, axis=1)                              # (N, segments, actions)
-    q[:, :, a] += wa * reps
-    gt = (q[:, :, None, :] > q[:, :, :, None]).sum(axis=3)
-    eq = (q[:, :, None, :] == q[:, :, :, None]).sum(axis=3) - 1
-    rank = 1.0 + gt + 0.5 * eq
-    term = ((trank[:, None, :] - rank) ** 2).sum(axis=2)                   # (N, segments)
-    t0 = np.ascontiguousarray(term[:, 0])
-    dlt = np.ascontiguousarray(np.diff(term, axis=1))                        # (N, B)
+    c = np.empty((N, B))
+    t0 = np.empty(N)
+    dlt = np.empty((N, B))
+    _pk.rank_steps(base, a, wa, trank, c, t0, dlt)
     flat = c.reshape(-1)
     order = np.argsort(flat, kind="stable")
     pos = np.empty(N * B, np.int64)

@@ -38,6 +38,53 @@ def fenwick_below(tree, vals, v):
 
 
 @njit(cache=True, nogil=True)
+def rank_steps(base, a, wa, trank, c, t0, dlt):
+    """Every point's rank term as a step function of the output v of a tree feeding action a with
+    weight wa > 0 (Q̂_a = base_a + wa v, the other actions fixed): c (N, m - 1) its sorted breakpoints
+    (base_b - base_a) / wa, t0 (N,) the term below all of them and dlt (N, m - 1) its increments at them.
+    The term of a segment is evaluated at one v inside it (below all, midway, above all)."""
+    N, m = base.shape
+    B = m - 1
+    q = np.empty(m)
+    for i in range(N):
+        j = 0
+        for b in range(m):
+            if b != a:
+                c[i, j] = (base[i, b] - base[i, a]) / wa
+                j += 1
+        c[i].sort()
+        span = 0.0
+        for j in range(B):
+            span = max(span, abs(c[i, j]))
+        span += 1.0
+        prev = 0.0
+        for seg in range(m):
+            if seg == 0:
+                v = c[i, 0] - span
+            elif seg == B:
+                v = c[i, B - 1] + span
+            else:
+                v = 0.5 * (c[i, seg] + c[i, seg - 1])
+            for b in range(m):
+                q[b] = base[i, b]
+            q[a] += wa * v
+            term = 0.0
+            for x in range(m):
+                gt = 0
+                eq = 0
+                for y in range(m):
+                    gt += 1 if q[y] > q[x] else 0
+                    eq += 1 if q[y] == q[x] else 0
+                r = trank[i, x] - (1.0 + gt + 0.5 * (eq - 1))
+                term += r * r
+            if seg == 0:
+                t0[i] = term
+            else:
+                dlt[i, seg - 1] = term - prev
+            prev = term
+
+
+@njit(cache=True, nogil=True)
 def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     """log Z(p, θ) = log E_u[ρ | p, θ] for the points perm[a:b] (docs/algorithm.md §3.2).
 
