@@ -207,9 +207,6 @@ class FlatForest:
             qs_tree=tree,
             qs_leaf=np.array(leaf_rows, np.int64),
         )
-        # trees of at most 32 leaves: 32-bit masks and the float32 screen (same results, twice the lanes)
-        qs["screen"] = (_pk.screen_arrays(qs["qs_f"], qs["qs_mask"])
-                        if np.max(self.n_leaves_per_tree()) <= 32 else None)
         object.__setattr__(self, "_qs", qs)
         object.__setattr__(self, "_qs_tree_act", np.ascontiguousarray(tree[rows_vary]))
 
@@ -283,16 +280,7 @@ class FlatForest:
         :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
         n, m = X.shape[0], self.n_actions
         qs = self._qs
-        if qs is not None and qs["screen"] is not None:
-            kern = _pk.sc_predict_parallel if n_jobs != 1 else _pk.sc_predict_serial
-            out = np.empty((0, m)) if for_act else np.empty((n, m))
-            acts = np.empty(n if for_act else 0, np.int64)
-            info = np.zeros(2, np.int64)
-            qs_f32, qs_d, qs_m32 = qs["screen"]
-            kern(X, qs["qs_f"], qs_f32, qs_d, qs["qs_i"], qs_m32, self._qs_tree_act if for_act else qs["qs_tree"],
-                 qs["qs_leaf"], self.value, self.bias, out, acts, info)
-            bad = info[0]
-        elif qs is not None:
+        if qs is not None:
             kern = _pk.qs_predict_parallel if n_jobs != 1 else _pk.qs_predict_serial
             out = np.empty((0, m)) if for_act else np.empty((n, m))
             acts = np.empty(n if for_act else 0, np.int64)
