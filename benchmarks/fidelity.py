@@ -311,31 +311,24 @@ def _job_verify(spec):
 
 
 def _job_importance(spec):
-    """GI / MDA of the forest and IG of the teacher, through qbsp_rl.importance when it exists."""
+    """The paper's Tables IV-V through :func:`qbsp_rl.importance.feature_influence`: the forest's impurity (GI)
+    and permutation (MDA: drop in greedy-action agreement with the teacher) importances and the teacher's
+    Integrated Gradients (captum, the library's default mean-state baseline), each relative (sums to 1)."""
+    import torch
+
     from qbsp_rl import QBSPForest
+    from qbsp_rl.importance import feature_influence
 
     forest = QBSPForest.load(spec["forest"])
     teacher = _load_teacher(spec["env"], spec.get("teacher_path"))
     with np.load(spec["data"]) as z:
-        X, Q = z["X"][:spec["n"]], z["Q"][:spec["n"]]
-    try:
-        import qbsp_rl.importance as imp  # noqa: F401
-    except ImportError:
-        imp = None
-    if imp is not None and hasattr(imp, "paper_table"):
-        return {"source": "qbsp_rl.importance.paper_table", **imp.paper_table(forest, teacher, X, Q, seed=spec["seed"])}
-    from benchmarks import influence
-
-    import torch
-
-    net = teacher.policy.q_net
-    net.train(False)
+        X = z["X"][:spec["n"]]
+    res = feature_influence(forest, teacher, X, seed=spec["seed"])
     return {
-        "source": "benchmarks/influence.py (qbsp_rl.importance not available)",
-        "gi": influence.split_importance(forest.flat()).tolist(),
-        "mda": influence.permutation_importance(forest.predict, X, Q, seed=spec["seed"]).tolist(),
-        "ig": influence.integrated_gradients(lambda x: net(x), X).tolist(),
-        "n_states": int(len(X)), "torch": torch.__version__,
+        "source": "qbsp_rl.importance.feature_influence",
+        "gi": res.gi.tolist(), "mda": res.mda.tolist(), "mda_q": res.mda_q.tolist(), "ig": res.ig.tolist(),
+        "spearman_vs_ig": {k: (None if not np.isfinite(v) else float(v)) for k, v in res.spearman.items()},
+        "n_states": int(res.n_states), "torch": torch.__version__,
     }
 
 

@@ -658,6 +658,12 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
                 rows.append(row)
             names = {"gi": "GI (forest)", "mda": "MDA (forest)", "ig": "IG (teacher)"}
             w(_table(["feature"] + [names[k] for k in cols] + ["paper GI", "paper MDA", "paper IG"], rows))
+            rho = imp.get("spearman_vs_ig") or {}
+            if rho:
+                w("Spearman rank correlation with the teacher's IG: " + ", ".join(
+                    f"{k} {v:.2f}" if v is not None else f"{k} undefined (constant)" for k, v in rho.items())
+                  + f" (over {imp.get('n_states', '?')} teacher states; MDA-Q, the permutation rise in Q RMSE: "
+                  + ", ".join(f"{f} {v:.3f}" for f, v in zip(feats, imp.get("mda_q", []))) + ").")
             w("")
     else:
         err = summary["errors"].get("importance_CartPole-v1", "not run")

@@ -43,11 +43,11 @@ def quick_run(tmp_path_factory):
 def test_quick_run_completes_every_job(quick_run):
     proc, out, doc = quick_run
     failed = {k: r["error"] for k, r in doc["runs"].items() if not r["ok"]}
-    try:
-        import qbsp_rl.importance  # noqa: F401
-    except ImportError:  # the explanation module may not exist yet: its job is the only one allowed to fail
-        failed.pop("importance_CartPole-v1", None)
     assert not failed, failed
+    imp = doc["summary"]["importance"]["CartPole-v1"]
+    assert imp["source"] == "qbsp_rl.importance.feature_influence"  # Tables IV-V come from the library
+    for k in ("gi", "mda", "mda_q", "ig"):
+        assert len(imp[k]) == 4 and min(imp[k]) >= 0 and abs(sum(imp[k]) - 1) < 1e-9, k
     assert proc.returncode in (0, 1), proc.stderr[-2000:]
 
 
@@ -144,28 +144,3 @@ def test_viper_keeps_the_best_iterate():
     np.testing.assert_allclose(q_gap([[1.0, 3.0, 2.0]]), [2.0])
 
 
-def test_influence_fallback_measures():
-    from benchmarks import influence
-    from qbsp_rl.flat import FlatForest
-
-    # one cut x0 - x1 < 0 with unit scales: its gain is split equally between the two features
-    flat = FlatForest(n_features=3, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[0, 0, 0], f2=[1, 0, 0],
-                      w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0], value=[[0, 0], [1.0, 0], [0, 2.0]],
-                      bias=[0.0, 0.0], n_samples=[10, 4, 6], sse=[5, 1, 1], lo=[0, 0, 0], scale=[1, 1, 1],
-                      tree_kind=("shared",), tree_action=[-1])
-    np.testing.assert_allclose(influence.split_importance(flat), [0.5, 0.5, 0.0])
-    rng = np.random.default_rng(0)
-    X = rng.normal(size=(500, 3))
-    Q = np.stack([2 * X[:, 0], -X[:, 0]], 1)
-    mda = influence.permutation_importance(lambda Z: np.stack([2 * Z[:, 0], -Z[:, 0]], 1), X, Q)
-    np.testing.assert_allclose(mda, [1.0, 0.0, 0.0])
-    torch = pytest.importorskip("torch")
-    lin = torch.nn.Linear(3, 2, bias=False)
-    with torch.no_grad():
-        lin.weight.copy_(torch.tensor([[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]]))
-    ig = influence.integrated_gradients(lin, X)
-    # completeness for a linear net from the zero baseline: attribution = x * w of the greedy action
-    Qs = X @ np.array([[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]]).T
-    a = np.argmax(Qs, axis=1)
-    expect = np.abs(X * np.array([[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]])[a]).mean(axis=0)
-    np.testing.assert_allclose(ig, expect / expect.sum(), rtol=1e-5)
