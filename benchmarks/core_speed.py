@@ -84,7 +84,9 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=
 
     # --- Q-BSP: distil the whole stream with the defaults, batch by batch
     forest = QBSPForest(m, seed=0)
-    forest.partial_fit(S[:batch], Q[:batch])  # includes numba compilation on a fresh clone
+    # numba compilation (or cache loading) on a fresh clone, outside the timing: the first batch only grows
+    # trees, the second also extends and truncates them (kernels the timed stream would otherwise compile)
+    forest.partial_fit(S[:batch], Q[:batch]).partial_fit(S[batch:2 * batch], Q[batch:2 * batch])
     out["qbsp_stream_s"], forest = _qbsp_stream_s(S, Q, batch, {})
     out["qbsp_fit_per_1k_s"] = out["qbsp_stream_s"] / (n_stream / 1000)
     out["qbsp_leaves_per_action"] = float(forest.n_leaves.mean())
