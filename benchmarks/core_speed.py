@@ -63,14 +63,15 @@ def _time(fn, repeat=3):
     return best
 
 
-def _qbsp_stream_s(S, Q, batch: int, params: dict) -> tuple[float, object]:
+def _qbsp_stream_s(S, Q, batch: int, params: dict) -> tuple[float, float, object]:
+    """(wall s, CPU s of every thread, forest) for the stream learnt batch by batch."""
     from qbsp_rl import QBSPForest
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     forest = QBSPForest(Q.shape[1], seed=0, **params)
     for i in range(0, S.shape[0], batch):
         forest.partial_fit(S[i:i + batch], Q[i:i + batch])
-    return time.perf_counter() - t, forest
+    return time.perf_counter() - t, time.process_time() - c, forest
 
 
 def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=()) -> dict:
@@ -87,7 +88,8 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=
     # numba compilation (or cache loading) on a fresh clone, outside the timing: the first batch only grows
     # trees, the second also extends and truncates them (kernels the timed stream would otherwise compile)
     forest.partial_fit(S[:batch], Q[:batch]).partial_fit(S[batch:2 * batch], Q[batch:2 * batch])
-    out["qbsp_stream_s"], forest = _qbsp_stream_s(S, Q, batch, {})
+    out["qbsp_stream_s"], out["qbsp_stream_cpu_s"], forest = _qbsp_stream_s(S, Q, batch, {})
+    out["qbsp_n_jobs"] = forest.n_jobs
     out["qbsp_fit_per_1k_s"] = out["qbsp_stream_s"] / (n_stream / 1000)
     out["qbsp_leaves_per_action"] = float(forest.n_leaves.mean())
 
@@ -99,8 +101,9 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=
         forest.act(x)
     out["qbsp_act_us"] = (time.perf_counter() - t) / n_act * 1e6
     Xb = np.ascontiguousarray(np.tile(S, (max(1, (200_000 if quick else 2_000_000) // n_stream), 1)))
-    forest.predict(Xb[:10])
-    out["qbsp_predict_Mps"] = Xb.shape[0] / _time(lambda: forest.predict(Xb)) / 1e6
+    flat = forest.flat()  # one core: the frozen view's predict runs single-threaded by default
+    flat.predict(Xb[:10])
+    out["qbsp_predict_Mps"] = Xb.shape[0] / _time(lambda: flat.predict(Xb)) / 1e6
 
     # --- sklearn CART per action, same leaf count, fitted offline on the whole stream
     L = max(2, int(round(out["qbsp_leaves_per_action"])))
@@ -115,8 +118,10 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=
     out["cart_predict_Mps"] = Xb.shape[0] / _time(lambda: [c.predict(Xb) for c in carts], 1) / 1e6
 
     # --- other forest settings on the same stream, in the same process (ratios against river below)
-    out["qbsp_alternatives"] = [{"params": dict(p), "stream_s": _qbsp_stream_s(S, Q, batch, dict(p))[0]}
-                                for p in alternatives]
+    out["qbsp_alternatives"] = []
+    for p in alternatives:
+        wall, cpu, _ = _qbsp_stream_s(S, Q, batch, dict(p))
+        out["qbsp_alternatives"].append({"params": dict(p), "stream_s": wall, "stream_cpu_s": cpu})
 
     # --- river HoeffdingTreeRegressor per action, online over the same stream
     try:
@@ -124,12 +129,13 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=
 
         keys = [f"x{i}" for i in range(S.shape[1])]
         models = [tree.HoeffdingTreeRegressor() for _ in range(m)]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for s, q in zip(S, Q):
             xd = dict(zip(keys, s))
             for a in range(m):
                 models[a].learn_one(xd, float(q[a]))
         out["river_stream_s"] = time.perf_counter() - t
+        out["river_stream_cpu_s"] = time.process_time() - c
         xd = dict(zip(keys, x))
         t = time.perf_counter()
         n_r = n_act // 20
@@ -162,23 +168,25 @@ def main(argv=None) -> int:
     envs = args.envs or (["CartPole-v1"] if args.quick else ["CartPole-v1", "LunarLander-v3"])
     rows = [bench_env(e, n, min(args.batch, n), args.quick, args.forest) for e in envs]
     print(f"cpu count {os.cpu_count()}, python {sys.version.split()[0]}")
-    hdr = f"{'env':<16}{'system':<26}{'act µs':>9}{'predict M/s':>13}{'fit s / 1k':>12}{'stream s':>10}"
+    hdr = (f"{'env':<16}{'system':<26}{'act µs':>9}{'predict M/s':>13}{'fit s / 1k':>12}{'stream s':>10}"
+           f"{'CPU s':>8}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         nk = r["n_stream"] / 1000
         print(f"{r['env']:<16}{'Q-BSP (defaults)':<26}{r['qbsp_act_us']:>9.2f}{r['qbsp_predict_Mps']:>13.2f}"
-              f"{r['qbsp_fit_per_1k_s']:>12.3f}{r['qbsp_stream_s']:>10.1f}")
+              f"{r['qbsp_fit_per_1k_s']:>12.3f}{r['qbsp_stream_s']:>10.1f}{r['qbsp_stream_cpu_s']:>8.1f}")
         for alt in r["qbsp_alternatives"]:
             label = "Q-BSP " + ", ".join(f"{k}={v}" for k, v in alt["params"].items())
-            print(f"{'':<16}{label[:25]:<26}{'':>9}{'':>13}{alt['stream_s'] / nk:>12.3f}{alt['stream_s']:>10.1f}")
+            print(f"{'':<16}{label[:25]:<26}{'':>9}{'':>13}{alt['stream_s'] / nk:>12.3f}{alt['stream_s']:>10.1f}"
+                  f"{alt['stream_cpu_s']:>8.1f}")
         print(f"{'':<16}{'sklearn CART (offline)':<26}{r['cart_act_us']:>9.2f}{r['cart_predict_Mps']:>13.2f}"
               f"{r['cart_fit_stream_s'] / nk:>12.3f}{r['cart_fit_stream_s']:>10.1f}")
         if np.isfinite(r.get("river_stream_s", np.nan)):
             print(f"{'':<16}{'river HoeffdingTree':<26}{r['river_act_us']:>9.2f}{r['river_predict_Mps']:>13.3f}"
-                  f"{r['river_stream_s'] / nk:>12.3f}{r['river_stream_s']:>10.1f}")
+                  f"{r['river_stream_s'] / nk:>12.3f}{r['river_stream_s']:>10.1f}{r['river_stream_cpu_s']:>8.1f}")
         print(f"{'':<16}data: {r['source']}; batch {r['batch']}; Q-BSP leaves/action "
-              f"{r['qbsp_leaves_per_action']:.1f}")
+              f"{r['qbsp_leaves_per_action']:.1f}; Q-BSP n_jobs={r['qbsp_n_jobs']} (predict on one core)")
         if np.isfinite(r.get("river_stream_s", np.nan)):
             ratios = [("defaults", r["qbsp_stream_s"])] + [(json.dumps(a["params"]), a["stream_s"])
                                                            for a in r["qbsp_alternatives"]]

@@ -16,6 +16,7 @@ from ._kernels import grow as _gk
 from ._kernels import posterior as _pk
 from ._kernels import layout as _lay
 from ._kernels import reference as _rk
+from ._kernels import rng as _rng
 
 _STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "hx", "hy", "hlen",
                        "mu", "cnt", "sse")
@@ -425,9 +426,13 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             return ref
 
         if pool is not None:
-            # the reference is truncated beside the clones' growth (independent work, per-thread scratch)
+            # the reference is truncated beside the clones' growth (independent work, per-thread scratch);
+            # the first clone grows in this thread, so it never waits behind other work queued in the pool
             pending = pool.submit(reference_at)
-            list(pool.map(run, range(n_particles)))
+            others = [pool.submit(run, r) for r in range(1, n_particles)]
+            run(0)
+            for f in others:
+                f.result()
             ref = pending.result()
         else:
             for r in range(n_particles):
@@ -463,9 +468,9 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
 
 
 def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf: int, n_replicates: int,
-                   rng_state: np.ndarray, target_leaves: float | None = None, budget: float | None = None,
-                   cap: int = 64, previous: np.ndarray | None = None,
-                   n_fresh: int | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+                   seed_seq: np.random.SeedSequence, target_leaves: float | None = None,
+                   budget: float | None = None, cap: int = 64, previous: np.ndarray | None = None,
+                   n_fresh: int | None = None, pool=None) -> tuple[float, np.ndarray, np.ndarray]:
     """(budget B, stage ends B_1 <= ... <= B_S = B, split times) from prior trees grown on X (§1.8).
 
     With ``previous`` (the split times this function returned for the last batch) only ``n_fresh``
@@ -477,18 +482,23 @@ def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf:
     smallest split time at which the mean reaches ``target_leaves``. Stage i ends where the prior mean
     leaf count reaches 1 + i (leaves(B) - 1) / S, so every stage adds about the same number of cuts (the
     paper's equal time intervals put most cuts in the last stages, because the total cut rate grows with
-    the number of leaves). Prior trees stop at ``cap`` leaves.
+    the number of leaves). Prior trees stop at ``cap`` leaves. Every fresh tree has its own random stream
+    (spawned from ``seed_seq``), so with a ``pool`` they grow side by side and the times are the same.
     """
     if target_leaves is not None:
         cap = int(max(2, 2 * target_leaves + 2))
     N = X.shape[0]
     data = TreeData(X, np.zeros((N, 1)), pairs, np.zeros(1), np.ones(1), np.ones(1), min_leaf, cap, False,
                     np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), n_candidates=0)
-    p = Particle.empty(data, 2 * cap + 1)
     reuse = (previous is not None and n_fresh is not None and 0 < n_fresh < n_replicates
              and previous.ndim == 2 and previous.shape[1] == max(cap - 1, 1))
-    times = _gk.prior_split_times(data.win, data.cfg, p.a, rng_state, int(n_fresh if reuse else n_replicates),
-                                  data.scratch(2 * cap + 1))
+    streams = seed_seq.spawn(int(n_fresh if reuse else n_replicates))
+
+    def grow(ss):
+        p = Particle.empty(data, 2 * cap + 1)
+        return _gk.prior_split_times(data.win, data.cfg, p.a, _rng.make_state(ss), 1, data.scratch(2 * cap + 1))
+
+    times = np.concatenate(list(pool.map(grow, streams)) if pool is not None else [grow(ss) for ss in streams])
     if reuse:
         times = np.concatenate([times, previous])[:n_replicates]
     finite = np.sort(times[np.isfinite(times)])

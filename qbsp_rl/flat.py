@@ -15,6 +15,8 @@ from ._kernels import predict as _pk
 __all__ = ["FlatForest"]
 
 _F64 = np.dtype(np.float64)
+# below this many rows the threaded kernels cost more to start than they save (they give the same numbers)
+_PARALLEL_ROWS = 8192
 _INT_FIELDS = ("tree_offset", "left", "f1", "f2")
 _FLOAT_FIELDS = ("w1", "w2", "b", "value", "bias", "n_samples", "sse", "lo", "scale")
 
@@ -280,14 +282,15 @@ class FlatForest:
         :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
         n, m = X.shape[0], self.n_actions
         qs = self._qs
+        par = n_jobs != 1 and n >= _PARALLEL_ROWS
         if qs is not None:
-            kern = _pk.qs_predict_parallel if n_jobs != 1 else _pk.qs_predict_serial
+            kern = _pk.qs_predict_parallel if par else _pk.qs_predict_serial
             out = np.empty((0, m)) if for_act else np.empty((n, m))
             acts = np.empty(n if for_act else 0, np.int64)
             bad = kern(X, qs["qs_f"], qs["qs_i"], qs["qs_mask"], self._qs_tree_act if for_act else qs["qs_tree"],
                        qs["qs_leaf"], self.value, self.bias, out, acts)
         else:
-            kern = _pk.predict_parallel if n_jobs != 1 else _pk.predict_serial
+            kern = _pk.predict_parallel if par else _pk.predict_serial
             out = np.empty((n, m))
             bad = kern(X, self._node_i, self._node_f, self.value, self._tinfo_act if for_act else self._tinfo,
                        self.bias, out)
@@ -322,7 +325,7 @@ class FlatForest:
         """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""
         X, _ = self._check(X)
         out = np.empty((X.shape[0], self.n_trees), dtype=np.int64)
-        kern = _pk.apply_parallel if n_jobs != 1 else _pk.apply_serial
+        kern = _pk.apply_parallel if n_jobs != 1 and X.shape[0] >= _PARALLEL_ROWS else _pk.apply_serial
         kern(X, self._node_i, self._node_f, self._tinfo, out)
         return out
 

@@ -59,6 +59,14 @@ class NotFittedError(ValueError, AttributeError):
     """Raised when a forest is used before its first ``partial_fit``."""
 
 
+def _usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS reports it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
 def _is_int(v):
     return isinstance(v, Integral) and not isinstance(v, bool)
 
@@ -144,9 +152,13 @@ class QBSPForest:
         ``None``) fall back to the 1 % / 99 % quantiles of the first batch. Fixed after the first fit.
     seed : int or None
         Seed of every random stream; ``None`` draws fresh entropy at the first fit (kept on save).
-    n_jobs : int, default 1
-        Threads growing particles side by side (and predicting large batches). Results with a fixed
-        seed are identical whatever ``n_jobs`` is.
+    n_jobs : int, default -1
+        Threads for the independent work of a batch: the calibration's prior trees, the online expansion
+        of every tree, the value trees beside the action trees, a tree's reference truncation beside its
+        clones (and ``predict`` / ``act`` on batches of 8,192 states or more). ``-1`` is every core this
+        process may use. Results with a fixed seed are identical whatever ``n_jobs`` is. On two cores the
+        CartPole-v1 stream is learnt about 1.3x faster in wall time than with ``n_jobs=1``
+        (docs/algorithm.md §7.1).
 
     Examples
     --------
@@ -163,7 +175,7 @@ class QBSPForest:
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
                  ranking_temperature=1.0, window=30_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
-                 feature_bounds=None, seed=None, n_jobs=1):
+                 feature_bounds=None, seed=None, n_jobs=-1):
         self.n_actions = n_actions
         self.target = target
         self.trees_per_action = trees_per_action
@@ -441,8 +453,6 @@ class QBSPForest:
         return np.ascontiguousarray((X - self._lo) / self._scale)
 
     def _fit_batch(self, X, Q, slots, window, first, max_leaves_cap):
-        from ._kernels.rng import make_state
-
         entropy = self._entropy
         window.add(X, Q)
         Xn = self._scale_x(X)
@@ -464,17 +474,17 @@ class QBSPForest:
 
         max_leaves = max_leaves_cap if max_leaves_cap is not None else 2 * N + 1
         cap = int(min(max_leaves, 256))
-        budget, bounds, calib = _smc.prior_schedule(
-            DX, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
-            n_replicates=_CALIBRATION_REPLICATES,
-            rng_state=make_state(np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))),
-            target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap),
-            budget=None if self.budget is None else float(self.budget),
-            cap=cap, previous=None if first else getattr(self, "_calibration", None), n_fresh=_CALIBRATION_FRESH)
-
-        n_jobs = os.cpu_count() if self.n_jobs == -1 else self.n_jobs
+        n_jobs = _usable_cores() if self.n_jobs == -1 else self.n_jobs
         pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
         try:
+            budget, bounds, calib = _smc.prior_schedule(
+                DX, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
+                n_replicates=_CALIBRATION_REPLICATES,
+                seed_seq=np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21)),
+                target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap),
+                budget=None if self.budget is None else float(self.budget), cap=cap,
+                previous=None if first else getattr(self, "_calibration", None), n_fresh=_CALIBRATION_FRESH,
+                pool=pool)
             return self._fit_window(Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves,
                                     first, pool)
         finally:
@@ -483,7 +493,8 @@ class QBSPForest:
 
     def _fit_window(self, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves, first,
                     pool):
-        """Extend every tree with the batch, then re-cut the window tree by tree (Gauss-Seidel)."""
+        """Extend every tree with the batch, then re-cut the window: the action trees Gauss-Seidel, the value
+        trees beside them."""
         from ._kernels.rng import make_state
 
         entropy = self._entropy
@@ -508,45 +519,63 @@ class QBSPForest:
         trank = np.ascontiguousarray(1.0 + gt + 0.5 * eq, dtype=np.float64)
 
         ols = self._ols_design(DX)
+        max_leaves = int(max_leaves)
+        n_particles = self._resolve_particles()
+        n_cand = int(self.n_candidates) if self.proposal == "posterior" else 0
+
+        def fit(t, sweep, total, inner=None):
+            """Ordered SMC for slot t against the other trees' contributions in ``total`` (``inner``: a pool for
+            its reference truncation beside its clones); returns (tree, its contribution, σ²) and changes
+            nothing shared."""
+            s = slots[t]
+            y = self._targets(s.kind, s.action, DQ)
+            y_lo, y_hi = y.min(axis=0), y.max(axis=0)
+            m0 = 0.5 * (y_lo + y_hi)
+            tau = (y_hi - y_lo) / (2.0 * _BART_K)
+            tau2 = np.maximum(tau * tau, 1e-12 * (1.0 + m0 * m0))
+            sig_hat = self._ols_residual_variance(ols, y)
+            sigma2_state = sig_hat.copy() if first and sweep == 0 else s.sigma2
+            sigma2 = np.maximum(sigma2_state, 1e-12 * (1.0 + tau2))
+            use_rank = s.kind != "value" and self.ranking_weight > 0 and m > 1
+            # particles predict y - m0 (shifted units): their m0 goes into the base
+            base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
+            data = _smc.TreeData(
+                X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
+                min_leaf=int(self.min_leaf_samples), max_leaves=max_leaves, use_rank=use_rank,
+                base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
+                n_candidates=n_cand, min_child=int(self.min_child_samples),
+                rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0)
+            winner = _smc.ordered_smc(
+                data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,
+                n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
+                ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
+                seed_key=self._seed_key(t, sweep), entropy=entropy, pool=inner)
+            tree = _smc.StoredTree.from_particle(winner, data)
+            fitted = winner.pred + m0
+            # σ² Gibbs step (docs/bsp-process.md §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
+            ssr = np.sum((y - fitted) ** 2, axis=0)
+            g = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
+            rate = _SIGMA_B0_FACTOR * sig_hat + 0.5 * ssr
+            return tree, s.weight * (fitted @ s.amap), rate / g.gamma(_SIGMA_SHAPE + 0.5 * N, 1.0, size=rate.shape)
+
         for sweep in range(self.n_sweeps):
-            for t, s in enumerate(slots):
-                if s.kind == "value" and sweep > 0:
-                    continue
-                y = self._targets(s.kind, s.action, DQ)
-                y_lo, y_hi = y.min(axis=0), y.max(axis=0)
-                m0 = 0.5 * (y_lo + y_hi)
-                tau = (y_hi - y_lo) / (2.0 * _BART_K)
-                tau2 = np.maximum(tau * tau, 1e-12 * (1.0 + m0 * m0))
-                sig_hat = self._ols_residual_variance(ols, y)
-                if first and sweep == 0:
-                    s.sigma2 = sig_hat.copy()
-                sigma2 = np.maximum(s.sigma2, 1e-12 * (1.0 + tau2))
-                use_rank = s.kind != "value" and self.ranking_weight > 0 and m > 1
-                # particles predict y - m0 (shifted units): their m0 goes into the base
-                base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
-                data = _smc.TreeData(
-                    X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
-                    min_leaf=int(self.min_leaf_samples), max_leaves=int(max_leaves), use_rank=use_rank,
-                    base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
-                    n_candidates=int(self.n_candidates) if self.proposal == "posterior" else 0,
-                    min_child=int(self.min_child_samples),
-                    rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0)
-                winner = _smc.ordered_smc(
-                    data, s.tree, budget=budget, bounds=bounds, n_particles=self._resolve_particles(),
-                    n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
-                    ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
-                    seed_key=self._seed_key(t, sweep), entropy=entropy, pool=pool)
-                s.tree = _smc.StoredTree.from_particle(winner, data)
-                fit = winner.pred + m0
-                contrib[t] = s.weight * (fit @ s.amap)
+            todo = [t for t, s in enumerate(slots) if not (s.kind == "value" and sweep > 0)]
+            # The value trees have no ranking term, so nothing of the other trees enters their fit: they
+            # grow side by side with the action trees when n_jobs > 1. The action trees go Gauss-Seidel in
+            # slot order, each against the latest fits of the other action trees and the value trees' fits
+            # from before the sweep (they add the same number to every action, so the ranks do not see
+            # them), in both paths: the result does not depend on n_jobs (docs/algorithm.md §3.6).
+            free = [t for t in todo if slots[t].kind == "value"]
+            chain = [t for t in todo if slots[t].kind != "value"]
+            snapshot = total
+            pending = [pool.submit(fit, t, sweep, snapshot) for t in free] if pool is not None else None
+            for t in chain:
+                slots[t].tree, contrib[t], slots[t].sigma2 = fit(t, sweep, total, pool)
                 total = np.sum(contrib, axis=0)
-                # σ² Gibbs step (docs/bsp-process.md §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
-                ssr = np.sum((y - fit) ** 2, axis=0)
-                g = np.random.default_rng(np.random.SeedSequence(
-                    entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
-                shape = _SIGMA_SHAPE + 0.5 * N
-                rate = _SIGMA_B0_FACTOR * sig_hat + 0.5 * ssr
-                s.sigma2 = rate / g.gamma(shape, 1.0, size=rate.shape)
+            results = [f.result() for f in pending] if pending is not None else [fit(t, sweep, snapshot) for t in free]
+            for t, (tree, c, sigma2) in zip(free, results):
+                slots[t].tree, contrib[t], slots[t].sigma2 = tree, c, sigma2
+            total = np.sum(contrib, axis=0)
         return {"budget": budget, "n_inserted": n_inserted, "calibration": calib}
 
     @staticmethod

@@ -7,6 +7,13 @@ from qbsp_rl import FlatForest, QBSPForest
 SMALL = dict(max_leaves=10, n_particles=4, n_stages=3, window=500)
 
 
+@pytest.fixture(autouse=True)
+def threaded_kernels_on_small_batches(monkeypatch):
+    """``n_jobs=2`` reaches the threaded kernels here at any batch size (they start at 8,192 rows)."""
+    import qbsp_rl.flat as flat_module
+    monkeypatch.setattr(flat_module, "_PARALLEL_ROWS", 1)
+
+
 def _oracle_predict(flat, X):
     out = np.tile(flat.bias, (len(X), 1))
     for t in range(flat.n_trees):

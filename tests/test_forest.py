@@ -211,13 +211,15 @@ def test_not_fitted():
         f.flat()
 
 
-@pytest.mark.parametrize("n_particles", ["auto", 4])
-def test_same_seed_same_forest_whatever_n_jobs(n_particles):
-    """Threads grow particles, truncate the reference and extend the trees side by side: same result."""
+@pytest.mark.parametrize("n_particles, extra", [("auto", {}), (4, {}), ("auto", {"trees_per_action": 2}),
+                                                ("auto", {"target": "shared", "n_sweeps": 2})])
+def test_same_seed_same_forest_whatever_n_jobs(n_particles, extra):
+    """Threads grow the calibration's prior trees, the value trees beside the action trees, particles
+    beside the reference's truncation, and extend the trees side by side: same result."""
     X, Q = toy(800, seed=5)
     runs = []
     for n_jobs in (1, 2, 1):
-        f = QBSPForest(2, seed=11, n_jobs=n_jobs, **{**SMALL, "n_particles": n_particles})
+        f = QBSPForest(2, seed=11, n_jobs=n_jobs, **{**SMALL, "n_particles": n_particles, **extra})
         f.partial_fit(X[:400], Q[:400]).partial_fit(X[400:], Q[400:])
         runs.append(f.predict(X))
     np.testing.assert_array_equal(runs[0], runs[1])
