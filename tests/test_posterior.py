@@ -325,8 +325,8 @@ def test_rank_breakpoints_are_off_for_trees_feeding_several_actions():
 @pytest.mark.parametrize("m", [2, 4])
 def test_tilted_interval_scores_equal_brute_force(m):
     """With the tilt, log w_j = log ρ_j - κ (R(L_j) + R(R_j) - R(parent)), R the summed rank terms with
-    each child at its posterior mean — checked interval by interval on a small leaf; the Fenwick trees are
-    left empty."""
+    each child at its posterior mean — checked interval by interval on a small leaf, and again after another
+    leaf's pass used the same scratch."""
     rng = np.random.default_rng(10 + m)
     N = 40
     X = rng.uniform(size=(N, 2))
@@ -347,7 +347,10 @@ def test_tilted_interval_scores_equal_brute_force(m):
     lz = pk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc)
     lw = sc.lw[:N].copy()
     order = sc.order[:N].copy()
-    assert np.all(sc.fen_l == 0.0) and np.all(sc.fen_a == 0.0)
+    # nothing carries over in the scratch: another leaf's pass in between, then the same pass again
+    pk.direction_logz(data.win, perm, 3, N - 5, 0, 1, s, c, np.array([y[perm[3:N - 5]].sum()]), g_par, 1, sc)
+    assert pk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc) == lz
+    np.testing.assert_array_equal(sc.lw[:N], lw)
     sc0 = flat.scratch(16)
     pk.direction_logz(flat.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc0)
     tau2, sigma2 = data.tau2[0], data.sigma2[0]
@@ -364,6 +367,52 @@ def test_tilted_interval_scores_equal_brute_force(m):
         want = sc0.lw[j] - kappa * (rank_of(order[:j]) + rank_of(order[j:]) - r_par)
         assert lw[j] == pytest.approx(want, rel=1e-9, abs=1e-9)
     assert np.isfinite(lz)
+
+
+@pytest.mark.parametrize("m", [2, 4])
+def test_tilted_selection_score_equals_brute_force(m):
+    """The binned selection score with the tilt: log Σ_k (1/B) ρ_k e^(-κ ΔR_k), ΔR_k the change in summed rank
+    terms (children at their posterior means) when the bins below k go left. On a subsample that repeats points
+    (drawn with replacement, as the kernel draws it), compressed once and scored for several directions."""
+    rng = np.random.default_rng(20 + m)
+    N = 300
+    X = rng.uniform(size=(N, 2))
+    Q = rng.normal(size=(N, m)) + 2.0 * X[:, [0]] * np.arange(m)
+    action = 1
+    y = Q[:, action] - Q.mean()
+    base = Q.copy()
+    base[:, action] = 0.0
+    trank = _teacher_ranks(Q)
+    kappa = 0.7
+    data = _ranked(X, y, base, trank, action, kappa=kappa)
+    sc = data.scratch(16)
+    sub = rng.integers(0, N, size=120).astype(np.int64)
+    n = sub.shape[0]
+    SS = np.array([y[sub].sum()])
+    g_sub = gk.leaf_g(n, SS, data.win.lgn, data.win.qcoef)
+    pk.local_breakpoints(data.win, sub, n, sc)
+    tau2, sigma2 = data.tau2[0], data.sigma2[0]
+
+    def logm_rank(idx):
+        ys = y[idx]
+        v = gk.post_mean(len(idx), ys.sum(), tau2, sigma2)
+        return _closed_form_logm(ys, tau2, sigma2), sum(_rank_term(i, v, base, action, trank) for i in idx)
+
+    lm_p, r_p = logm_rank(sub)
+    B = _lay.SCORE_BINS
+    for theta in (0.3, 1.1, 2.5):
+        c, s = np.cos(theta), np.sin(theta)
+        got = pk.direction_score(data.win, sub, n, 0, 1, c, s, SS, g_sub, 1, sc)
+        z = c * X[sub, 0] + s * X[sub, 1]
+        bins = np.minimum(((z - z.min()) * (B / np.ptp(z))).astype(int), B - 1)
+        terms = []
+        for k in range(1, B):
+            left = bins < k
+            if 1 <= left.sum() <= n - 1:
+                lm_l, r_l = logm_rank(sub[left])
+                lm_r, r_r = logm_rank(sub[~left])
+                terms.append(lm_l + lm_r - lm_p - kappa * (r_l + r_r - r_p))
+        assert got == pytest.approx(np.logaddexp.reduce(terms) - np.log(B), rel=1e-9)
 
 
 def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():

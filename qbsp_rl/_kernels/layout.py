@@ -29,7 +29,10 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     point's leaf, rterm (N,) each point's squared rank difference,
     st = [clock, Σ leaf logm, Σ rterm, log weight accumulated in the current stage],
     ist = [n_nodes, n_leaves].
-``Scratch`` — per-thread work space (never shared between threads running at once).
+``Scratch`` — per-thread work space (never shared between threads running at once). The ranking tilt
+    works on the breakpoints of one point set at a time, compressed to their own order
+    (:func:`qbsp_rl._kernels.posterior.local_breakpoints`): lk_val their sorted values, lk_pos the local
+    position of every (point slot, breakpoint), fen_l a Fenwick tree and fen_a prefix sums over them.
 """
 from collections import namedtuple
 
@@ -47,7 +50,8 @@ Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "t
                                    "perm", "pred", "rterm", "st", "ist"])
 Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", "order", "idx", "lw", "SL", "SR",
                                  "cand_p", "cand_c", "cand_s", "cand_lz", "cand_w", "qbuf", "rbuf", "pair_w",
-                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_l", "fen_a", "bcnt", "blw"])
+                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_l", "fen_a", "bcnt", "blw",
+                                 "oidx", "lk_z", "lk_idx", "lk_k1", "lk_k2", "lk_i2", "lk_hist", "lk_pos", "lk_val"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
 NODE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S", "logm", "pe", "rate", "zhat",
@@ -70,6 +74,7 @@ SUBSAMPLE = 256  # points on which the posterior proposal scores candidate direc
 def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: int = 0) -> Scratch:
     K = max(int(K), 1) * P + 1
     rk1, rk2, ri2, rhist = radix_scratch(N)
+    lk1, lk2, li2, lhist = radix_scratch(n_breaks)
     return Scratch(
         bufx=np.empty(N), bufy=np.empty(N), hx=np.empty(N + 1), hy=np.empty(N + 1), work=np.empty(N, np.int64),
         z=np.empty(N), zs=np.empty(N), order=np.empty(N, np.int64), idx=np.empty(N, np.int64), lw=np.empty(N),
@@ -77,4 +82,6 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         cand_lz=np.empty(K), cand_w=np.empty(K), qbuf=np.empty(m), rbuf=np.empty(m), pair_w=np.empty(P),
         absr=np.empty(cap), rk1=rk1, rk2=rk2, ri2=ri2, rhist=rhist, sub=np.empty(SUBSAMPLE, np.int64),
         SS=np.empty(mo), fen_l=np.zeros(n_breaks + 1), fen_a=np.zeros(n_breaks + 1),
-        bcnt=np.empty(SCORE_BINS + 1, np.int64), blw=np.empty(SCORE_BINS))
+        bcnt=np.empty(SCORE_BINS + 1, np.int64), blw=np.empty(SCORE_BINS), oidx=np.empty(SUBSAMPLE, np.int64),
+        lk_z=np.empty(n_breaks), lk_idx=np.empty(n_breaks, np.int64), lk_k1=lk1, lk_k2=lk2, lk_i2=li2,
+        lk_hist=lhist, lk_pos=np.empty(n_breaks, np.int64), lk_val=np.empty(n_breaks))

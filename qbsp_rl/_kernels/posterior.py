@@ -27,14 +27,83 @@ def fenwick_add(tree, pos, delta):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def fenwick_below(tree, vals, v):
-    """Sum of the entries whose breakpoint (sorted ``vals``) is < v."""
-    i = np.searchsorted(vals, v)
+def fenwick_prefix(tree, i):
+    """Sum of the first i entries (0-based positions < i) of a Fenwick tree."""
     t = 0.0
     while i > 0:
         t += tree[i]
         i -= i & (-i)
     return t
+
+
+@njit(cache=True, nogil=True, inline="always")
+def count_below(vals, L, v, h):
+    """Number of entries of the sorted ``vals[:L]`` below v (``np.searchsorted``'s left side), searched
+    outward from a guess h in [0, L]: O(log |answer - h|) where a binary search costs O(log L) with a
+    branch miss per step (a child's posterior mean, hence its position, moves little from one interval
+    to the next)."""
+    if h < L and vals[h] < v:
+        lo = h + 1
+        step = 1
+        while True:
+            probe = h + step
+            if probe >= L:
+                hi = L
+                break
+            if vals[probe] >= v:
+                hi = probe
+                break
+            lo = probe + 1
+            step *= 2
+    elif h > 0 and vals[h - 1] >= v:
+        hi = h - 1
+        step = 1
+        while True:
+            probe = h - 1 - step
+            if probe < 0:
+                lo = 0
+                break
+            if vals[probe] < v:
+                lo = probe + 1
+                break
+            hi = probe
+            step *= 2
+    else:
+        return h
+    return lo + np.searchsorted(vals[lo:hi], v)
+
+
+@njit(cache=True, nogil=True)
+def local_breakpoints(w, ids, n, sc):
+    """Compress the rank breakpoints of the points ``ids[:n]`` to their own sorted order (§3.6).
+
+    Slot ``i * B + k`` is point ``ids[i]``'s k-th breakpoint: ``sc.lk_pos[slot]`` its position among the
+    L = n B breakpoints of these points, ``sc.lk_val[:L]`` their values sorted (ties in the global order),
+    ``sc.fen_a[:L + 1]`` prefix sums of their increments in that order, ``sc.fen_l[:L + 1]`` a zeroed
+    Fenwick tree over it. A leaf's rank sums then cost O(log n) in arrays of its own size instead of
+    O(log N) in the window's. The increments are multiples of 1/4, so every sum is exact and equals the
+    one over the window's breakpoints. Returns L.
+    """
+    B = w.rk_pos.shape[1]
+    L = n * B
+    # the global positions as exact float keys, sorted by the radix argsort of the projections
+    for i in range(n):
+        q = ids[i]
+        for k in range(B):
+            sc.lk_z[i * B + k] = w.rk_pos[q, k]
+    argsort_into(sc.lk_z, L, sc.lk_idx, sc.lk_k1, sc.lk_k2, sc.lk_i2, sc.lk_hist)
+    pre = sc.fen_a
+    pre[0] = 0.0
+    for r in range(L):
+        slot = sc.lk_idx[r]
+        q = ids[slot // B] if B > 1 else ids[slot]
+        k = slot - (slot // B) * B if B > 1 else 0
+        sc.lk_pos[slot] = r
+        sc.lk_val[r] = w.rk_val[w.rk_pos[q, k]]
+        pre[r + 1] = pre[r] + w.rk_dlt[q, k]
+        sc.fen_l[r + 1] = 0.0
+    sc.fen_l[0] = 0.0
+    return L
 
 
 @njit(cache=True, nogil=True)
@@ -94,8 +163,8 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     (sorted projections), sc.order (sorted point ids) and sc.lw (log ρ_j, index j = size of the left
     child) for :func:`sample_offset`. Returns -inf if the points do not span an interval.
     With the ranking tilt (``w.rk_kappa > 0``, §3.6) each log ρ_j is lowered by κ times the change in the
-    summed rank terms of the leaf's points, both children at their posterior means (Fenwick trees in
-    sc.fen_a / sc.fen_l, left empty on return).
+    summed rank terms of the leaf's points, both children at their posterior means (over the leaf's own
+    breakpoints, :func:`local_breakpoints`).
     """
     n = b - a
     if n < 2:
@@ -121,16 +190,20 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     t0_all = 0.0
     t0_left = 0.0
     r_parent = 0.0
+    L = 0
     if tilt:
-        # the leaf's rank terms as step functions of its value: all of them in fen_a, the left child's
-        # (growing with j) in fen_l; a child's rank loss is t0 + (sum of increments below its value)
+        # the leaf's rank terms as step functions of its value, over its own breakpoints: all of them as
+        # prefix sums (fen_a), the left child's (growing with j) in the Fenwick tree fen_l; a child's rank
+        # loss is t0 + (sum of the increments below its value)
+        L = local_breakpoints(w, sc.order, n, sc)
         for i in range(n):
-            q = sc.order[i]
-            t0_all += w.rk_t0[q]
-            for k in range(nb):
-                fenwick_add(sc.fen_a, w.rk_pos[q, k], w.rk_dlt[q, k])
+            t0_all += w.rk_t0[sc.order[i]]
         v_par = post_mean(n, S_row[0], w.tau2[0], w.sigma2[0])
-        r_parent = t0_all + fenwick_below(sc.fen_a, w.rk_val, v_par)
+        r_parent = t0_all + sc.fen_a[np.searchsorted(sc.lk_val[:L], v_par)]
+    fen = sc.fen_l[:L + 1]
+    vals = sc.lk_val[:L]
+    il = 0
+    ir = L
     # first pass: log ρ_j of every admissible interval and their maximum; second: Σ gap_j e^(log ρ_j - max)
     best = -np.inf
     for j in range(1, n):
@@ -140,7 +213,7 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
         if tilt:
             t0_left += w.rk_t0[q]
             for k in range(nb):
-                fenwick_add(sc.fen_l, w.rk_pos[q, k], w.rk_dlt[q, k])
+                fenwick_add(fen, sc.lk_pos[(j - 1) * nb + k], w.rk_dlt[q, k])
         if sc.zs[j] <= sc.zs[j - 1] or j < lo or n - j < lo:
             sc.lw[j] = -np.inf
             continue
@@ -148,22 +221,14 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
             sc.SR[o] = S_row[o] - sc.SL[o]
         lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(n - j, sc.SR, w.lgn, w.qcoef) - g_parent
         if tilt:
-            v_l = post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0])
-            v_r = post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0])
-            r_l = t0_left + fenwick_below(sc.fen_l, w.rk_val, v_l)
-            r_r = (t0_all - t0_left) + fenwick_below(sc.fen_a, w.rk_val, v_r) - fenwick_below(sc.fen_l, w.rk_val, v_r)
+            il = count_below(vals, L, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), il)
+            ir = count_below(vals, L, post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0]), ir)
+            r_l = t0_left + fenwick_prefix(fen, il)
+            r_r = (t0_all - t0_left) + sc.fen_a[ir] - fenwick_prefix(fen, ir)
             lr -= w.rk_kappa * (r_l + r_r - r_parent)
         sc.lw[j] = lr
         if lr > best:
             best = lr
-    if tilt:
-        # undo (the increments are multiples of 1/4: exact in floating point)
-        for i in range(n):
-            q = sc.order[i]
-            for k in range(nb):
-                fenwick_add(sc.fen_a, w.rk_pos[q, k], -w.rk_dlt[q, k])
-                if i < n - 1:
-                    fenwick_add(sc.fen_l, w.rk_pos[q, k], -w.rk_dlt[q, k])
     if best == -np.inf:
         return -np.inf
     acc = 0.0
@@ -205,7 +270,8 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
 
     The projections are bucketed into ``SCORE_BINS`` equal-width bins over their range (a counting
     sort, no comparison sort) and ρ is evaluated at the bin boundaries, each standing for 1 / B of the
-    width: log Z̃ = log Σ_k (1/B) ρ(bins < k). The ranking tilt enters as in :func:`direction_logz`.
+    width: log Z̃ = log Σ_k (1/B) ρ(bins < k). The ranking tilt enters as in :func:`direction_logz`; it needs
+    ``local_breakpoints(w, sub, m, sc)`` called first (:func:`choose_direction` does it once for all candidates).
     The multiple-try estimate Ẑ stays unbiased whatever the selection scores are (the selected
     direction's Z is computed exactly on all points), so only the quality of the choice depends on this
     approximation (docs/algorithm.md §3.2).
@@ -240,6 +306,7 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
     for i in range(m):
         bi = sc.idx[i]
         sc.order[cnt[bi]] = sub[i]
+        sc.oidx[cnt[bi]] = i
         cnt[bi] += 1
     # now cnt[k] = end of bin k in sc.order (bins are contiguous)
     mo = SS.shape[0]
@@ -251,13 +318,17 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
     t0_all = 0.0
     t0_left = 0.0
     r_parent = 0.0
+    L = m * nb if tilt else 0
+    fen = sc.fen_l[:L + 1]
+    vals = sc.lk_val[:L]
     if tilt:
+        # the subsample's breakpoints were compressed once for all candidates (local_breakpoints(w, sub, m));
+        # the left child's Fenwick tree starts empty for each candidate
+        for i in range(L + 1):
+            fen[i] = 0.0
         for i in range(m):
-            q = sc.order[i]
-            t0_all += w.rk_t0[q]
-            for kk in range(nb):
-                fenwick_add(sc.fen_a, w.rk_pos[q, kk], w.rk_dlt[q, kk])
-        r_parent = t0_all + fenwick_below(sc.fen_a, w.rk_val, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]))
+            t0_all += w.rk_t0[sub[i]]
+        r_parent = t0_all + sc.fen_a[np.searchsorted(vals, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]))]
     best = -np.inf
     j = 0
     for k in range(1, B):
@@ -267,8 +338,9 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
                 sc.SL[o] += w.Y[q, o]
             if tilt:
                 t0_left += w.rk_t0[q]
+                slot = sc.oidx[j] * nb
                 for kk in range(nb):
-                    fenwick_add(sc.fen_l, w.rk_pos[q, kk], w.rk_dlt[q, kk])
+                    fenwick_add(fen, sc.lk_pos[slot + kk], w.rk_dlt[q, kk])
             j += 1
         if j < lo or m - j < lo:
             sc.blw[k] = -np.inf
@@ -277,21 +349,14 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
             sc.SR[o] = SS[o] - sc.SL[o]
         lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(m - j, sc.SR, w.lgn, w.qcoef) - g_sub
         if tilt:
-            v_l = post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0])
-            v_r = post_mean(m - j, sc.SR[0], w.tau2[0], w.sigma2[0])
-            r_l = t0_left + fenwick_below(sc.fen_l, w.rk_val, v_l)
-            r_r = (t0_all - t0_left) + fenwick_below(sc.fen_a, w.rk_val, v_r) - fenwick_below(sc.fen_l, w.rk_val, v_r)
+            il = np.searchsorted(vals, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]))
+            ir = np.searchsorted(vals, post_mean(m - j, sc.SR[0], w.tau2[0], w.sigma2[0]))
+            r_l = t0_left + fenwick_prefix(fen, il)
+            r_r = (t0_all - t0_left) + sc.fen_a[ir] - fenwick_prefix(fen, ir)
             lr -= w.rk_kappa * (r_l + r_r - r_parent)
         sc.blw[k] = lr
         if lr > best:
             best = lr
-    if tilt:
-        for i in range(m):
-            q = sc.order[i]
-            for kk in range(nb):
-                fenwick_add(sc.fen_a, w.rk_pos[q, kk], -w.rk_dlt[q, kk])
-                if i < j:
-                    fenwick_add(sc.fen_l, w.rk_pos[q, kk], -w.rk_dlt[q, kk])
     if best == -np.inf:
         return -np.inf
     acc = 0.0
@@ -366,6 +431,8 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
                 sc.SS[o] += w.Y[q, o]
         g_sub = leaf_g(m, sc.SS, w.lgn, w.qcoef)
     beta = n / m
+    if w.rk_kappa > 0.0:
+        local_breakpoints(w, sc.sub, m, sc)
     for j in range(M):
         p = sc.cand_p[j]
         if pe_row[p] <= 0.0:
