@@ -322,13 +322,9 @@ def test_rank_breakpoints_are_off_for_trees_feeding_several_actions():
     assert _smc.rank_breakpoints(base, np.eye(3), trank) is None
 
 
-@pytest.mark.parametrize("m", [2, 4])
-def test_tilted_interval_scores_equal_brute_force(m):
-    """With the tilt, log w_j = log ρ_j - κ (R(L_j) + R(R_j) - R(parent)), R the summed rank terms with
-    each child at its posterior mean — checked interval by interval on a small leaf, and again after another
-    leaf's pass used the same scratch."""
-    rng = np.random.default_rng(10 + m)
-    N = 40
+def _tilted_problem(m, N, seed):
+    """A ranked tree on 2-D states for action 1 of m, with the tilt on: (X, y, base, trank, action, κ, data)."""
+    rng = np.random.default_rng(seed)
     X = rng.uniform(size=(N, 2))
     Q = rng.normal(size=(N, m)) + 2.0 * X[:, [0]] * np.arange(m)
     action = 1
@@ -337,7 +333,16 @@ def test_tilted_interval_scores_equal_brute_force(m):
     base[:, action] = 0.0
     trank = _teacher_ranks(Q)
     kappa = 0.7
-    data = _ranked(X, y, base, trank, action, kappa=kappa)
+    return X, y, base, trank, action, kappa, _ranked(X, y, base, trank, action, kappa=kappa)
+
+
+@pytest.mark.parametrize("m", [2, 4])
+def test_tilted_interval_scores_equal_brute_force(m):
+    """With the tilt, log w_j = log ρ_j - κ (R(L_j) + R(R_j) - R(parent)), R the summed rank terms with
+    each child at its posterior mean — checked interval by interval on a small leaf, and again after another
+    leaf's pass used the same scratch."""
+    N = 40
+    X, y, base, trank, action, kappa, data = _tilted_problem(m, N, seed=10 + m)
     flat = _ranked(X, y, base, trank, action, kappa=0.0)
     sc = data.scratch(16)
     perm = np.arange(N, dtype=np.int64)
@@ -374,19 +379,10 @@ def test_tilted_selection_score_equals_brute_force(m):
     """The binned selection score with the tilt: log Σ_k (1/B) ρ_k e^(-κ ΔR_k), ΔR_k the change in summed rank
     terms (children at their posterior means) when the bins below k go left. On a subsample that repeats points
     (drawn with replacement, as the kernel draws it), compressed once and scored for several directions."""
-    rng = np.random.default_rng(20 + m)
     N = 300
-    X = rng.uniform(size=(N, 2))
-    Q = rng.normal(size=(N, m)) + 2.0 * X[:, [0]] * np.arange(m)
-    action = 1
-    y = Q[:, action] - Q.mean()
-    base = Q.copy()
-    base[:, action] = 0.0
-    trank = _teacher_ranks(Q)
-    kappa = 0.7
-    data = _ranked(X, y, base, trank, action, kappa=kappa)
+    X, y, base, trank, action, kappa, data = _tilted_problem(m, N, seed=20 + m)
     sc = data.scratch(16)
-    sub = rng.integers(0, N, size=120).astype(np.int64)
+    sub = np.random.default_rng(30 + m).integers(0, N, size=120).astype(np.int64)
     n = sub.shape[0]
     SS = np.array([y[sub].sum()])
     g_sub = gk.leaf_g(n, SS, data.win.lgn, data.win.qcoef)
