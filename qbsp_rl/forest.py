@@ -489,7 +489,7 @@ class QBSPForest:
                                     first, pool)
         finally:
             if pool is not None:
-                pool.shutdown()
+                pool.shutdown(cancel_futures=True)  # an interrupted fit does not start queued trees
 
     def _fit_window(self, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves, first,
                     pool):
