@@ -1,9 +1,10 @@
 """Particles, stored trees and the Ordered SMC stage loop (paper Alg. 3; docs/algorithm.md §3).
 
 The loop over stages and particles stays in Python (R + 1 kernel calls per stage) so that threads can
-grow particles side by side (``n_jobs``); the inner work is in :mod:`qbsp_rl._kernels`. Every particle
-draws from its own random stream, keyed by (batch, tree, sweep, stage, particle), so the result does
-not depend on ``n_jobs``.
+grow particles beside the reference's truncation, and the calibration's prior trees side by side
+(``n_jobs``); the inner work is in :mod:`qbsp_rl._kernels`. Every particle and every calibration tree draws
+from its own random stream, keyed by (batch, tree, sweep, stage, particle), so the result does not depend
+on ``n_jobs``.
 """
 from __future__ import annotations
 

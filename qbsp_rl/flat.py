@@ -17,6 +17,11 @@ __all__ = ["FlatForest"]
 _F64 = np.dtype(np.float64)
 # below this many rows the threaded kernels cost more to start than they save (they give the same numbers)
 _PARALLEL_ROWS = 8192
+
+
+def _threaded(n_jobs: int, n_rows: int) -> bool:
+    """Whether a batch kernel call should use the threaded twin."""
+    return n_jobs != 1 and n_rows >= _PARALLEL_ROWS
 _INT_FIELDS = ("tree_offset", "left", "f1", "f2")
 _FLOAT_FIELDS = ("w1", "w2", "b", "value", "bias", "n_samples", "sse", "lo", "scale")
 
@@ -282,7 +287,7 @@ class FlatForest:
         :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
         n, m = X.shape[0], self.n_actions
         qs = self._qs
-        par = n_jobs != 1 and n >= _PARALLEL_ROWS
+        par = _threaded(n_jobs, n)
         if qs is not None:
             kern = _pk.qs_predict_parallel if par else _pk.qs_predict_serial
             out = np.empty((0, m)) if for_act else np.empty((n, m))
@@ -325,7 +330,7 @@ class FlatForest:
         """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""
         X, _ = self._check(X)
         out = np.empty((X.shape[0], self.n_trees), dtype=np.int64)
-        kern = _pk.apply_parallel if n_jobs != 1 and X.shape[0] >= _PARALLEL_ROWS else _pk.apply_serial
+        kern = _pk.apply_parallel if _threaded(n_jobs, X.shape[0]) else _pk.apply_serial
         kern(X, self._node_i, self._node_f, self._tinfo, out)
         return out
 

@@ -2,10 +2,10 @@
 save / load).
 
 Training per ``partial_fit`` (docs/bsp-process.md §6): the batch joins a FIFO window; every stored tree is extended
-online with the batch (Alg. 2 as corrected in docs/bsp-process.md §4.3); then, tree by tree in a fixed Gauss-Seidel
-order and for ``n_sweeps`` sweeps, Ordered SMC (Alg. 3) re-cuts the window with the extended tree as
-its reference, weighing particles by marginal-likelihood ratios mixed with the ranking loss over all
-actions' predictions. See ``docs/algorithm.md``.
+online with the batch (Alg. 2 as corrected in docs/bsp-process.md §4.3); then Ordered SMC (Alg. 3) re-cuts the
+window with each extended tree as its reference, weighing particles by marginal-likelihood ratios mixed with the
+ranking loss over all actions' predictions: the action trees one after another in a fixed Gauss-Seidel order for
+``n_sweeps`` sweeps, the value trees (no ranking term) beside them. See ``docs/algorithm.md`` §3.6.
 """
 from __future__ import annotations
 
