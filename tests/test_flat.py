@@ -285,3 +285,17 @@ def test_in_place_edits_of_value_and_bias_reach_every_kernel_and_copies_keep_wor
             other.bias[0] += 10.0
             assert [other.act(x) for x in X[:20]] == other.act(X[:20]).tolist() == [0] * 20
             assert flat.act(X[:20]).tolist() == want[:20].tolist()  # the original is untouched
+
+
+def test_serial_and_parallel_kernels_cache_apart():
+    """numba keys its on-disk cache by function name and bytecode, not by ``parallel=``: twins compiled
+    from one function shared one cache entry, and the serial kernel loaded the parallel one's code
+    (2-3x slower batch prediction). Each twin must have its own cache files and its own options."""
+    from qbsp_rl._kernels import predict as pk
+
+    for name in ("qs_predict", "predict", "apply"):
+        serial, parallel = getattr(pk, name + "_serial"), getattr(pk, name + "_parallel")
+        assert serial.targetoptions.get("parallel", False) is False
+        assert parallel.targetoptions.get("parallel") is True
+        assert serial._cache._cache_file._index_path != parallel._cache._cache_file._index_path
+        assert serial.py_func.__code__.co_code == parallel.py_func.__code__.co_code  # one source

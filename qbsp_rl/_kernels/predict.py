@@ -38,6 +38,8 @@ Batch kernels also check that every state is finite (they return the number of n
 so the caller makes no extra pass over the states. Batch ``act`` and ``act_one`` sum the same trees
 (those that can change the argmax) in the same order, so they agree bit for bit, ties included.
 """
+import types
+
 import numpy as np
 from numba import njit, prange
 from numba.cpython.unsafe.numbers import trailing_zeros
@@ -45,6 +47,27 @@ from numba.cpython.unsafe.numbers import trailing_zeros
 _BLOCK = 16
 _QS_BLOCK = 128
 _QS_CHUNK = 64  # blocks per parallel task
+
+
+def _twins(impl):
+    """``(serial, parallel)`` compiled from one Python function, each cached under its own name.
+
+    numba keys a cached function by its module, qualified name, first line and bytecode, not by its
+    compile options (numba issue #6845): two ``njit(cache=True)`` of the same function, one with
+    ``parallel=True``, share one cache index, and whichever twin a process compiles second loads the
+    first one's machine code. The serial twin then ran the parallel twin's parfor code (measured: the
+    bit-vector kernel at 10-17 M states/s instead of 26-28). Each twin therefore compiles a copy of
+    ``impl`` renamed ``<name>_serial`` / ``<name>_parallel``, which gets its own cache files.
+    """
+    out = []
+    for suffix, parallel in (("_serial", False), ("_parallel", True)):
+        name = impl.__name__ + suffix
+        fn = types.FunctionType(impl.__code__.replace(co_name=name, co_qualname=name), impl.__globals__, name,
+                                impl.__defaults__, impl.__closure__)
+        fn.__qualname__ = name
+        fn.__doc__ = impl.__doc__
+        out.append(njit(cache=True, nogil=True, parallel=parallel)(fn))
+    return tuple(out)
 
 
 # ---------------------------------------------------------------------------- bit-vector batch kernels
@@ -83,92 +106,101 @@ def _qs_cuts(mk, off, xt, qs_f, qs_i, qs_mask, k, k1):
             mk[off + j] &= m1 if w1 * xt[f1, j] + w2 * xt[f2, j] >= b else -1
 
 
-def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, value, bias, out, acts):
-    """Q-estimates into out (n, m); or, if acts has n rows, only the greedy actions (ties to the lowest
-    index) into acts, out then being ignored. Returns the number of non-finite entries of X."""
+@njit(cache=True, nogil=True)
+def _qs_chunk(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, value, bias, out, acts, ch):
+    """Blocks ch * _QS_CHUNK ... of the batch (see :func:`_qs_predict_impl`); the number of non-finite
+    entries among their states. A function of its own, so the parallel twin runs the same compiled
+    (vectorised) loops as the serial one instead of a parfor body."""
     n, d = X.shape
     m = value.shape[1]
     T = qs_tree.shape[0]
     n_blocks = (n + _QS_BLOCK - 1) // _QS_BLOCK
-    n_chunks = (n_blocks + _QS_CHUNK - 1) // _QS_CHUNK
     stride = _QS_BLOCK + 8  # padded rows: feature rows and mask rows do not alias modulo 4 KiB
     act = acts.shape[0] == n
+    # one scratch allocation per chunk of blocks: a block's transposed features, every tree's masks
+    work = np.zeros((d + T) * stride + m)
+    xt = work[:d * stride].reshape((d, stride))
+    mk = work[d * stride:(d + T) * stride].view(np.int64)
+    qa = work[(d + T) * stride:]
+    nbad = 0
+    for blk in range(ch * _QS_CHUNK, min(n_blocks, (ch + 1) * _QS_CHUNK)):
+        i0 = blk * _QS_BLOCK
+        nb = min(n, i0 + _QS_BLOCK) - i0
+        for j in range(nb):
+            for f in range(d):
+                xt[f, j] = X[i0 + j, f]
+        for f in range(d):
+            for j in range(nb, _QS_BLOCK):
+                xt[f, j] = 0.0  # a short last block: finite padding
+            for j in range(_QS_BLOCK):
+                nbad += 0 if abs(xt[f, j]) <= 1.7976931348623157e308 else 1  # NaN and inf fail
+        for t in range(T):
+            off = t * stride
+            for j in range(_QS_BLOCK):
+                mk[off + j] = -1
+            _qs_cuts(mk, off, xt, qs_f, qs_i, qs_mask, qs_tree[t, 0], qs_tree[t, 1])
+        # exit leaf = lowest bit left; rows added to the bias in tree order
+        if m == 2:
+            for j in range(nb):
+                s0 = bias[0]
+                s1 = bias[1]
+                for t in range(T):
+                    row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
+                    s0 += value[row, 0]
+                    s1 += value[row, 1]
+                if act:
+                    acts[i0 + j] = 1 if s1 > s0 else 0
+                else:
+                    out[i0 + j, 0] = s0
+                    out[i0 + j, 1] = s1
+        else:
+            for j in range(nb):
+                for a in range(m):
+                    qa[a] = bias[a]
+                for t in range(T):
+                    row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
+                    for a in range(m):
+                        qa[a] += value[row, a]
+                if act:
+                    best = 0
+                    for a in range(1, m):
+                        if qa[a] > qa[best]:
+                            best = a
+                    acts[i0 + j] = best
+                else:
+                    for a in range(m):
+                        out[i0 + j, a] = qa[a]
+    return nbad
+
+
+def _qs_predict_impl(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, value, bias, out, acts):
+    """Q-estimates into out (n, m); or, if acts has n rows, only the greedy actions (ties to the lowest
+    index) into acts, out then being ignored. Returns the number of non-finite entries of X."""
+    n_blocks = (X.shape[0] + _QS_BLOCK - 1) // _QS_BLOCK
+    n_chunks = (n_blocks + _QS_CHUNK - 1) // _QS_CHUNK
     bad = 0
     for ch in prange(n_chunks):
-        # one scratch allocation per chunk of blocks: a block's transposed features, every tree's masks
-        work = np.zeros((d + T) * stride + m)
-        xt = work[:d * stride].reshape((d, stride))
-        mk = work[d * stride:(d + T) * stride].view(np.int64)
-        qa = work[(d + T) * stride:]
-        nbad = 0
-        for blk in range(ch * _QS_CHUNK, min(n_blocks, (ch + 1) * _QS_CHUNK)):
-            i0 = blk * _QS_BLOCK
-            nb = min(n, i0 + _QS_BLOCK) - i0
-            for j in range(nb):
-                for f in range(d):
-                    xt[f, j] = X[i0 + j, f]
-            for f in range(d):
-                for j in range(nb, _QS_BLOCK):
-                    xt[f, j] = 0.0  # a short last block: finite padding
-                for j in range(_QS_BLOCK):
-                    nbad += 0 if abs(xt[f, j]) <= 1.7976931348623157e308 else 1  # NaN and inf fail
-            for t in range(T):
-                off = t * stride
-                for j in range(_QS_BLOCK):
-                    mk[off + j] = -1
-                _qs_cuts(mk, off, xt, qs_f, qs_i, qs_mask, qs_tree[t, 0], qs_tree[t, 1])
-            # exit leaf = lowest bit left; rows added to the bias in tree order
-            if m == 2:
-                for j in range(nb):
-                    s0 = bias[0]
-                    s1 = bias[1]
-                    for t in range(T):
-                        row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
-                        s0 += value[row, 0]
-                        s1 += value[row, 1]
-                    if act:
-                        acts[i0 + j] = 1 if s1 > s0 else 0
-                    else:
-                        out[i0 + j, 0] = s0
-                        out[i0 + j, 1] = s1
-            else:
-                for j in range(nb):
-                    for a in range(m):
-                        qa[a] = bias[a]
-                    for t in range(T):
-                        row = qs_leaf[qs_tree[t, 2] + trailing_zeros(mk[t * stride + j])]
-                        for a in range(m):
-                            qa[a] += value[row, a]
-                    if act:
-                        best = 0
-                        for a in range(1, m):
-                            if qa[a] > qa[best]:
-                                best = a
-                        acts[i0 + j] = best
-                    else:
-                        for a in range(m):
-                            out[i0 + j, a] = qa[a]
-        bad += nbad
+        bad += _qs_chunk(X, qs_f, qs_i, qs_mask, qs_tree, qs_leaf, value, bias, out, acts, ch)
     return bad
 
 
 # One Python function, two compiled twins (serial / parallel over blocks); results are identical.
-qs_predict_serial = njit(cache=True, nogil=True)(_qs_predict_impl)
-qs_predict_parallel = njit(cache=True, nogil=True, parallel=True)(_qs_predict_impl)
+qs_predict_serial, qs_predict_parallel = _twins(_qs_predict_impl)
 
 
 # ---------------------------------------------------------------------------- traversal batch kernels
-def _predict_impl(X, node_i, node_f, value, tinfo, bias, out):
+@njit(cache=True, nogil=True)
+def _trav_chunk(X, node_i, node_f, value, tinfo, bias, out, ch):
+    """Blocks ch * _QS_CHUNK ... of the traversal kernel (blocks of _BLOCK states descended side by
+    side, so the CPU overlaps their loads); the number of non-finite states among them."""
     n, d = X.shape
     m = value.shape[1]
     n_blocks = (n + _BLOCK - 1) // _BLOCK
-    bad = 0
-    for blk in prange(n_blocks):
+    ks = np.empty(_BLOCK, np.int64)
+    nbad = 0
+    for blk in range(ch * _QS_CHUNK, min(n_blocks, (ch + 1) * _QS_CHUNK)):
         i0 = blk * _BLOCK
-        i1 = min(n, i0 + _BLOCK)
-        nb = i1 - i0
-        ks = np.empty(_BLOCK, np.int64)
-        nbad = 0
+        nb = min(n, i0 + _BLOCK) - i0
         for j in range(nb):
             ok = True
             for f in range(d):
@@ -177,7 +209,6 @@ def _predict_impl(X, node_i, node_f, value, tinfo, bias, out):
                 nbad += 1
             for a in range(m):
                 out[i0 + j, a] = bias[a]
-        bad += nbad
         for t in range(tinfo.shape[0]):
             root = tinfo[t, 0]
             for j in range(nb):
@@ -191,11 +222,20 @@ def _predict_impl(X, node_i, node_f, value, tinfo, bias, out):
                 k = ks[j]
                 for a in range(m):
                     out[i0 + j, a] += value[k, a]
+    return nbad
+
+
+def _predict_impl(X, node_i, node_f, value, tinfo, bias, out):
+    """Q-estimates into out (n, m) by traversal; the number of non-finite states of X."""
+    n_blocks = (X.shape[0] + _BLOCK - 1) // _BLOCK
+    n_chunks = (n_blocks + _QS_CHUNK - 1) // _QS_CHUNK
+    bad = 0
+    for ch in prange(n_chunks):
+        bad += _trav_chunk(X, node_i, node_f, value, tinfo, bias, out, ch)
     return bad
 
 
-predict_serial = njit(cache=True, nogil=True)(_predict_impl)
-predict_parallel = njit(cache=True, nogil=True, parallel=True)(_predict_impl)
+predict_serial, predict_parallel = _twins(_predict_impl)
 
 
 # ---------------------------------------------------------------------------- one state
@@ -311,5 +351,4 @@ def _apply_impl(X, node_i, node_f, tinfo, out):
             out[i, t] = k - tinfo[t, 0]
 
 
-apply_serial = njit(cache=True, nogil=True)(_apply_impl)
-apply_parallel = njit(cache=True, nogil=True, parallel=True)(_apply_impl)
+apply_serial, apply_parallel = _twins(_apply_impl)
