@@ -19,6 +19,11 @@ from ._kernels import layout as _lay
 from ._kernels import reference as _rk
 from ._kernels import rng as _rng
 
+# Leaves born together (a split's two children, a truncated reference's leaves) are prepared side by side
+# in the pool when they hold at least this many points between them (below, a handover costs more than it
+# saves)
+_DEFER_POINTS = 2048
+
 _STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "hx", "hy", "hlen",
                        "mu", "cnt", "sse")
 _STORED_FILL = {"left": -1, "right": -1, "parent": -1, "pair": -1, "tsplit": np.inf}
@@ -176,21 +181,56 @@ class Particle:
         return p
 
     def grow(self, data: TreeData, t_end: float, rng_state: np.ndarray, quota: int | None = None,
-             prior_cuts: bool = False) -> None:
+             prior_cuts: bool = False, pool=None) -> None:
         """Grow up to time ``t_end`` with the tree's proposal (the posterior one stops at ``quota`` leaves;
-        ``prior_cuts`` makes a posterior-path particle draw its cuts from the prior)."""
+        ``prior_cuts`` makes a posterior-path particle draw its cuts from the prior). With a ``pool``, the
+        posterior proposal prepares the candidates of leaves born together side by side (the same tree:
+        every leaf draws them from its own stream)."""
         if data.cfg.n_candidates > 0:
             q = int(data.max_leaves if quota is None else min(quota, data.max_leaves))
-            while _pk.grow_stage_posterior(data.win, data.cfg, self.a, float(t_end), q, rng_state,
-                                           data.scratch(1), bool(prior_cuts)) == 1:
-                self.enlarge()
-            return
+            key = np.uint64(_rng.next_u64(rng_state))  # the leaves' candidate streams of this call
+            defer = _DEFER_POINTS if (pool is not None and not prior_cuts) else 0
+            pend = np.empty(self.a.left.shape[0] + 1, np.int64)
+            while True:
+                status = _pk.grow_stage_posterior(data.win, data.cfg, self.a, float(t_end), q, rng_state,
+                                                  data.scratch(1), bool(prior_cuts), key, defer, pend)
+                if status == 1:
+                    self.enlarge()
+                    pend = np.empty(self.a.left.shape[0] + 1, np.int64)
+                elif status == 3:
+                    self._prepare_side_by_side(data, pend[1:1 + pend[0]].copy(), key, pool)
+                else:
+                    return
         while True:
             status = _gk.grow_stage(data.win, data.cfg, self.a, float(t_end), rng_state,
                                     data.scratch(self.a.left.shape[0]))
             if status != 1:
                 return
             self.enlarge()
+
+    def _prepare_side_by_side(self, data: TreeData, ids: np.ndarray, key, pool) -> None:
+        """The candidates of leaves ``ids`` in two shares of about equal points, one in this thread and one
+        in the pool (taken back and done here if no worker has started it: the pool may be busy)."""
+        sizes = self.a.end[ids] - self.a.start[ids]
+        mine, theirs, n_mine, n_theirs = [], [], 0, 0
+        for i in np.argsort(-sizes, kind="stable"):  # largest first, each to the lighter share
+            if n_mine <= n_theirs:
+                mine.append(ids[i])
+                n_mine += sizes[i]
+            else:
+                theirs.append(ids[i])
+                n_theirs += sizes[i]
+        mine, theirs = np.array(mine, np.int64), np.array(theirs, np.int64)
+
+        def work(part):
+            _pk.prepare_leaves(data.win, data.cfg, self.a, part, key, data.scratch(1))
+
+        fut = pool.submit(work, theirs)
+        work(mine)
+        if fut.cancel():
+            work(theirs)
+        else:
+            fut.result()
 
     def finish_rates(self, data: TreeData, all_leaves: bool = False) -> None:
         """Exact rates for the leaves that only carry a bound (or for every leaf)."""
@@ -408,9 +448,8 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
 
         quota = int(np.ceil((i + 1) * data.max_leaves / n_stages))
 
-        def run(r):
-            clones[r].grow(data, float(b_i), states[i, r], quota,
-                           prior_cuts=r < n_prior)
+        def run(r, inner=None):
+            clones[r].grow(data, float(b_i), states[i, r], quota, prior_cuts=r < n_prior, pool=inner)
 
         def reference_at(b_i=b_i, b_prev=b_prev, i=i):
             if full_ref is None:
@@ -431,7 +470,7 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             # the first clone grows in this thread, so it never waits behind other work queued in the pool
             pending = pool.submit(reference_at)
             others = [pool.submit(run, r) for r in range(1, n_particles)]
-            run(0)
+            run(0, pool)  # only this thread hands work to the pool: a worker never waits on the pool
             for f in others:
                 f.result()
             ref = pending.result()

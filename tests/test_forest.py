@@ -228,6 +228,47 @@ def test_same_seed_same_forest_whatever_n_jobs(n_particles, extra):
     assert not np.array_equal(other.predict(X), runs[0])
 
 
+@pytest.mark.parametrize("extra", [{}, {"trees_per_action": 2}])
+def test_leaves_prepared_side_by_side_give_the_same_forest(monkeypatch, extra):
+    """With a pool, leaves born together get their candidates in two threads (each leaf on its own
+    stream): the forest is the one n_jobs=1 grows, and the handover really happened."""
+    import qbsp_rl._smc as smc
+
+    monkeypatch.setattr(smc, "_DEFER_POINTS", 2)  # hand over every group of leaves, however small
+    calls = []
+    original = smc.Particle._prepare_side_by_side
+
+    def counted(self, data, ids, key, pool):
+        calls.append(len(ids))
+        return original(self, data, ids, key, pool)
+
+    monkeypatch.setattr(smc.Particle, "_prepare_side_by_side", counted)
+    X, Q = toy(800, seed=5)
+    runs = []
+    for n_jobs in (1, 2):
+        f = QBSPForest(2, seed=11, n_jobs=n_jobs, **{**SMALL, **extra})
+        f.partial_fit(X[:400], Q[:400]).partial_fit(X[400:], Q[400:])
+        runs.append(f.predict(X))
+        if n_jobs == 1:
+            assert calls == []  # no pool, no handover
+    assert len(calls) > 5 and max(calls) >= 2
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_node_streams_are_distinct_and_reproducible():
+    from qbsp_rl._kernels import rng as R
+
+    states = []
+    for key, q in [(7, 0), (7, 1), (8, 0), (7, 0)]:
+        s = np.empty(4, np.uint64)
+        R.node_stream(np.uint64(key), q, s)
+        states.append(s)
+    np.testing.assert_array_equal(states[0], states[3])
+    assert len({tuple(s) for s in states}) == 3
+    draws = [R.uniform(states[0]) for _ in range(2000)]
+    assert 0.45 < np.mean(draws) < 0.55 and min(draws) >= 0.0 and max(draws) < 1.0
+
+
 def test_save_load_roundtrip_and_identical_continuation(tmp_path, fitted):
     f, X, Q = fitted
     path = tmp_path / "forest.qbsp"

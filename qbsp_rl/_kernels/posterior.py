@@ -12,7 +12,7 @@ from numba import njit
 from .geometry import perimeter, sample_cut, sample_theta
 from .grow import leaf_g, node_perimeters, pair_hull, post_mean, split_leaf
 from .layout import SCORE_BINS
-from .rng import categorical, uniform, uniform_pos
+from .rng import categorical, node_stream, uniform, uniform_pos
 from .sort import argsort_into
 
 
@@ -548,7 +548,21 @@ def prior_cut_of(w, p, k, rng, sc):
 
 
 @njit(cache=True, nogil=True)
-def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts=False):
+def prepare_leaves(w, cfg, p, ids, key, sc):
+    """:func:`leaf_candidates` for the leaves ``ids``, each on its own random stream (``key``, node id).
+
+    A leaf's candidates depend only on its points and its stream, so leaves can be prepared in any
+    order and by any thread (each with its own scratch ``sc``): they write nothing but their own rows.
+    """
+    nrng = np.empty(4, np.uint64)
+    for i in range(ids.shape[0]):
+        q = ids[i]
+        node_stream(key, q, nrng)
+        leaf_candidates(w, cfg, p, q, nrng, sc)
+
+
+@njit(cache=True, nogil=True)
+def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts, key, defer, pend):
     """Grow the particle up to time t1 with the posterior proposal (docs/algorithm.md §3.3).
 
     The per-node form of the process (§1.3b): a leaf whose no-split is settled up to ``tdec`` (its
@@ -559,20 +573,49 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts=False):
     1 - p + p Ẑ (added to st[3] in logs). Leaves are decided best first (largest Ẑ), children as soon as
     they are born, until the tree holds ``quota`` leaves; leaves left undecided keep their ``tdec``.
 
+    A leaf's candidates are drawn from its own stream (:func:`prepare_leaves`, ``key`` and the node id);
+    the decisions from ``rng``, in the best-first order. When ``defer`` > 0 and at least two leaves with
+    ``defer`` points between them wait for their candidates, their ids go to ``pend[1:1 + pend[0]]`` and
+    the kernel returns 3: the caller prepares them (side by side) and calls again. The tree is the same
+    either way.
+
     Returns 0 when every leaf is decided, 1 when the node arrays are full (the caller enlarges them and
-    calls again: the state is in the particle), 2 when the quota stopped the stage.
+    calls again: the state is in the particle), 2 when the quota stopped the stage, 3 (only with
+    ``defer``) when leaves wait in ``pend``.
 
     With ``prior_cuts`` the particle follows the prior instead (the same per-node decisions with
     probability p, in node order, cuts from the prior, weight Σ log ρ): the paper's proposal in the
     per-node form, used for a share of the particles of trees with a ranking loss (docs/algorithm.md §3.6).
     """
     cap = p.left.shape[0]
+    nrng = np.empty(4, np.uint64)
+    ids = np.empty(cap, np.int64)
     while True:
         if p.ist[1] >= quota or p.ist[1] >= cfg.max_leaves:
             p.st[0] = t1
             return 2
         if p.ist[0] + 2 > cap:
             return 1
+        if not prior_cuts:
+            # the eligible leaves still without candidates: prepared here, or handed to the caller
+            n_pend = 0
+            tot = 0
+            for q in range(p.ist[0]):
+                if p.left[q] >= 0 or p.tsplit[q] >= t1 or p.end[q] - p.start[q] < cfg.min_leaf:
+                    continue
+                if p.rate[q] < 0.0 or np.isnan(p.zhat[q]):
+                    ids[n_pend] = q
+                    n_pend += 1
+                    tot += p.end[q] - p.start[q]
+            if defer > 0 and n_pend >= 2 and tot >= defer and pend.shape[0] > n_pend:
+                pend[0] = n_pend
+                for i in range(n_pend):
+                    pend[1 + i] = ids[i]
+                return 3
+            for i in range(n_pend):
+                q = ids[i]
+                node_stream(key, q, nrng)
+                leaf_candidates(w, cfg, p, q, nrng, sc)
         # the undecided eligible leaf with the largest Ẑ (the first one, for prior cuts)
         k = -1
         best = -np.inf
@@ -588,8 +631,6 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts=False):
                     continue
                 k = q
                 break
-            if p.rate[q] < 0.0 or np.isnan(p.zhat[q]):
-                leaf_candidates(w, cfg, p, q, rng, sc)
             if p.rate[q] <= 0.0:
                 p.tsplit[q] = np.inf  # can never be cut
                 continue

@@ -43,6 +43,37 @@ def next_u64(s):
     return result
 
 
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_U30 = np.uint64(30)
+_U27 = np.uint64(27)
+_U31 = np.uint64(31)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _splitmix(x):
+    z = (x ^ (x >> _U30)) * _MIX1
+    z = (z ^ (z >> _U27)) * _MIX2
+    return z ^ (z >> _U31)
+
+
+@njit(cache=True, nogil=True)
+def node_stream(key, q, s):
+    """Fill ``s`` (uint64[4]) with the state of the stream of node ``q`` under the 64-bit ``key``: a
+    SplitMix64 sequence started at a mix of both (the standard way to seed xoshiro256**). Different
+    nodes of one key get unrelated streams, so a node's draws do not depend on the order in which the
+    nodes are visited, nor on the thread that visits them."""
+    x = _splitmix(np.uint64(key) ^ (np.uint64(q) * _GOLDEN))
+    nz = np.uint64(0)
+    for i in range(4):
+        x = x + _GOLDEN
+        s[i] = _splitmix(x)
+        nz |= s[i]
+    if nz == np.uint64(0):  # pragma: no cover - probability 2**-256
+        s[0] = np.uint64(1)
+
+
 @njit(cache=True, nogil=True)
 def uniform(s):
     """U ~ Uniform[0, 1)."""
