@@ -23,6 +23,12 @@ DISTILL = {
     "select_best": True,
 }
 
+#: Best-iterate selection: the iterates with the top evaluation rewards kept as finalists, and how many times
+#: ``eval_episodes`` fresh episodes each finalist plays before the best of them is returned (a single
+#: 10-episode evaluation rewards luck: docs/distillation.md).
+SELECT_FINALISTS = 3
+SELECT_EPISODES_FACTOR = 3
+
 #: The seed every entry point uses when none is given (so the default forest is always seeded).
 SEED = 0
 

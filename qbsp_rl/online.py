@@ -382,14 +382,36 @@ def _seed_int(ss: np.random.SeedSequence) -> int:
 
 
 class _Evaluation:
-    """The periodic evaluation of :func:`distill`: reward on fixed seeds, held-out fidelity, best iterate."""
+    """The periodic evaluation of :func:`distill`: reward on fixed seeds, held-out fidelity, best iterate.
+
+    With ``select_best``, the ``_defaults.SELECT_FINALISTS`` iterates with the highest evaluation rewards
+    are kept (deep copies) and :meth:`select` plays each of them on ``SELECT_EPISODES_FACTOR`` times as many
+    fresh episodes (seeds after the evaluation's own) and returns the best there. The iterate that topped
+    a 10-episode evaluation is partly the luckiest one (measured on LunarLander-v3: the top evaluation,
+    219.2, belonged to an iterate worth 142.9 over 50 other episodes, the last iterate 177.3); fresh episodes
+    do not share that luck.
+    """
 
     def __init__(self, env, *, every, episodes, seed, holdout, select_best):
         self.env, self.every, self.episodes, self.seed = env, every, episodes, seed
         self.holdout, self.select_best = holdout, select_best
         self.hold = None
         self.last = 0
-        self.best_reward, self.best = -np.inf, None
+        self.finalists = []  # (reward, -transitions, forest copy), best first
+        self.choice = None
+
+    @property
+    def best(self):
+        """The selected forest: after :meth:`select`, its choice; before, the top of the evaluations."""
+        if self.choice is not None:
+            return self.choice[1]
+        return self.finalists[0][2] if self.finalists else None
+
+    @property
+    def best_reward(self) -> float:
+        if self.choice is not None:
+            return self.choice[0]
+        return self.finalists[0][0] if self.finalists else -np.inf
 
     def due(self, collected: int, total: int) -> bool:
         return self.every is not None and (collected // self.every > self.last // self.every or collected >= total)
@@ -400,9 +422,27 @@ class _Evaluation:
         m = {"reward": mean, "reward_std": std}
         if self.hold is not None:
             m.update({f"holdout_{k}": v for k, v in fidelity(self.hold[1], forest.predict(self.hold[0])).items()})
-        if self.select_best and mean > self.best_reward:  # ties keep the earlier, smaller-data iterate
-            self.best_reward, self.best = mean, copy.deepcopy(forest)
+        k = _defaults.SELECT_FINALISTS
+        if self.select_best and (len(self.finalists) < k or mean > self.finalists[-1][0]):
+            # ties keep the earlier, smaller-data iterate (it sorts first: -transitions is larger)
+            self.finalists.append((mean, -collected, copy.deepcopy(forest)))
+            self.finalists.sort(key=lambda e: (e[0], e[1]), reverse=True)
+            del self.finalists[k:]
         return m
+
+    def select(self) -> dict | None:
+        """Play the finalists on fresh episodes and keep the best (ties: the earlier iterate); returns what
+        was measured (None when there was nothing to choose from)."""
+        if len(self.finalists) < 2 or self.choice is not None:
+            return None
+        n = _defaults.SELECT_EPISODES_FACTOR * self.episodes
+        scores = [evaluate(f.flat(), self.env, n_episodes=n, seed=self.seed + self.episodes)[0]
+                  for _, _, f in self.finalists]
+        order = sorted(range(len(scores)), key=lambda i: (scores[i], self.finalists[i][1]), reverse=True)
+        i = order[0]
+        self.choice = (scores[i], self.finalists[i][2])
+        return {"selection_rewards": scores, "selection_transitions": [-e[1] for e in self.finalists],
+                "selection_evaluation_rewards": [e[0] for e in self.finalists], "selected": i}
 
 
 def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL["n_transitions"],
@@ -452,10 +492,11 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
         Teacher-played states, collected once on ``eval_env`` before training, scored at each evaluation.
         ``0`` disables it.
     select_best : bool, optional
-        Return the evaluated forest with the highest reward instead of the last (VIPER's best-iterate rule;
-        ties keep the earlier iterate). Default: on whenever ``eval_every`` is set. The returned forest is a
-        **deep copy** of that iterate, taken when it was evaluated; ``forest``, if you passed one, keeps
-        learning to the end and is the *last* iterate.
+        Return a best evaluated forest instead of the last (VIPER's best-iterate rule): the three iterates
+        with the highest evaluation rewards are replayed on 3 x ``eval_episodes`` fresh episodes at the end
+        and the best there is returned (ties keep the earlier iterate; ``docs/distillation.md``). Default:
+        on whenever ``eval_every`` is set. The returned forest is a **deep copy** of that iterate, taken when
+        it was evaluated; ``forest``, if you passed one, keeps learning to the end and is the *last* iterate.
     logger : str, SummaryWriter, TorchRL logger or SB3 Logger, optional
         See the module docstring for the tags; the parameters are written once as text under ``hparams``.
     progress : bool, default=True
@@ -477,7 +518,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     Returns
     -------
     QBSPForest
-        The best evaluated forest (a deep copy) with ``select_best``, else the last one.
+        The selected forest (a deep copy) with ``select_best``, else the last one.
 
     Notes
     -----
@@ -549,6 +590,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
 
     bar = tqdm(total=n_transitions, desc=f"distill ({mode})", unit="step", disable=not progress, leave=False)
     collected = 0
+    interrupted = False
     try:
         if evaluation.every is not None and holdout > 0:
             evaluation.hold = collect_states(teacher, eval_env, holdout, seed=_seed_int(hold_ss))
@@ -576,6 +618,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
                 if due and shares_env:
                     runner.reset()  # the evaluation borrowed the env: start a fresh episode
     except KeyboardInterrupt:
+        interrupted = True
         if step.n_fits == 0:
             raise KeyboardInterrupt("distill was interrupted before the first batch was learned") from None
         what = (f"the best evaluated forest (a deep copy, reward {evaluation.best_reward:.1f})"
@@ -585,6 +628,8 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     finally:
         bar.close()
         step.close()
+    if not interrupted:
+        evaluation.select()
     result = evaluation.best if evaluation.best is not None else forest
     if save_path is not None and step.n_fits:
         result.save(save_path)

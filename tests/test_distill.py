@@ -113,15 +113,51 @@ def test_tensorboard_logs_read_back(tmp_path):
     assert "| mode | dagger |" in text and "| forest.max_leaves | 8 |" in text
 
 
-def test_select_best_returns_the_best_evaluated_iterate():
+def test_select_best_returns_a_top_evaluated_iterate():
     log = []
     f = distill(CallableTeacher(_pd, 2), "CartPole-v1", QBSPForest(2, seed=0, **TINY), n_transitions=2000,
                 batch_size=250, eval_every=250, eval_episodes=3, holdout=0, select_best=True, seed=1,
                 progress=False, callback=lambda i: log.append((i["metrics"]["reward"], i["batch"])))
-    rewards = [r for r, _ in log]
+    rewards = np.array([r for r, _ in log])
     assert len(set(rewards)) > 1  # otherwise the test could not tell selection from "last"
-    best_batch = log[int(np.argmax(rewards))][1]  # first maximum
-    assert f.n_batches_ == best_batch
+    # the finalists: the three best evaluations (ties: earlier first); the one returned is one of them
+    order = sorted(range(len(log)), key=lambda i: (-rewards[i], i))[:3]
+    assert f.n_batches_ in {log[i][1] for i in order}
+
+
+def test_finalists_are_replayed_on_fresh_episodes(monkeypatch):
+    """The iterate with the best fresh-episode reward among the top evaluations is returned, not the one
+    whose evaluation was luckiest; ties keep the earlier iterate."""
+    import qbsp_rl.online as online
+
+    class Stub:
+        def __init__(self, i):
+            self.i = i
+
+        def flat(self):
+            return self
+
+    periodic = {0: 10.0, 1: 50.0, 2: 40.0, 3: 45.0, 4: 20.0}  # iterates 1, 3, 2 are the finalists
+    fresh = {1: 30.0, 3: 44.0, 2: 44.0}  # 3 and 2 tie: 2 is the earlier one
+    calls = []
+
+    def fake_evaluate(policy, env, n_episodes, seed):
+        calls.append((policy.i, n_episodes, seed))
+        return (periodic if n_episodes == 10 else fresh)[policy.i], 0.0
+
+    monkeypatch.setattr(online, "evaluate", fake_evaluate)
+    monkeypatch.setattr(online.copy, "deepcopy", lambda x: x)
+    ev = online._Evaluation("env", every=100, episodes=10, seed=7, holdout=0, select_best=True)
+    for i in range(5):
+        ev(Stub(i), 100 * (i + 1))
+    assert ev.best.i == 1 and ev.best_reward == 50.0  # before the replay: the top evaluation
+    info = ev.select()
+    assert ev.best.i == 2 and ev.best_reward == 44.0
+    assert info["selection_transitions"] == [200, 400, 300] and info["selection_rewards"] == [30.0, 44.0, 44.0]
+    replays = calls[5:]
+    assert sorted(i for i, _, _ in replays) == [1, 2, 3]
+    assert all(n == 30 and seed == 17 for _, n, seed in replays)  # fresh seeds: after the evaluation's own
+    assert ev.select() is None  # once
 
 
 def test_callback_false_stops_and_keyboard_interrupt_returns_the_last_fitted_forest():

@@ -218,8 +218,8 @@ def add_distill_args(parser: argparse.ArgumentParser, *, modes: bool = True) -> 
     g.add_argument("--eval-holdout", type=int, default=d["holdout"],
                    help="held-out teacher states scored at each periodic evaluation")
     g.add_argument("--select-best", action=argparse.BooleanOptionalAction, default=None,
-                   help="keep the evaluated forest with the best reward instead of the last "
-                        "(default: on when --eval-every is not 0)")
+                   help="return the best of the top-3 evaluated forests, replayed on fresh episodes, "
+                        "instead of the last (default: on when --eval-every is not 0)")
     g.add_argument("--seed", type=int, default=_defaults.SEED,
                    help=f"seeds the run and the forest; the library's distill(seed=) gives the same forest "
                         f"(default: {_defaults.SEED})")
