@@ -355,13 +355,17 @@ _KINDS = {"data": _job_data, "teacher": _job_teacher, "distill": _job_distill, "
           "partition": _job_partition}
 
 
-def run_job(spec: dict) -> dict:
+def run_job(spec: dict, *, pin_threads: bool = True) -> dict:
     """Run one job in this process; returns (and writes to ``spec["result"]``) its result dict.
 
     Errors are caught and reported in the result (``{"error": ...}``) so that one failed run does not
-    stop a benchmark of many.
+    stop a benchmark of many. ``pin_threads`` (a worker process of its own) sets one thread per library
+    first; a job run inside another program leaves that program's environment alone (numba reads
+    ``NUMBA_NUM_THREADS`` again at every compilation and refuses a value other than the one its threads
+    were launched with).
     """
-    _setup_worker()
+    if pin_threads:
+        _setup_worker()
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = {"ok": True, **_KINDS[spec["kind"]](spec)}

@@ -326,7 +326,7 @@ def run_jobs(jobs: list[Job], workers: int, resume: bool, log) -> dict:
             del pending[j.id]
             try:
                 prepare(j)
-                r = run_job(j.spec)
+                r = run_job(j.spec, pin_threads=False)  # this process: its thread settings stay
             except Exception as exc:
                 r = {"ok": False, "error": f"{type(exc).__name__}: {exc}", "spec": j.spec}
             done(j, r)
@@ -887,9 +887,11 @@ def main(argv=None) -> int:
     (cache / "results").mkdir(parents=True, exist_ok=True)
     fig_dir.mkdir(parents=True, exist_ok=True)
     json_path.parent.mkdir(parents=True, exist_ok=True)
-    # Worker processes inherit these: one thread each, so that 2 workers use 2 cores.
-    for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    # Worker processes inherit these: one thread each, so that 2 workers use 2 cores (with --workers 0 the
+    # jobs run in this process, whose thread settings are left alone)
+    if args.workers > 0:
+        for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
 
     logf = open(cache / "log.txt", "a")
 

@@ -6,6 +6,7 @@ description that :mod:`qbsp_rl.export` and :mod:`qbsp_rl.verify` read, so none o
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -19,9 +20,21 @@ _F64 = np.dtype(np.float64)
 _PARALLEL_ROWS = 8192
 
 
+# numba's default threading layer without TBB or OpenMP ("workqueue") aborts the process when two threads
+# launch parallel kernels at once: the threaded twins run one call at a time, whoever calls them
+_PARALLEL_LOCK = threading.Lock()
+
+
 def _threaded(n_jobs: int, n_rows: int) -> bool:
     """Whether a batch kernel call should use the threaded twin."""
     return n_jobs != 1 and n_rows >= _PARALLEL_ROWS
+
+
+def _run(threaded: bool, kern, *args):
+    if not threaded:
+        return kern(*args)
+    with _PARALLEL_LOCK:
+        return kern(*args)
 _INT_FIELDS = ("tree_offset", "left", "f1", "f2")
 _FLOAT_FIELDS = ("w1", "w2", "b", "value", "bias", "n_samples", "sse", "lo", "scale")
 
@@ -292,13 +305,13 @@ class FlatForest:
             kern = _pk.qs_predict_parallel if par else _pk.qs_predict_serial
             out = np.empty((0, m)) if for_act else np.empty((n, m))
             acts = np.empty(n if for_act else 0, np.int64)
-            bad = kern(X, qs["qs_f"], qs["qs_i"], qs["qs_mask"], self._qs_tree_act if for_act else qs["qs_tree"],
-                       qs["qs_leaf"], self.value, self.bias, out, acts)
+            bad = _run(par, kern, X, qs["qs_f"], qs["qs_i"], qs["qs_mask"],
+                       self._qs_tree_act if for_act else qs["qs_tree"], qs["qs_leaf"], self.value, self.bias, out, acts)
         else:
             kern = _pk.predict_parallel if par else _pk.predict_serial
             out = np.empty((n, m))
-            bad = kern(X, self._node_i, self._node_f, self.value, self._tinfo_act if for_act else self._tinfo,
-                       self.bias, out)
+            bad = _run(par, kern, X, self._node_i, self._node_f, self.value,
+                       self._tinfo_act if for_act else self._tinfo, self.bias, out)
             acts = np.argmax(out, axis=1) if for_act else None
         if bad:
             raise ValueError("States must be finite. Got NaN or inf.")
@@ -330,8 +343,8 @@ class FlatForest:
         """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""
         X, _ = self._check(X)
         out = np.empty((X.shape[0], self.n_trees), dtype=np.int64)
-        kern = _pk.apply_parallel if _threaded(n_jobs, X.shape[0]) else _pk.apply_serial
-        kern(X, self._node_i, self._node_f, self._tinfo, out)
+        par = _threaded(n_jobs, X.shape[0])
+        _run(par, _pk.apply_parallel if par else _pk.apply_serial, X, self._node_i, self._node_f, self._tinfo, out)
         return out
 
     # ------------------------------------------------------------------ (de)serialisation helpers

@@ -299,3 +299,33 @@ def test_serial_and_parallel_kernels_cache_apart():
         assert parallel.targetoptions.get("parallel") is True
         assert serial._cache._cache_file._index_path != parallel._cache._cache_file._index_path
         assert serial.py_func.__code__.co_code == parallel.py_func.__code__.co_code  # one source
+
+
+def test_threaded_predictions_from_several_threads_under_the_workqueue_layer(tmp_path):
+    """numba's workqueue threading layer (no TBB, no OpenMP) aborts the process when two threads launch a
+    parallel kernel at once; batch predictions from a thread pool must still work and agree."""
+    import subprocess
+    import sys
+
+    f = QBSPForest(2, seed=0, **SMALL).partial_fit(*_toy(400, d=4)[:1], _toy(400, d=4)[1][:, :2])
+    path = tmp_path / "f.qbsp"
+    f.save(path)
+    code = f"""
+import numpy as np, numba
+from concurrent.futures import ThreadPoolExecutor
+from qbsp_rl import QBSPForest
+f = QBSPForest.load({str(path)!r}).flat()
+X = np.random.default_rng(0).normal(size=(40000, 4))
+ref = f.predict(X)
+with ThreadPoolExecutor(4) as pool:
+    outs = list(pool.map(lambda i: f.predict(X, n_jobs=2) if i % 2 else f.act(X, n_jobs=2), range(16)))
+assert numba.threading_layer() == "workqueue", numba.threading_layer()
+for i, o in enumerate(outs):
+    assert np.array_equal(o, ref if i % 2 else np.argmax(ref, axis=1)), i
+print("ok")
+"""
+    import os
+
+    env = {**os.environ, "NUMBA_THREADING_LAYER": "workqueue", "NUMBA_NUM_THREADS": "2"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stdout[-2000:], r.stderr[-2000:])

@@ -134,7 +134,9 @@ def test_torchrl_teacher_adapter():
     q = teacher.q_values(X)
     assert q.dtype == np.float64 and q.shape == (6, 2)
     np.testing.assert_allclose(q, ref.numpy(), atol=1e-6)
-    np.testing.assert_allclose(teacher.q_values(X[0]), q[0])
+    # one state against the batch's first row: the network runs in float32, and with more than one torch
+    # thread a batch of 6 and a single row may take different matmul kernels (1 ulp apart, seen: 1.3e-7)
+    np.testing.assert_allclose(teacher.q_values(X[0]), q[0], rtol=1e-6)
     from tensordict.nn import TensorDictModule
 
     bare = TensorDictModule(lambda o: o[..., :3], in_keys=["observation"], out_keys=["action_value"])

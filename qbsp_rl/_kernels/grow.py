@@ -129,11 +129,33 @@ def pair_hull(X, perm, a, b, d1, d2, sc):
 
 
 @njit(cache=True, nogil=True)
+def gather_node(X, perm, a, b, sc):
+    """The points perm[a:b] into sc.xt feature by feature (one pass over their rows of X)."""
+    d = X.shape[1]
+    xt = sc.xt
+    if xt.shape[0] < d or xt.shape[1] < b - a:  # numba does not check bounds: never write past the buffer
+        raise ValueError("gather_node: the scratch buffer is smaller than the node")
+    for i in range(b - a):
+        q = perm[a + i]
+        for f in range(d):
+            xt[f, i] = X[q, f]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def gathered_hull(n, d1, d2, sc):
+    """Hull of the gathered node (:func:`gather_node`) projected on (d1, d2): :func:`pair_hull`'s points
+    in the same order, so the same hull."""
+    return convex_hull(sc.xt[d1], sc.xt[d2], n, sc.hx, sc.hy, sc.work)
+
+
+@njit(cache=True, nogil=True)
 def node_perimeters(X, perm, a, b, pairs, pe_row, sc):
     """Perimeter of the 2-D hull of the points perm[a:b] for every pair; returns their sum."""
     total = 0.0
+    n = b - a
+    gather_node(X, perm, a, b, sc)
     for p in range(pairs.shape[0]):
-        h = pair_hull(X, perm, a, b, pairs[p, 0], pairs[p, 1], sc)
+        h = gathered_hull(n, pairs[p, 0], pairs[p, 1], sc)
         pe = perimeter(sc.hx, sc.hy, h)
         pe_row[p] = pe
         total += pe

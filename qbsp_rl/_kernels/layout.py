@@ -33,6 +33,8 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     works on the breakpoints of one point set at a time, compressed to their own order
     (:func:`qbsp_rl._kernels.posterior.local_breakpoints`): lk_val their sorted values, lk_pos the local
     position of every (point slot, breakpoint), fen_l a Fenwick tree and fen_a prefix sums over them.
+    xt (d, N): one node's points gathered feature by feature (:func:`qbsp_rl._kernels.grow.gather_node`), so
+    the hulls of all pairs read contiguous rows instead of gathering through perm pair after pair.
 """
 from collections import namedtuple
 
@@ -51,7 +53,8 @@ Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "t
 Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", "order", "idx", "lw", "SL", "SR",
                                  "cand_p", "cand_c", "cand_s", "cand_lz", "cand_w", "qbuf", "rbuf", "pair_w",
                                  "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_l", "fen_a", "bcnt", "blw",
-                                 "oidx", "lk_z", "lk_idx", "lk_k1", "lk_k2", "lk_i2", "lk_hist", "lk_pos", "lk_val"])
+                                 "oidx", "lk_z", "lk_idx", "lk_k1", "lk_k2", "lk_i2", "lk_hist", "lk_pos", "lk_val",
+                                 "xt"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
 NODE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S", "logm", "pe", "rate", "zhat",
@@ -71,7 +74,7 @@ def empty_particle(cap: int, N: int, P: int, mo: int) -> Particle:
 SUBSAMPLE = 256  # points on which the posterior proposal scores candidate directions (docs/algorithm.md §3.2)
 
 
-def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: int = 0) -> Scratch:
+def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: int, d: int) -> Scratch:
     K = max(int(K), 1) * P + 1
     rk1, rk2, ri2, rhist = radix_scratch(N)
     lk1, lk2, li2, lhist = radix_scratch(n_breaks)
@@ -84,4 +87,4 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         SS=np.empty(mo), fen_l=np.zeros(n_breaks + 1), fen_a=np.zeros(n_breaks + 1),
         bcnt=np.empty(SCORE_BINS + 1, np.int64), blw=np.empty(SCORE_BINS), oidx=np.empty(SUBSAMPLE, np.int64),
         lk_z=np.empty(n_breaks), lk_idx=np.empty(n_breaks, np.int64), lk_k1=lk1, lk_k2=lk2, lk_i2=li2,
-        lk_hist=lhist, lk_pos=np.empty(n_breaks, np.int64), lk_val=np.empty(n_breaks))
+        lk_hist=lhist, lk_pos=np.empty(n_breaks, np.int64), lk_val=np.empty(n_breaks), xt=np.empty((d, N)))

@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 from .geometry import perimeter, sample_cut, sample_theta
-from .grow import leaf_g, node_perimeters, pair_hull, post_mean, split_leaf
+from .grow import gather_node, gathered_hull, leaf_g, node_perimeters, pair_hull, post_mean, split_leaf
 from .layout import SCORE_BINS
 from .rng import categorical, node_stream, uniform, uniform_pos
 from .sort import argsort_into
@@ -393,9 +393,10 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
     # one hull per pair: its perimeter and K angles from the prior given the pair
     tot_pe = 0.0
     j = 0
+    gather_node(w.X, perm, a, b, sc)
     for p in range(P):
         if need_pe or pe_row[p] > 0.0:
-            h = pair_hull(w.X, perm, a, b, w.pairs[p, 0], w.pairs[p, 1], sc)
+            h = gathered_hull(n, w.pairs[p, 0], w.pairs[p, 1], sc)
             if need_pe:
                 pe_row[p] = perimeter(sc.hx, sc.hy, h)
         for i in range(K):
