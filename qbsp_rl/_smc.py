@@ -3,8 +3,9 @@
 The loop over stages and particles stays in Python (R + 1 kernel calls per stage) so that threads can
 grow particles beside the reference's truncation, and the calibration's prior trees side by side
 (``n_jobs``); the inner work is in :mod:`qbsp_rl._kernels`. Every particle and every calibration tree draws
-from its own random stream, keyed by (batch, tree, sweep, stage, particle), so the result does not depend
-on ``n_jobs``.
+from its own random stream, keyed by (batch, tree, sweep, stage, particle), and every leaf's candidates from
+a stream of the particle's key and its node id, so leaves born together are prepared side by side
+(:meth:`Particle.grow`) and the result does not depend on ``n_jobs``.
 """
 from __future__ import annotations
 
