@@ -25,16 +25,16 @@ _PARALLEL_ROWS = 8192
 _PARALLEL_LOCK = threading.Lock()
 
 
-def _threaded(n_jobs: int, n_rows: int) -> bool:
-    """Whether a batch kernel call should use the threaded twin."""
-    return n_jobs != 1 and n_rows >= _PARALLEL_ROWS
-
-
-def _run(threaded: bool, kern, *args):
-    if not threaded:
-        return kern(*args)
+def _run(n_jobs: int, twins: tuple, X, *args):
+    """One batch kernel call on states X: the serial twin, or (``n_jobs != 1`` and at least
+    ``_PARALLEL_ROWS`` rows) the threaded one, one call at a time."""
+    serial, parallel = twins
+    if n_jobs == 1 or X.shape[0] < _PARALLEL_ROWS:
+        return serial(X, *args)
     with _PARALLEL_LOCK:
-        return kern(*args)
+        return parallel(X, *args)
+
+
 _INT_FIELDS = ("tree_offset", "left", "f1", "f2")
 _FLOAT_FIELDS = ("w1", "w2", "b", "value", "bias", "n_samples", "sse", "lo", "scale")
 
@@ -300,18 +300,16 @@ class FlatForest:
         :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
         n, m = X.shape[0], self.n_actions
         qs = self._qs
-        par = _threaded(n_jobs, n)
         if qs is not None:
-            kern = _pk.qs_predict_parallel if par else _pk.qs_predict_serial
             out = np.empty((0, m)) if for_act else np.empty((n, m))
             acts = np.empty(n if for_act else 0, np.int64)
-            bad = _run(par, kern, X, qs["qs_f"], qs["qs_i"], qs["qs_mask"],
-                       self._qs_tree_act if for_act else qs["qs_tree"], qs["qs_leaf"], self.value, self.bias, out, acts)
+            bad = _run(n_jobs, (_pk.qs_predict_serial, _pk.qs_predict_parallel), X, qs["qs_f"], qs["qs_i"],
+                       qs["qs_mask"], self._qs_tree_act if for_act else qs["qs_tree"], qs["qs_leaf"], self.value,
+                       self.bias, out, acts)
         else:
-            kern = _pk.predict_parallel if par else _pk.predict_serial
             out = np.empty((n, m))
-            bad = _run(par, kern, X, self._node_i, self._node_f, self.value,
-                       self._tinfo_act if for_act else self._tinfo, self.bias, out)
+            bad = _run(n_jobs, (_pk.predict_serial, _pk.predict_parallel), X, self._node_i, self._node_f,
+                       self.value, self._tinfo_act if for_act else self._tinfo, self.bias, out)
             acts = np.argmax(out, axis=1) if for_act else None
         if bad:
             raise ValueError("States must be finite. Got NaN or inf.")
@@ -343,8 +341,7 @@ class FlatForest:
         """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""
         X, _ = self._check(X)
         out = np.empty((X.shape[0], self.n_trees), dtype=np.int64)
-        par = _threaded(n_jobs, X.shape[0])
-        _run(par, _pk.apply_parallel if par else _pk.apply_serial, X, self._node_i, self._node_f, self._tinfo, out)
+        _run(n_jobs, (_pk.apply_serial, _pk.apply_parallel), X, self._node_i, self._node_f, self._tinfo, out)
         return out
 
     # ------------------------------------------------------------------ (de)serialisation helpers

@@ -438,8 +438,7 @@ class _Evaluation:
         n = _defaults.SELECT_EPISODES_FACTOR * self.episodes
         scores = [evaluate(f.flat(), self.env, n_episodes=n, seed=self.seed + self.episodes)[0]
                   for _, _, f in self.finalists]
-        order = sorted(range(len(scores)), key=lambda i: (scores[i], self.finalists[i][1]), reverse=True)
-        i = order[0]
+        i = max(range(len(scores)), key=lambda i: (scores[i], self.finalists[i][1]))
         self.choice = (scores[i], self.finalists[i][2])
         return {"selection_rewards": scores, "selection_transitions": [-e[1] for e in self.finalists],
                 "selection_evaluation_rewards": [e[0] for e in self.finalists], "selected": i}
