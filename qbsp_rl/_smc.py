@@ -229,10 +229,7 @@ class Particle:
 
         fut = pool.submit(work, theirs)
         work(mine)
-        if fut.cancel():
-            work(theirs)
-        else:
-            fut.result()
+        result_or_run(fut, lambda: work(theirs))
 
     def finish_rates(self, data: TreeData, all_leaves: bool = False) -> None:
         """Exact rates for the leaves that only carry a bound (or for every leaf)."""
@@ -386,6 +383,12 @@ class StoredTree:
         return t
 
 
+def result_or_run(future, fn):
+    """The result of ``future``, or of ``fn()`` called here if no worker has started the future yet (the
+    pool may be busy with other work: the calling thread never waits behind a queue)."""
+    return fn() if future.cancel() else future.result()
+
+
 def _softmax(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     finite = np.isfinite(v)
@@ -471,11 +474,11 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
             # the reference is truncated beside the clones' growth (independent work, per-thread scratch);
             # the first clone grows in this thread, so it never waits behind other work queued in the pool
             pending = pool.submit(reference_at)
-            others = [pool.submit(run, r) for r in range(1, n_particles)]
+            others = [(pool.submit(run, r), r) for r in range(1, n_particles)]
             run(0, pool)  # only this thread hands work to the pool: a worker never waits on the pool
-            for f in others:
-                f.result()
-            ref = pending.result()
+            for f, r in others:
+                result_or_run(f, lambda r=r: run(r))
+            ref = result_or_run(pending, reference_at)
         else:
             for r in range(n_particles):
                 run(r)
@@ -509,45 +512,40 @@ def ordered_smc(data: TreeData, reference: StoredTree | None, *, budget: float, 
     return winner
 
 
-def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf: int, n_replicates: int,
-                   seed_seq: np.random.SeedSequence, target_leaves: float | None = None,
-                   budget: float | None = None, cap: int = 64, previous: np.ndarray | None = None,
-                   n_fresh: int | None = None, pool=None) -> tuple[float, np.ndarray, np.ndarray]:
-    """(budget B, stage ends B_1 <= ... <= B_S = B, split times) from prior trees grown on X (§1.8).
+def calibration_cap(target_leaves: float | None, cap: int) -> int:
+    """Leaves at which the calibration's prior trees stop (their split-time rows have ``cap - 1`` entries)."""
+    return int(max(2, 2 * target_leaves + 2)) if target_leaves is not None else int(cap)
 
-    With ``previous`` (the split times this function returned for the last batch) only ``n_fresh``
-    new prior trees are grown on X and the newest ``n_replicates`` rows are pooled: the calibration
-    follows the window as it turns over at a fraction of the cost (docs/algorithm.md §3.3).
 
-    Global-clock trees are nested in time, so one prior growth per replicate gives the whole
-    leaves(B) curve; its mean over replicates is non-decreasing. Without a fixed ``budget``, B is the
-    smallest split time at which the mean reaches ``target_leaves``. Stage i ends where the prior mean
-    leaf count reaches 1 + i (leaves(B) - 1) / S, so every stage adds about the same number of cuts (the
-    paper's equal time intervals put most cuts in the last stages, because the total cut rate grows with
-    the number of leaves). Prior trees stop at ``cap`` leaves. Every fresh tree has its own random stream
-    (spawned from ``seed_seq``), so with a ``pool`` they grow side by side and the times are the same.
-    """
-    if target_leaves is not None:
-        cap = int(max(2, 2 * target_leaves + 2))
+def prior_split_times(X: np.ndarray, pairs: np.ndarray, *, min_leaf: int, cap: int, streams, pool=None) -> np.ndarray:
+    """(len(streams), cap - 1) split times of prior trees grown on X, one per random stream, each stopped at
+    ``cap`` leaves (global-clock trees are nested in time, so one growth gives the whole leaves(B) curve).
+    Every tree has its own stream, so with a ``pool`` they grow side by side and the times are the same."""
     N = X.shape[0]
     data = TreeData(X, np.zeros((N, 1)), pairs, np.zeros(1), np.ones(1), np.ones(1), min_leaf, cap, False,
                     np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), n_candidates=0)
-    reuse = (previous is not None and n_fresh is not None and 0 < n_fresh < n_replicates
-             and previous.ndim == 2 and previous.shape[1] == max(cap - 1, 1))
-    streams = seed_seq.spawn(int(n_fresh if reuse else n_replicates))
 
     def grow(ss):
         p = Particle.empty(data, 2 * cap + 1)
         return _gk.prior_split_times(data.win, data.cfg, p.a, _rng.make_state(ss), 1, data.scratch(2 * cap + 1))
 
-    times = np.concatenate(list(pool.map(grow, streams)) if pool is not None else [grow(ss) for ss in streams])
-    if reuse:
-        times = np.concatenate([times, previous])[:n_replicates]
+    return np.concatenate(list(pool.map(grow, streams)) if pool is not None else [grow(ss) for ss in streams])
+
+
+def schedule_from_times(times: np.ndarray, *, n_stages: int, target_leaves: float | None = None,
+                        budget: float | None = None) -> tuple[float, np.ndarray]:
+    """(budget B, stage ends B_1 <= ... <= B_S = B) from the split times of prior trees (§1.8).
+
+    Without a fixed ``budget``, B is the smallest split time at which the mean leaf count over the trees
+    (non-decreasing in B) reaches ``target_leaves``. Stage i ends where the prior mean leaf count reaches
+    1 + i (leaves(B) - 1) / S, so every stage adds about the same number of cuts (the paper's equal time
+    intervals put most cuts in the last stages, because the total cut rate grows with the number of leaves).
+    """
     finite = np.sort(times[np.isfinite(times)])
     if finite.size == 0:
         # nothing can be cut (too few distinct points): any budget gives one leaf
         B = 1.0 if budget is None else float(budget)
-        return B, B * np.arange(1, n_stages + 1) / n_stages, times
+        return B, B * np.arange(1, n_stages + 1) / n_stages
     # mean leaf count just after each split time
     counts = 1.0 + np.arange(1, finite.size + 1) / times.shape[0]
     if budget is None:
@@ -562,4 +560,27 @@ def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf:
         hit = np.flatnonzero(counts >= goal)
         bounds[i - 1] = min(float(finite[hit[0]]) if hit.size else B, B)
     bounds[n_stages - 1] = B
-    return B, np.maximum.accumulate(bounds), times
+    return B, np.maximum.accumulate(bounds)
+
+
+def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf: int, n_replicates: int,
+                   seed_seq: np.random.SeedSequence, target_leaves: float | None = None,
+                   budget: float | None = None, cap: int = 64, previous: np.ndarray | None = None,
+                   n_fresh: int | None = None, pool=None) -> tuple[float, np.ndarray, np.ndarray]:
+    """(budget B, stage ends, split times) from prior trees grown on X (§1.8): :func:`prior_split_times`
+    then :func:`schedule_from_times`.
+
+    With ``previous`` (the split times this function returned for the last batch) only ``n_fresh``
+    new prior trees are grown on X and the newest ``n_replicates`` rows are pooled. (``QBSPForest`` grows
+    its fresh trees beside the batch's fits instead and pools them into the *next* batch's calibration,
+    :meth:`QBSPForest._fit_batch`.)
+    """
+    cap = calibration_cap(target_leaves, cap)
+    reuse = (previous is not None and n_fresh is not None and 0 < n_fresh < n_replicates
+             and previous.ndim == 2 and previous.shape[1] == max(cap - 1, 1))
+    streams = seed_seq.spawn(int(n_fresh if reuse else n_replicates))
+    times = prior_split_times(X, pairs, min_leaf=min_leaf, cap=cap, streams=streams, pool=pool)
+    if reuse:
+        times = np.concatenate([times, previous])[:n_replicates]
+    B, bounds = schedule_from_times(times, n_stages=n_stages, target_leaves=target_leaves, budget=budget)
+    return B, bounds, times

@@ -476,25 +476,45 @@ class QBSPForest:
         cap = int(min(max_leaves, 256))
         n_jobs = _usable_cores() if self.n_jobs == -1 else self.n_jobs
         pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
+        # The budget calibration (docs/algorithm.md §3.3): split times of _CALIBRATION_REPLICATES prior trees.
+        # The first batch (or a changed leaf cap) grows them all on the window before the fit; afterwards the
+        # budget comes from the last batches' trees and this batch's _CALIBRATION_FRESH trees grow beside its
+        # fits, for the next batch's calibration (off the critical path: they were 16 % of a CartPole batch).
+        target = None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap)
+        ccap = _smc.calibration_cap(target, cap)
+        cal_ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))
+        previous = None if first else getattr(self, "_calibration", None)
+        lagged = (previous is not None and 0 < _CALIBRATION_FRESH < _CALIBRATION_REPLICATES
+                  and previous.ndim == 2 and previous.shape == (_CALIBRATION_REPLICATES, max(ccap - 1, 1)))
+
+        def grow_times(streams, in_pool):
+            return _smc.prior_split_times(DX, pairs, min_leaf=self.min_leaf_samples, cap=ccap, streams=streams,
+                                          pool=pool if in_pool else None)
+
         try:
-            budget, bounds, calib = _smc.prior_schedule(
-                DX, pairs, n_stages=int(self.n_stages), min_leaf=self.min_leaf_samples,
-                n_replicates=_CALIBRATION_REPLICATES,
-                seed_seq=np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21)),
-                target_leaves=None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap),
-                budget=None if self.budget is None else float(self.budget), cap=cap,
-                previous=None if first else getattr(self, "_calibration", None), n_fresh=_CALIBRATION_FRESH,
-                pool=pool)
-            return self._fit_window(Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves,
-                                    first, pool)
+            if lagged:
+                times = previous
+                fresh = [(lambda ss=ss: grow_times([ss], False)) for ss in cal_ss.spawn(_CALIBRATION_FRESH)]
+            else:
+                times = grow_times(cal_ss.spawn(_CALIBRATION_REPLICATES), True)
+                fresh = []
+            budget, bounds = _smc.schedule_from_times(
+                times, n_stages=int(self.n_stages), target_leaves=target,
+                budget=None if self.budget is None else float(self.budget))
+            state = self._fit_window(Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
+                                     background=fresh)
+            fresh_times = state.pop("background")
+            state["calibration"] = np.concatenate(fresh_times + [times])[:_CALIBRATION_REPLICATES] if lagged else times
+            return state
         finally:
             if pool is not None:
                 pool.shutdown(cancel_futures=True)  # an interrupted fit does not start queued trees
 
-    def _fit_window(self, Xn, DX, DQ, slots, contrib, total, budget, bounds, calib, max_leaves, first,
-                    pool):
+    def _fit_window(self, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
+                    background=()):
         """Extend every tree with the batch, then re-cut the window: the action trees Gauss-Seidel, the value
-        trees beside them."""
+        trees beside them, and the ``background`` callables (results independent of the fits) in the pool
+        while the action trees grow; returns their results under "background"."""
         from ._kernels.rng import make_state
 
         entropy = self._entropy
@@ -568,15 +588,22 @@ class QBSPForest:
             free = [t for t in todo if slots[t].kind == "value"]
             chain = [t for t in todo if slots[t].kind != "value"]
             snapshot = total
-            pending = [pool.submit(fit, t, sweep, snapshot) for t in free] if pool is not None else None
+            jobs = [lambda t=t: fit(t, sweep, snapshot) for t in free]
+            if sweep == 0:
+                jobs += list(background)
+            pending = [pool.submit(j) for j in jobs] if pool is not None else None
             for t in chain:
                 slots[t].tree, contrib[t], slots[t].sigma2 = fit(t, sweep, total, pool)
                 total = np.sum(contrib, axis=0)
-            results = [f.result() for f in pending] if pending is not None else [fit(t, sweep, snapshot) for t in free]
+            # a job no worker has started is done here (the pool may have been busy with the chain's work)
+            results = [_smc.result_or_run(f, j) for f, j in zip(pending, jobs)] if pending is not None else [j() for j in jobs]
+            if sweep == 0:
+                done = results[len(free):]
+                results = results[:len(free)]
             for t, (tree, c, sigma2) in zip(free, results):
                 slots[t].tree, contrib[t], slots[t].sigma2 = tree, c, sigma2
             total = np.sum(contrib, axis=0)
-        return {"budget": budget, "n_inserted": n_inserted, "calibration": calib}
+        return {"budget": budget, "n_inserted": n_inserted, "background": done}
 
     @staticmethod
     def _ols_design(X):

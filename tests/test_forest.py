@@ -214,18 +214,61 @@ def test_not_fitted():
 @pytest.mark.parametrize("n_particles, extra", [("auto", {}), (4, {}), ("auto", {"trees_per_action": 2}),
                                                 ("auto", {"target": "shared", "n_sweeps": 2})])
 def test_same_seed_same_forest_whatever_n_jobs(n_particles, extra):
-    """Threads grow the calibration's prior trees, the value trees beside the action trees, particles
-    beside the reference's truncation, and extend the trees side by side: same result."""
+    """Threads grow the calibration's prior trees (beside the fits from the second batch on, for the
+    third), the value trees beside the action trees, particles beside the reference's truncation, and
+    extend the trees side by side: same result."""
     X, Q = toy(800, seed=5)
     runs = []
     for n_jobs in (1, 2, 1):
         f = QBSPForest(2, seed=11, n_jobs=n_jobs, **{**SMALL, "n_particles": n_particles, **extra})
-        f.partial_fit(X[:400], Q[:400]).partial_fit(X[400:], Q[400:])
+        f.partial_fit(X[:300], Q[:300]).partial_fit(X[300:550], Q[300:550]).partial_fit(X[550:], Q[550:])
         runs.append(f.predict(X))
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
     other = QBSPForest(2, seed=12, **SMALL).partial_fit(X[:400], Q[:400]).partial_fit(X[400:], Q[400:])
     assert not np.array_equal(other.predict(X), runs[0])
+
+
+@pytest.mark.parametrize("n_jobs", [1, 2])
+def test_calibration_grows_beside_the_fit_for_the_next_batch(n_jobs):
+    """From the second batch on, a batch's budget comes from the calibration the previous batches left,
+    and the batch adds its own fresh prior trees (grown on its window) at the head of the next one."""
+    from qbsp_rl import forest as fmod
+
+    X, Q = toy(900, seed=4)
+    f = QBSPForest(2, seed=3, n_jobs=n_jobs, **SMALL)
+    f.partial_fit(X[:300], Q[:300])
+    c1 = f._calibration.copy()
+    assert c1.shape[0] == fmod._CALIBRATION_REPLICATES
+    f.partial_fit(X[300:600], Q[300:600])
+    c2 = f._calibration.copy()
+    k = fmod._CALIBRATION_FRESH
+    B, _ = _smc.schedule_from_times(c1, n_stages=SMALL["n_stages"], target_leaves=SMALL["max_leaves"])
+    assert f.budget_ == B  # batch 2 was calibrated on what batch 1 left
+    np.testing.assert_array_equal(c2[k:], c1[:-k])  # the oldest rows drop out
+    assert not np.array_equal(c2[:k], c1[:k])  # fresh trees, grown on batch 2's window
+    # and they are prior trees on that window: the same streams grown directly give the same times
+    ss = np.random.SeedSequence(f._entropy, spawn_key=(1, 1 << 21)).spawn(k)
+    cap = _smc.calibration_cap(SMALL["max_leaves"], 0)
+    again = _smc.prior_split_times(f._scale_x(f._window.states), f._pairs, min_leaf=f.min_leaf_samples, cap=cap,
+                                   streams=ss)
+    np.testing.assert_array_equal(c2[:k], again)
+
+
+def test_a_queued_job_is_run_by_the_caller():
+    """result_or_run: a future no worker has started is cancelled and its work done in the calling
+    thread (the chain never waits behind background work); a started one is awaited."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    gate = threading.Event()
+    with ThreadPoolExecutor(1) as pool:
+        blocker = pool.submit(gate.wait, 10)
+        queued = pool.submit(lambda: "pool")
+        assert _smc.result_or_run(queued, lambda: threading.current_thread().name) == threading.current_thread().name
+        assert queued.cancelled()
+        gate.set()
+        assert _smc.result_or_run(blocker, lambda: "caller") is True
 
 
 @pytest.mark.parametrize("extra", [{}, {"trees_per_action": 2}])
