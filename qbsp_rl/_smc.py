@@ -18,6 +18,7 @@ from ._kernels import grow as _gk
 from ._kernels import posterior as _pk
 from ._kernels import layout as _lay
 from ._kernels import reference as _rk
+from ._kernels import rank as _rank
 from ._kernels import rng as _rng
 
 # Leaves born together (a split's two children, a truncated reference's leaves) are prepared side by side
@@ -51,7 +52,7 @@ def rank_breakpoints(base, amapw, trank):
     c = np.empty((N, B))
     t0 = np.empty(N)
     dlt = np.empty((N, B))
-    _pk.rank_steps(base, a, wa, trank, c, t0, dlt)
+    _rank.rank_steps(base, a, wa, trank, c, t0, dlt)
     flat = c.reshape(-1)
     order = np.argsort(flat, kind="stable")
     pos = np.empty(N * B, np.int64)

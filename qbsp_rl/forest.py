@@ -9,10 +9,7 @@ ranking loss over all actions' predictions: the action trees one after another i
 """
 from __future__ import annotations
 
-import io
-import json
 import os
-import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from numbers import Integral
@@ -20,8 +17,8 @@ from numbers import Integral
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import _smc
-from ._io import atomic_write
+from . import _persist, _smc
+from ._persist import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (re-exported)
 from ._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
 from .buffer import TransitionBuffer
 from .env_info import EnvInfo
@@ -29,8 +26,6 @@ from .flat import FlatForest
 
 __all__ = ["QBSPForest", "NotFittedError"]
 
-FORMAT_NAME = "qbsp-rl-forest"
-FORMAT_VERSION = 3  # 3: env_info; 2: proposal / n_candidates, fixed-size hull slots (1 and 2 are read)
 
 _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
@@ -442,9 +437,13 @@ class QBSPForest:
         self.n_features_in_ = X.shape[1]
         self.n_inserted_ = state["n_inserted"]
         self._calibration = state["calibration"]
+        self._commit_structure()
+        return self
+
+    def _commit_structure(self) -> None:
+        """Record the structural parameters the trees were built with and freeze the prediction view."""
         self._structure = {name: getattr(self, name) for name in _STRUCTURAL}
         self.flat_ = self._build_flat()
-        return self
 
     def _seed_key(self, *key):
         return (self._n_batches,) + tuple(int(k) for k in key)
@@ -736,94 +735,13 @@ class QBSPForest:
         """Write the forest (parameters, window, trees) to ``path``: a zip of NumPy arrays plus JSON
         metadata, no pickle, written atomically (a temporary file renamed into place)."""
         self._check_fitted()
-        meta = {
-            "format": FORMAT_NAME,
-            "version": FORMAT_VERSION,
-            "params": self.get_params(),
-            "entropy": str(self._entropy),
-            "n_batches": self._n_batches,
-            "n_features": int(self.n_features_in_),
-            "budget": float(self.budget_),
-            "n_inserted": int(self.n_inserted_),
-            "slots": [{"kind": s.kind, "action": int(s.action), "weight": float(s.weight)} for s in self._slots],
-            "env_info": self.env_info.to_dict(),
-        }
-        arrays = {
-            "lo": self._lo, "scale": self._scale, "pairs": self._pairs,
-            "window_states": self._window.states, "window_q": self._window.q_values,
-            "window_seen": np.array([self._window.n_seen], np.int64),
-        }
-        if getattr(self, "_calibration", None) is not None:
-            arrays["calibration"] = self._calibration  # optional: a file without it recalibrates in full
-        for i, s in enumerate(self._slots):
-            arrays[f"slot{i}/amap"] = s.amap
-            arrays[f"slot{i}/sigma2"] = s.sigma2
-            arrays.update(s.tree.to_arrays(f"slot{i}/"))
-        atomic_write(os.fspath(path),
-                     lambda fh: np.savez_compressed(fh, __meta__=np.array(json.dumps(meta)), **arrays))
+        _persist.write_forest(self, path)
 
     @classmethod
     def load(cls, path) -> "QBSPForest":
-        """Read a forest written by :meth:`save`. Corrupted, truncated or newer files raise ValueError."""
-        path = os.fspath(path)
-        try:
-            with open(path, "rb") as fh:
-                raw = fh.read()
-            with np.load(io.BytesIO(raw), allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
-            if isinstance(exc, FileNotFoundError):
-                raise
-            raise ValueError(f"{path} is not a readable qbsp-rl forest file ({type(exc).__name__}: {exc}).") from exc
-        try:
-            meta = json.loads(str(arrays.pop("__meta__")))
-        except (KeyError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path} is not a qbsp-rl forest file: its metadata is missing or unreadable.") from exc
-        if meta.get("format") != FORMAT_NAME:
-            raise ValueError(f"{path} is not a qbsp-rl forest file (format {meta.get('format')!r}).")
-        version = meta.get("version")
-        if not isinstance(version, int) or version > FORMAT_VERSION:
-            raise ValueError(
-                f"{path} was written by a newer qbsp-rl (format version {version}); this version reads "
-                f"format versions <= {FORMAT_VERSION}. Upgrade qbsp-rl to load it."
-            )
-        try:
-            params = dict(meta["params"])
-            if version < 2:
-                # format 1 predates the posterior proposal: the forest keeps learning as it was trained
-                params.setdefault("proposal", "prior")
-            fb = params.get("feature_bounds")
-            if fb is not None:
-                params["feature_bounds"] = (np.asarray(fb[0]), np.asarray(fb[1]))
-            n_actions = params.pop("n_actions")
-            forest = cls(n_actions, **params)
-            forest._entropy = int(meta["entropy"])
-            forest._n_batches = int(meta["n_batches"])
-            forest._lo = np.asarray(arrays["lo"], np.float64)
-            forest._scale = np.asarray(arrays["scale"], np.float64)
-            forest._pairs = np.asarray(arrays["pairs"], np.int64)
-            d = int(meta["n_features"])
-            win = TransitionBuffer(int(params["window"]), d, int(n_actions))
-            win.add(arrays["window_states"], arrays["window_q"])
-            win.n_seen = int(arrays["window_seen"][0])
-            forest._window = win
-            slots = []
-            for i, sm in enumerate(meta["slots"]):
-                slots.append(_Slot(sm["kind"], int(sm["action"]), np.asarray(arrays[f"slot{i}/amap"], np.float64),
-                                   float(sm["weight"]), _smc.StoredTree.from_arrays(arrays, f"slot{i}/", version),
-                                   np.asarray(arrays[f"slot{i}/sigma2"], np.float64)))
-            forest._slots = slots
-            forest.budget_ = float(meta["budget"])
-            forest.n_inserted_ = int(meta.get("n_inserted", 0))
-            calib = arrays.get("calibration")
-            forest._calibration = None if calib is None else np.asarray(calib, np.float64)
-            forest.n_features_in_ = d
-            forest._structure = {name: getattr(forest, name) for name in _STRUCTURAL}
-            forest.env_info = EnvInfo.from_dict(meta.get("env_info"))  # format <= 2: nothing known
-            forest.flat_ = forest._build_flat()
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise ValueError(f"{path} is not a valid qbsp-rl forest file: {type(exc).__name__}: {exc}.") from exc
-        return forest
+        """Read a forest written by :meth:`save` (format versions 1 to the current one). Corrupted, truncated
+        or newer files raise ValueError."""
+        return _persist.read_forest(cls, _Slot, path)
 
     def __repr__(self) -> str:
         fitted = getattr(self, "flat_", None) is not None

@@ -31,7 +31,7 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     ist = [n_nodes, n_leaves].
 ``Scratch`` — per-thread work space (never shared between threads running at once). The ranking tilt
     works on the breakpoints of one point set at a time, compressed to their own order
-    (:func:`qbsp_rl._kernels.posterior.local_breakpoints`): lk_val their sorted values, lk_pos the local
+    (:func:`qbsp_rl._kernels.rank.local_breakpoints`): lk_val their sorted values, lk_pos the local
     position of every (point slot, breakpoint), fen_l a Fenwick tree and fen_a prefix sums over them.
     xt (d, N): one node's points gathered feature by feature (:func:`qbsp_rl._kernels.grow.gather_node`), so
     the hulls of all pairs read contiguous rows instead of gathering through perm pair after pair.

@@ -1,0 +1,146 @@
+"""The rank terms of the ranking tilt (docs/algorithm.md §3.6): every point's rank loss as a step function of
+a tree's output (:func:`rank_steps`), a leaf's breakpoints compressed to its own order
+(:func:`local_breakpoints`), and the Fenwick tree and galloping search the sorted passes of
+:mod:`.posterior` use to sum them.
+"""
+import numpy as np
+from numba import njit
+
+from .sort import argsort_into
+
+
+@njit(cache=True, nogil=True, inline="always")
+def fenwick_add(tree, pos, delta):
+    """Add ``delta`` at 0-based position ``pos`` of a Fenwick (binary indexed) tree."""
+    i = pos + 1
+    n = tree.shape[0]
+    while i < n:
+        tree[i] += delta
+        i += i & (-i)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def fenwick_prefix(tree, i):
+    """Sum of the first i entries (0-based positions < i) of a Fenwick tree."""
+    t = 0.0
+    while i > 0:
+        t += tree[i]
+        i -= i & (-i)
+    return t
+
+
+@njit(cache=True, nogil=True, inline="always")
+def count_below(vals, L, v, h):
+    """Number of entries of the sorted ``vals[:L]`` below v (``np.searchsorted``'s left side), searched
+    outward from a guess h in [0, L]: O(log |answer - h|) where a binary search costs O(log L) with a
+    branch miss per step (a child's posterior mean, hence its position, moves little from one interval
+    to the next)."""
+    if h < L and vals[h] < v:
+        lo = h + 1
+        step = 1
+        while True:
+            probe = h + step
+            if probe >= L:
+                hi = L
+                break
+            if vals[probe] >= v:
+                hi = probe
+                break
+            lo = probe + 1
+            step *= 2
+    elif h > 0 and vals[h - 1] >= v:
+        hi = h - 1
+        step = 1
+        while True:
+            probe = h - 1 - step
+            if probe < 0:
+                lo = 0
+                break
+            if vals[probe] < v:
+                lo = probe + 1
+                break
+            hi = probe
+            step *= 2
+    else:
+        return h
+    return lo + np.searchsorted(vals[lo:hi], v)
+
+
+@njit(cache=True, nogil=True)
+def local_breakpoints(w, ids, n, sc):
+    """Compress the rank breakpoints of the points ``ids[:n]`` to their own sorted order (§3.6).
+
+    Slot ``i * B + k`` is point ``ids[i]``'s k-th breakpoint: ``sc.lk_pos[slot]`` its position among the
+    L = n B breakpoints of these points, ``sc.lk_val[:L]`` their values sorted (ties in the global order),
+    ``sc.fen_a[:L + 1]`` prefix sums of their increments in that order, ``sc.fen_l[:L + 1]`` a zeroed
+    Fenwick tree over it. A leaf's rank sums then cost O(log n) in arrays of its own size instead of
+    O(log N) in the window's. The increments are multiples of 1/4, so every sum is exact and equals the
+    one over the window's breakpoints. Returns L.
+    """
+    B = w.rk_pos.shape[1]
+    L = n * B
+    # the global positions as exact float keys, sorted by the radix argsort of the projections
+    for i in range(n):
+        q = ids[i]
+        for k in range(B):
+            sc.lk_z[i * B + k] = w.rk_pos[q, k]
+    argsort_into(sc.lk_z, L, sc.lk_idx, sc.lk_k1, sc.lk_k2, sc.lk_i2, sc.lk_hist)
+    pre = sc.fen_a
+    pre[0] = 0.0
+    for r in range(L):
+        slot = sc.lk_idx[r]
+        q = ids[slot // B] if B > 1 else ids[slot]
+        k = slot - (slot // B) * B if B > 1 else 0
+        sc.lk_pos[slot] = r
+        sc.lk_val[r] = w.rk_val[w.rk_pos[q, k]]
+        pre[r + 1] = pre[r] + w.rk_dlt[q, k]
+        sc.fen_l[r + 1] = 0.0
+    sc.fen_l[0] = 0.0
+    return L
+
+
+@njit(cache=True, nogil=True)
+def rank_steps(base, a, wa, trank, c, t0, dlt):
+    """Every point's rank term as a step function of the output v of a tree feeding action a with
+    weight wa > 0 (Q̂_a = base_a + wa v, the other actions fixed): c (N, m - 1) its sorted breakpoints
+    (base_b - base_a) / wa, t0 (N,) the term below all of them and dlt (N, m - 1) its increments at them.
+    The term of a segment is evaluated at one v inside it (below all, midway, above all)."""
+    N, m = base.shape
+    B = m - 1
+    q = np.empty(m)
+    for i in range(N):
+        j = 0
+        for b in range(m):
+            if b != a:
+                c[i, j] = (base[i, b] - base[i, a]) / wa
+                j += 1
+        c[i].sort()
+        span = 0.0
+        for j in range(B):
+            span = max(span, abs(c[i, j]))
+        span += 1.0
+        prev = 0.0
+        for seg in range(m):
+            if seg == 0:
+                v = c[i, 0] - span
+            elif seg == B:
+                v = c[i, B - 1] + span
+            else:
+                v = 0.5 * (c[i, seg] + c[i, seg - 1])
+            for b in range(m):
+                q[b] = base[i, b]
+            q[a] += wa * v
+            term = 0.0
+            for x in range(m):
+                gt = 0
+                eq = 0
+                for y in range(m):
+                    gt += 1 if q[y] > q[x] else 0
+                    eq += 1 if q[y] == q[x] else 0
+                r = trank[i, x] - (1.0 + gt + 0.5 * (eq - 1))
+                term += r * r
+            if seg == 0:
+                t0[i] = term
+            else:
+                dlt[i, seg - 1] = term - prev
+            prev = term
