@@ -536,7 +536,7 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
     w(f"1-minute load average {meta['loadavg'][0]:.1f}–{meta['loadavg'][1]:.1f}, median "
       f"{meta['loadavg'][2]:.1f}, sampled at the end of each job, on {meta['cpus']} CPUs (the workers' forests "
       "each use every core, `n_jobs=-1`, and anything else running on the machine counts too), so wall times "
-      "are noisy and pessimistic. The jobs used {meta['job_cpu_s'] / 60:.1f} CPU-minutes in total "
+      f"are noisy and pessimistic. The jobs used {meta['job_cpu_s'] / 60:.1f} CPU-minutes in total "
       f"({meta['job_wall_s'] / 60:.1f} job-minutes of wall time): on an idle 2-core machine with 2 workers the "
       f"run needs about {meta['job_cpu_s'] / 120:.0f} minutes plus process start-up.\n")
     w("**Protocol** (the paper's, Sec. V-A): per environment and seed the bundled zoo DQN plays greedily; its first "

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -75,6 +76,8 @@ def test_quick_run_tables_cover_every_system(quick_run):
         assert heading in text, heading
     assert "not comparable" in text and "LMUT" in text and "14.23" in text  # the published rows, labelled
     assert "python -m benchmarks.paper --quick" in text
+    # every template field was filled (a string piece without its f prefix printed "{meta[...]}" verbatim)
+    assert not re.search(r"\{[A-Za-z_][^{}]*\}", text), re.search(r"\{[A-Za-z_][^{}]*\}", text)
 
 
 def test_quick_run_figures_and_measurements(quick_run):
