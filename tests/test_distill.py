@@ -120,14 +120,16 @@ def test_select_best_returns_a_top_evaluated_iterate():
                 progress=False, callback=lambda i: log.append((i["metrics"]["reward"], i["batch"])))
     rewards = np.array([r for r, _ in log])
     assert len(set(rewards)) > 1  # otherwise the test could not tell selection from "last"
-    # the finalists: the three best evaluations (ties: earlier first); the one returned is one of them
+    # the finalists: the three best evaluations (ties: earlier first) and the last iterate; the one returned
+    # is one of them
     order = sorted(range(len(log)), key=lambda i: (-rewards[i], i))[:3]
-    assert f.n_batches_ in {log[i][1] for i in order}
+    assert f.n_batches_ in {log[i][1] for i in order} | {log[-1][1]}
 
 
-def test_finalists_are_replayed_on_fresh_episodes(monkeypatch):
-    """The iterate with the best fresh-episode reward among the top evaluations is returned, not the one
-    whose evaluation was luckiest; ties keep the earlier iterate."""
+@pytest.mark.parametrize("last_fresh, chosen", [(40.0, 2), (60.0, 4)])
+def test_finalists_are_replayed_on_fresh_episodes(monkeypatch, last_fresh, chosen):
+    """The iterate with the best fresh-episode reward among the top evaluations and the last iterate is
+    returned, not the one whose evaluation was luckiest; ties keep the earlier iterate."""
     import qbsp_rl.online as online
 
     class Stub:
@@ -137,8 +139,8 @@ def test_finalists_are_replayed_on_fresh_episodes(monkeypatch):
         def flat(self):
             return self
 
-    periodic = {0: 10.0, 1: 50.0, 2: 40.0, 3: 45.0, 4: 20.0}  # iterates 1, 3, 2 are the finalists
-    fresh = {1: 30.0, 3: 44.0, 2: 44.0}  # 3 and 2 tie: 2 is the earlier one
+    periodic = {0: 10.0, 1: 50.0, 2: 40.0, 3: 45.0, 4: 20.0}  # iterates 1, 3, 2 are the finalists, 4 the last
+    fresh = {1: 30.0, 3: 44.0, 2: 44.0, 4: last_fresh}  # 3 and 2 tie: 2 is the earlier one
     calls = []
 
     def fake_evaluate(policy, env, n_episodes, seed):
@@ -152,12 +154,40 @@ def test_finalists_are_replayed_on_fresh_episodes(monkeypatch):
         ev(Stub(i), 100 * (i + 1))
     assert ev.best.i == 1 and ev.best_reward == 50.0  # before the replay: the top evaluation
     info = ev.select()
-    assert ev.best.i == 2 and ev.best_reward == 44.0
-    assert info["selection_transitions"] == [200, 400, 300] and info["selection_rewards"] == [30.0, 44.0, 44.0]
+    assert ev.best.i == chosen and ev.best_reward == max(44.0, last_fresh)
+    assert info["selection_transitions"] == [200, 400, 300, 500]
+    assert info["selection_rewards"] == [30.0, 44.0, 44.0, last_fresh]
     replays = calls[5:]
-    assert sorted(i for i, _, _ in replays) == [1, 2, 3]
+    assert sorted(i for i, _, _ in replays) == [1, 2, 3, 4]
     assert all(n == 30 and seed == 17 for _, n, seed in replays)  # fresh seeds: after the evaluation's own
     assert ev.select() is None  # once
+
+
+def test_the_last_iterate_is_not_replayed_twice(monkeypatch):
+    """When the last evaluated iterate is already a finalist it is played once."""
+    import qbsp_rl.online as online
+
+    class Stub:
+        def __init__(self, i):
+            self.i = i
+
+        def flat(self):
+            return self
+
+    calls = []
+
+    def fake_evaluate(policy, env, n_episodes, seed):
+        calls.append(policy.i)
+        return float(policy.i), 0.0  # later iterates evaluate better: the last is the top finalist
+
+    monkeypatch.setattr(online, "evaluate", fake_evaluate)
+    monkeypatch.setattr(online.copy, "deepcopy", lambda x: x)
+    ev = online._Evaluation("env", every=100, episodes=10, seed=7, holdout=0, select_best=True)
+    for i in range(5):
+        ev(Stub(i), 100 * (i + 1))
+    info = ev.select()
+    assert sorted(calls[5:]) == [2, 3, 4] and info["selection_transitions"] == [500, 400, 300]
+    assert ev.best.i == 4
 
 
 def test_callback_false_stops_and_keyboard_interrupt_returns_the_last_fitted_forest():
