@@ -180,7 +180,7 @@ def test_an_interrupted_save_leaves_the_previous_file_intact(tmp_path, monkeypat
     def crashing(p, write):
         return real(p, lambda fh: write(_CrashingFile(fh, 2_000, exc)))
 
-    monkeypatch.setattr("qbsp_rl.forest.atomic_write", crashing)
+    monkeypatch.setattr("qbsp_rl._persist.atomic_write", crashing)
     with pytest.raises(type(exc)):
         forest.save(path)
     assert path.read_bytes() == saved_bytes  # the previous file, byte for byte
