@@ -562,26 +562,3 @@ def schedule_from_times(times: np.ndarray, *, n_stages: int, target_leaves: floa
         bounds[i - 1] = min(float(finite[hit[0]]) if hit.size else B, B)
     bounds[n_stages - 1] = B
     return B, np.maximum.accumulate(bounds)
-
-
-def prior_schedule(X: np.ndarray, pairs: np.ndarray, *, n_stages: int, min_leaf: int, n_replicates: int,
-                   seed_seq: np.random.SeedSequence, target_leaves: float | None = None,
-                   budget: float | None = None, cap: int = 64, previous: np.ndarray | None = None,
-                   n_fresh: int | None = None, pool=None) -> tuple[float, np.ndarray, np.ndarray]:
-    """(budget B, stage ends, split times) from prior trees grown on X (§1.8): :func:`prior_split_times`
-    then :func:`schedule_from_times`.
-
-    With ``previous`` (the split times this function returned for the last batch) only ``n_fresh``
-    new prior trees are grown on X and the newest ``n_replicates`` rows are pooled. (``QBSPForest`` grows
-    its fresh trees beside the batch's fits instead and pools them into the *next* batch's calibration,
-    :meth:`QBSPForest._fit_batch`.)
-    """
-    cap = calibration_cap(target_leaves, cap)
-    reuse = (previous is not None and n_fresh is not None and 0 < n_fresh < n_replicates
-             and previous.ndim == 2 and previous.shape[1] == max(cap - 1, 1))
-    streams = seed_seq.spawn(int(n_fresh if reuse else n_replicates))
-    times = prior_split_times(X, pairs, min_leaf=min_leaf, cap=cap, streams=streams, pool=pool)
-    if reuse:
-        times = np.concatenate([times, previous])[:n_replicates]
-    B, bounds = schedule_from_times(times, n_stages=n_stages, target_leaves=target_leaves, budget=budget)
-    return B, bounds, times

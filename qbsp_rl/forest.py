@@ -483,8 +483,7 @@ class QBSPForest:
         ccap = _smc.calibration_cap(target, cap)
         cal_ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))
         previous = None if first else getattr(self, "_calibration", None)
-        lagged = (previous is not None and 0 < _CALIBRATION_FRESH < _CALIBRATION_REPLICATES
-                  and previous.ndim == 2 and previous.shape == (_CALIBRATION_REPLICATES, max(ccap - 1, 1)))
+        lagged = previous is not None and previous.shape == (_CALIBRATION_REPLICATES, max(ccap - 1, 1))
 
         def grow_times(streams, in_pool):
             return _smc.prior_split_times(DX, pairs, min_leaf=self.min_leaf_samples, cap=ccap, streams=streams,
