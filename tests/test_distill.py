@@ -130,7 +130,7 @@ def test_select_best_returns_a_top_evaluated_iterate():
 def test_finalists_are_replayed_on_fresh_episodes(monkeypatch, last_fresh, chosen):
     """The iterate with the best fresh-episode reward among the top evaluations and the last iterate is
     returned, not the one whose evaluation was luckiest; ties keep the earlier iterate."""
-    import qbsp_rl.online as online
+    import qbsp_rl._evaluation as evaluation_mod
 
     class Stub:
         def __init__(self, i):
@@ -147,9 +147,9 @@ def test_finalists_are_replayed_on_fresh_episodes(monkeypatch, last_fresh, chose
         calls.append((policy.i, n_episodes, seed))
         return (periodic if n_episodes == 10 else fresh)[policy.i], 0.0
 
-    monkeypatch.setattr(online, "evaluate", fake_evaluate)
-    monkeypatch.setattr(online.copy, "deepcopy", lambda x: x)
-    ev = online._Evaluation("env", every=100, episodes=10, seed=7, holdout=0, select_best=True)
+    monkeypatch.setattr(evaluation_mod, "evaluate", fake_evaluate)
+    monkeypatch.setattr(evaluation_mod.copy, "deepcopy", lambda x: x)
+    ev = evaluation_mod._Evaluation("env", every=100, episodes=10, seed=7, holdout=0, select_best=True)
     for i in range(5):
         ev(Stub(i), 100 * (i + 1))
     assert ev.best.i == 1 and ev.best_reward == 50.0  # before the replay: the top evaluation
@@ -165,7 +165,7 @@ def test_finalists_are_replayed_on_fresh_episodes(monkeypatch, last_fresh, chose
 
 def test_the_last_iterate_is_not_replayed_twice(monkeypatch):
     """When the last evaluated iterate is already a finalist it is played once."""
-    import qbsp_rl.online as online
+    import qbsp_rl._evaluation as evaluation_mod
 
     class Stub:
         def __init__(self, i):
@@ -180,9 +180,9 @@ def test_the_last_iterate_is_not_replayed_twice(monkeypatch):
         calls.append(policy.i)
         return float(policy.i), 0.0  # later iterates evaluate better: the last is the top finalist
 
-    monkeypatch.setattr(online, "evaluate", fake_evaluate)
-    monkeypatch.setattr(online.copy, "deepcopy", lambda x: x)
-    ev = online._Evaluation("env", every=100, episodes=10, seed=7, holdout=0, select_best=True)
+    monkeypatch.setattr(evaluation_mod, "evaluate", fake_evaluate)
+    monkeypatch.setattr(evaluation_mod.copy, "deepcopy", lambda x: x)
+    ev = evaluation_mod._Evaluation("env", every=100, episodes=10, seed=7, holdout=0, select_best=True)
     for i in range(5):
         ev(Stub(i), 100 * (i + 1))
     info = ev.select()

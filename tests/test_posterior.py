@@ -8,6 +8,7 @@ from scipy import stats
 from qbsp_rl import _smc
 from qbsp_rl._kernels import grow as gk
 from qbsp_rl._kernels import posterior as pk
+from qbsp_rl._kernels import rank as rk
 from qbsp_rl._kernels import layout as _lay
 from qbsp_rl._kernels.rng import make_state
 
@@ -386,7 +387,7 @@ def test_tilted_selection_score_equals_brute_force(m):
     n = sub.shape[0]
     SS = np.array([y[sub].sum()])
     g_sub = gk.leaf_g(n, SS, data.win.lgn, data.win.qcoef)
-    pk.local_breakpoints(data.win, sub, n, sc)
+    rk.local_breakpoints(data.win, sub, n, sc)
     tau2, sigma2 = data.tau2[0], data.sigma2[0]
 
     def logm_rank(idx):
