@@ -33,12 +33,14 @@ _STORED_DTYPES = {"left": np.int32, "right": np.int32, "parent": np.int32, "pair
                   "tst": np.int64}
 
 
-def rank_breakpoints(base, amapw, trank):
-    """Each point's rank term Σ_a (trank_a - rank(Q̂)_a)² as a step function of the tree's output v, for a
-    tree with one output that feeds one action a (Q̂_a = base_a + w v, the other actions fixed): the value
-    t0 below every breakpoint, and m - 1 breakpoints c_b = (base_b - base_a) / w with the increments at them,
-    positioned in one sorted array of all breakpoints (docs/algorithm.md §3.6). ``None`` when the tree has
-    several outputs or feeds several actions (no tilt).
+def rank_breakpoints(base, amapw, trank, mode=0):
+    """Each point's ranking loss as a step function of the tree's output v, for a tree with one output
+    that feeds one action a (Q̂_a = base_a + w v, the other actions fixed): the value t0 below every
+    breakpoint, and the breakpoints with the increments at them, positioned in one sorted array of all
+    breakpoints (docs/algorithm.md §3.6). Mode 0 (rank loss Σ_a (trank_a - rank(Q̂)_a)²): m - 1 breakpoints
+    c_b = (base_b - base_a) / w. Mode 1 (``trank`` is a cost per action, the loss the argmax's cost): one
+    breakpoint, where action a overtakes the best other action. ``None`` when the tree has several outputs
+    or feeds several actions (no tilt).
     """
     N, m = base.shape
     if amapw.shape[0] != 1 or m < 2:
@@ -48,11 +50,14 @@ def rank_breakpoints(base, amapw, trank):
         return None
     a = int(nz[0])
     wa = float(amapw[0, a])
-    B = m - 1
+    B = 1 if mode == 1 else m - 1
     c = np.empty((N, B))
     t0 = np.empty(N)
     dlt = np.empty((N, B))
-    _rank.rank_steps(base, a, wa, trank, c, t0, dlt)
+    if mode == 1:
+        _rank.cost_steps(base, a, wa, trank, c, t0, dlt)
+    else:
+        _rank.rank_steps(base, a, wa, trank, c, t0, dlt)
     flat = c.reshape(-1)
     order = np.argsort(flat, kind="stable")
     pos = np.empty(N * B, np.int64)
@@ -68,12 +73,12 @@ class TreeData:
     """
 
     def __init__(self, X, Y, pairs, m0, tau2, sigma2, min_leaf, max_leaves, use_rank, base, amapw, trank,
-                 n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE, rank_tilt=0.0):
+                 n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE, rank_tilt=0.0, rank_mode=0):
         N = X.shape[0]
         base = np.ascontiguousarray(base, np.float64)
         amapw = np.ascontiguousarray(amapw, np.float64)
         trank = np.ascontiguousarray(trank, np.float64)
-        tilt = rank_breakpoints(base, amapw, trank) if (use_rank and rank_tilt > 0 and n_candidates > 0) else None
+        tilt = rank_breakpoints(base, amapw, trank, rank_mode) if (use_rank and rank_tilt > 0 and n_candidates > 0) else None
         if tilt is None:
             kappa, t0, pos, val, dlt = 0.0, np.zeros(N), np.zeros((N, 0), np.int64), np.zeros(0), np.zeros((N, 0))
         else:
@@ -85,7 +90,7 @@ class TreeData:
         lgn, qcoef = _gk.count_tables(N, tau2, sigma2)
         self.win = _lay.Window(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(Y, np.float64),
                                np.ascontiguousarray(pairs, np.int64), tau2, sigma2,
-                               base, amapw, trank, lgn, qcoef, kappa, t0, pos, val, dlt)
+                               base, amapw, trank, lgn, qcoef, int(rank_mode), kappa, t0, pos, val, dlt)
         self.cfg = _lay.Config(int(min_leaf), int(min_child), int(max_leaves), bool(use_rank), int(n_candidates),
                                int(subsample))
         self._const = None

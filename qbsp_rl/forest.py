@@ -29,6 +29,7 @@ __all__ = ["QBSPForest", "NotFittedError"]
 
 _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
+_RANKING_LOSSES = ("rank", "top1", "regret")
 _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 # Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves (max_leaves is also a hard
 # cap and the stage quotas share it out): the posterior proposal fills the leaves the data support.
@@ -48,6 +49,32 @@ _RANK_TILT = 1.0
 _BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
 _SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
+
+
+def ranking_table(DQ: np.ndarray, loss: str) -> tuple[np.ndarray, int]:
+    """The per-state, per-action table the ranking term reads, and its kernel mode (docs/algorithm.md §3.6).
+
+    ``"rank"`` (mode 0): the teacher's action ranks (average ranks on ties, 1 = best); a state's loss is
+    Σ_a (rank_teacher - rank_forest)². ``"top1"`` and ``"regret"`` (mode 1): the cost of each action as the
+    forest's argmax, scaled by m so that κ = η / m and the selection's η N ρ / m keep their meaning (with two
+    actions every loss is 2 per state whose argmax is wrong). ``"top1"``: m · [a is not a teacher argmax].
+    ``"regret"``: m · (max_b Q_b - Q_a) / s, with s chosen so that a uniformly random action has the same mean
+    cost over the window as under ``"top1"`` ((m - 1) / m before the factor m): states where the teacher's
+    Q-values are far apart count more, as in VIPER's weighting and AggreVaTe's cost-sensitive loss.
+    """
+    DQ = np.asarray(DQ, np.float64)
+    m = DQ.shape[1]
+    if loss == "rank":
+        gt = (DQ[:, None, :] > DQ[:, :, None]).sum(axis=2)
+        eq = (DQ[:, None, :] == DQ[:, :, None]).sum(axis=2) - 1
+        return np.ascontiguousarray(1.0 + gt + 0.5 * eq, dtype=np.float64), 0
+    regret = DQ.max(axis=1, keepdims=True) - DQ
+    if loss == "top1":
+        return np.ascontiguousarray(m * (regret > 0), dtype=np.float64), 1
+    scale = regret.mean() * m / max(m - 1, 1)
+    if not scale > 0:
+        return np.zeros_like(DQ), 1
+    return np.ascontiguousarray(m * regret / scale), 1
 
 
 class NotFittedError(ValueError, AttributeError):
@@ -130,6 +157,11 @@ class QBSPForest:
         best on CartPole-v1 under DAgger (docs/algorithm.md, "How the defaults were chosen").
     ranking_temperature : float > 0, default 1.0
         η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight.
+    ranking_loss : {"rank", "top1", "regret"}, default "rank"
+        What the ranking term counts per state (:func:`ranking_table`): ``"rank"`` the squared differences
+        between the teacher's and the forest's action ranks (paper §3.3's rank loss), ``"top1"`` whether the
+        forest's argmax is a teacher argmax, ``"regret"`` the teacher's Q-value lost by the forest's argmax
+        (normalised over the window). All three coincide for two actions up to ties and the regret weights.
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
         batch size reproduces the paper's literal "the buffer is cleared" reading. The cost per batch grows
@@ -169,7 +201,7 @@ class QBSPForest:
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
-                 ranking_temperature=1.0, window=30_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
+                 ranking_temperature=1.0, ranking_loss="rank", window=30_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
                  feature_bounds=None, seed=None, n_jobs=-1):
         self.n_actions = n_actions
         self.target = target
@@ -182,6 +214,7 @@ class QBSPForest:
         self.n_stages = n_stages
         self.ranking_weight = ranking_weight
         self.ranking_temperature = ranking_temperature
+        self.ranking_loss = ranking_loss
         self.window = window
         self.min_leaf_samples = min_leaf_samples
         self.min_child_samples = min_child_samples
@@ -201,7 +234,8 @@ class QBSPForest:
             "max_leaves": self.max_leaves, "budget": self.budget, "proposal": self.proposal,
             "n_candidates": self.n_candidates, "n_particles": self.n_particles,
             "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
-            "ranking_temperature": self.ranking_temperature, "window": self.window,
+            "ranking_temperature": self.ranking_temperature, "ranking_loss": self.ranking_loss,
+            "window": self.window,
             "min_leaf_samples": self.min_leaf_samples, "min_child_samples": self.min_child_samples,
             "n_sweeps": self.n_sweeps, "feature_bounds": fb,
             "seed": self.seed, "n_jobs": self.n_jobs,
@@ -214,6 +248,7 @@ class QBSPForest:
         check_int(self.n_actions, "n_actions", owner, low=1)
         check_option(self.target, "target", owner, _TARGETS)
         check_option(self.proposal, "proposal", owner, _PROPOSALS)
+        check_option(self.ranking_loss, "ranking_loss", owner, _RANKING_LOSSES)
         for name in ("trees_per_action", "n_candidates", "n_stages", "window", "min_leaf_samples",
                      "min_child_samples", "n_sweeps"):
             check_int(getattr(self, name), name, owner, low=1)
@@ -531,11 +566,7 @@ class QBSPForest:
         todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
         n_inserted = int(sum(pool.map(extend, todo) if pool is not None else map(extend, todo)))
 
-        # teacher ranks (average ranks on ties, 1 = best)
-        gt = (DQ[:, None, :] > DQ[:, :, None]).sum(axis=2)
-        eq = (DQ[:, None, :] == DQ[:, :, None]).sum(axis=2) - 1
-        trank = np.ascontiguousarray(1.0 + gt + 0.5 * eq, dtype=np.float64)
-
+        trank, rank_mode = ranking_table(DQ, self.ranking_loss)
         ols = self._ols_design(DX)
         max_leaves = int(max_leaves)
         n_particles = self._resolve_particles()
@@ -562,7 +593,8 @@ class QBSPForest:
                 min_leaf=int(self.min_leaf_samples), max_leaves=max_leaves, use_rank=use_rank,
                 base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
                 n_candidates=n_cand, min_child=int(self.min_child_samples),
-                rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0)
+                rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0,
+                rank_mode=rank_mode)
             winner = _smc.ordered_smc(
                 data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,
                 n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,

@@ -121,6 +121,7 @@ def test_empty_batch_is_a_noop(fitted):
     ({"ranking_weight": 1.5}, r"The 'ranking_weight' parameter of QBSPForest must be a float in \[0, 1\]"),
     ({"max_leaves": None}, r"The 'max_leaves' parameter of QBSPForest must be an int >= 1 when 'budget' is None"),
     ({"budget": -1.0}, r"The 'budget' parameter of QBSPForest must be a finite float > 0"),
+    ({"ranking_loss": "hinge"}, r"The 'ranking_loss' parameter of QBSPForest must be one of"),
 ])
 def test_invalid_parameters_one_message_form(kw, match):
     X, Q = toy(50)
@@ -398,6 +399,32 @@ def test_two_action_ranking_loss_is_the_disagreement_rate():
     disagree = np.mean(np.argmax(qhat, 1) != np.argmax(Q, 1))
     assert p.rank_sum / (500 * 2) == pytest.approx(disagree, abs=1e-12)
     assert 0.0 < disagree < 1.0
+
+
+@pytest.mark.parametrize("loss", ["top1", "regret"])
+def test_argmax_losses_learn_four_actions_and_survive_a_save(loss, tmp_path):
+    """The argmax-cost ranking losses fit a 4-action problem at least as well as chance by a wide margin,
+    and a saved forest reloads with its loss and continues exactly as the original."""
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1, 1, (2400, 3))
+    Q = np.stack([np.sin(2 * X[:, 0] + a) + 0.5 * a * X[:, 1] for a in range(4)], 1)
+    f = QBSPForest(4, ranking_loss=loss, seed=0, **SMALL)
+    f.partial_fit(X[:1200], Q[:1200])
+    assert np.mean(f.act(X[1200:]) == Q[1200:].argmax(1)) > 0.6
+    f.save(tmp_path / "f.qbsp")
+    g = QBSPForest.load(tmp_path / "f.qbsp")
+    assert g.ranking_loss == loss
+    f.partial_fit(X[1200:], Q[1200:])
+    g.partial_fit(X[1200:], Q[1200:])
+    np.testing.assert_array_equal(f.predict(X), g.predict(X))
+
+
+def test_top1_and_rank_losses_grow_the_same_two_action_forest():
+    """With two actions both losses count 2 per state whose argmax is wrong: same seed, same forest."""
+    X, Q = toy(800, seed=5)
+    f = QBSPForest(2, ranking_loss="rank", seed=1, **SMALL).partial_fit(X, Q)
+    g = QBSPForest(2, ranking_loss="top1", seed=1, **SMALL).partial_fit(X, Q)
+    np.testing.assert_array_equal(f.predict(X), g.predict(X))
 
 
 def test_format_2_files_load_and_predict_as_saved():

@@ -6,6 +6,7 @@ import pytest
 from scipy import stats
 
 from qbsp_rl import _smc
+from qbsp_rl.forest import ranking_table
 from qbsp_rl._kernels import grow as gk
 from qbsp_rl._kernels import posterior as pk
 from qbsp_rl._kernels import rank as rk
@@ -287,12 +288,12 @@ def _teacher_ranks(Q):
     return (1.0 + gt + 0.5 * eq).astype(np.float64)
 
 
-def _rank_term(i, v, base, action, trank):
+def _rank_term(i, v, base, action, trank, mode=0):
     pred = np.array([[v]])
     amapw = np.zeros((1, base.shape[1]))
     amapw[0, action] = 1.0
     m = base.shape[1]
-    return gk.point_rank_term(0, pred, base[i:i + 1], amapw, trank[i:i + 1], np.empty(m), np.empty(m))
+    return gk.point_rank_term(0, pred, base[i:i + 1], amapw, trank[i:i + 1], mode, np.empty(m), np.empty(m))
 
 
 @pytest.mark.parametrize("m", [2, 3, 4])
@@ -314,6 +315,57 @@ def test_rank_breakpoints_reproduce_every_point_rank_term(m):
                 if np.any(val[pos[i]] == v):
                     continue
                 assert step == _rank_term(i, v, base, action, trank)
+
+
+@pytest.mark.parametrize("m", [2, 3, 4])
+@pytest.mark.parametrize("loss", ["top1", "regret"])
+def test_cost_breakpoints_reproduce_every_argmax_cost(m, loss):
+    """Mode 1 (top1 / regret): one breakpoint per point, and the step function equals the argmax's cost."""
+    rng = np.random.default_rng(10 + m)
+    N = 60
+    base = rng.normal(size=(N, m))
+    base[:5] = 0.0  # ties among the other actions: their cost is averaged
+    Q = rng.normal(size=(N, m))
+    Q[5:8] = 1.0  # teacher ties
+    cost, mode = ranking_table(Q, loss)
+    assert mode == 1
+    for action in range(m):
+        amapw = np.zeros((1, m))
+        amapw[0, action] = 1.0
+        t0, pos, val, dlt = _smc.rank_breakpoints(base, amapw, cost, mode=1)
+        assert pos.shape == (N, 1) and np.all(np.diff(val) >= 0)
+        for v in rng.normal(scale=2.0, size=25):
+            for i in range(N):
+                if np.any(val[pos[i]] == v):
+                    continue
+                step = t0[i] + dlt[i][val[pos[i]] < v].sum()
+                assert step == pytest.approx(_rank_term(i, v, base, action, cost, mode=1), abs=1e-12)
+
+
+def test_ranking_tables_values_and_two_action_agreement():
+    Q = np.array([[1.0, 3.0, 2.0], [0.0, 0.0, -1.0], [5.0, 1.0, 1.0]])
+    ranks, mode = ranking_table(Q, "rank")
+    assert mode == 0 and np.array_equal(ranks, [[3, 1, 2], [1.5, 1.5, 3], [1, 2.5, 2.5]])
+    top1, mode = ranking_table(Q, "top1")
+    assert mode == 1 and np.array_equal(top1, 3 * np.array([[1, 0, 1], [0, 0, 1], [0, 1, 1]]))
+    regret, _ = ranking_table(Q, "regret")
+    r = Q.max(axis=1, keepdims=True) - Q
+    np.testing.assert_allclose(regret, 3 * r / (r.mean() * 3 / 2))
+    # a uniformly random action costs on average what it costs under top1 with distinct Q-values
+    assert regret.mean() == pytest.approx(2.0)
+    # two actions, no ties: top1 puts 2 on the wrong argmax, and the rank loss is 2 for a wrong order
+    rng = np.random.default_rng(0)
+    Q2 = rng.normal(size=(200, 2))
+    top1, _ = ranking_table(Q2, "top1")
+    ranks, _ = ranking_table(Q2, "rank")
+    for q in rng.normal(size=(50, 2)):
+        wrong = (q.argmax() != Q2.argmax(axis=1)).astype(float)
+        pred = np.tile(q, (200, 1))
+        rank_loss = ((ranks - ranking_table(pred, "rank")[0]) ** 2).sum(axis=1)
+        np.testing.assert_array_equal(top1[np.arange(200), q.argmax()], 2 * wrong)
+        np.testing.assert_array_equal(rank_loss, 2 * wrong)
+    # a window whose teacher is indifferent everywhere costs nothing
+    assert not ranking_table(np.ones((4, 3)), "regret")[0].any()
 
 
 def test_rank_breakpoints_are_off_for_trees_feeding_several_actions():

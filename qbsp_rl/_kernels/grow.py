@@ -102,7 +102,12 @@ def average_ranks(v, out):
 
 
 @njit(cache=True, nogil=True)
-def point_rank_term(i, pred, base, amapw, trank, qbuf, rbuf):
+def point_rank_term(i, pred, base, amapw, trank, mode, qbuf, rbuf):
+    """Point i's ranking loss at the forest's Q̂ (the other trees' ``base`` plus this tree's ``pred``).
+
+    mode 0: Σ_a (trank_ia - rank_a(Q̂))², average ranks on ties. mode 1: ``trank`` holds the cost of each
+    action as the forest's choice, and the term is the cost of the argmax of Q̂ (the mean over tied maxima).
+    """
     m = base.shape[1]
     mo = pred.shape[1]
     for a in range(m):
@@ -110,12 +115,31 @@ def point_rank_term(i, pred, base, amapw, trank, qbuf, rbuf):
         for o in range(mo):
             q += pred[i, o] * amapw[o, a]
         qbuf[a] = q
+    if mode == 1:
+        return argmax_cost(qbuf, trank, i)
     average_ranks(qbuf, rbuf)
     t = 0.0
     for a in range(m):
         d = trank[i, a] - rbuf[a]
         t += d * d
     return t
+
+
+@njit(cache=True, nogil=True, inline="always")
+def argmax_cost(q, cost, i):
+    """The mean of cost[i, a] over the actions a that attain max q."""
+    m = q.shape[0]
+    best = q[0]
+    for a in range(1, m):
+        if q[a] > best:
+            best = q[a]
+    t = 0.0
+    k = 0
+    for a in range(m):
+        if q[a] == best:
+            t += cost[i, a]
+            k += 1
+    return t / k
 
 
 @njit(cache=True, nogil=True)
@@ -200,7 +224,7 @@ def window_constant(w):
 def rank_total(w, p, sc):
     rs = 0.0
     for i in range(w.X.shape[0]):
-        p.rterm[i] = point_rank_term(i, p.pred, w.base, w.amapw, w.trank, sc.qbuf, sc.rbuf)
+        p.rterm[i] = point_rank_term(i, p.pred, w.base, w.amapw, w.trank, w.rk_mode, sc.qbuf, sc.rbuf)
         rs += p.rterm[i]
     return rs
 
@@ -262,7 +286,7 @@ def split_leaf(w, cfg, p, k, pp, c, s, u, t, sc):
     if cfg.use_rank:
         for ii in range(a, b):
             q = p.perm[ii]
-            new_t = point_rank_term(q, p.pred, w.base, w.amapw, w.trank, sc.qbuf, sc.rbuf)
+            new_t = point_rank_term(q, p.pred, w.base, w.amapw, w.trank, w.rk_mode, sc.qbuf, sc.rbuf)
             p.st[2] += new_t - p.rterm[q]
             p.rterm[q] = new_t
     p.ist[0] = nn + 2

@@ -8,13 +8,15 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     X (N, d) scaled states; Y (N, mo) targets shifted by the tree's prior mean; pairs (P, 2);
     tau2, sigma2 (mo,) prior and noise variances; base (N, m) the other trees' contribution to Q̂ plus
     this tree's prior mean mapped to actions; amapw (mo, m) the weighted map from this tree's outputs to
-    actions; trank (N, m) the teacher's action ranks; lgn, qcoef (N + 1, mo) the per-count constants of
-    the leaf marginal likelihood (:func:`qbsp_rl._kernels.grow.count_tables`);
+    actions; trank (N, m) what the ranking loss reads (:func:`qbsp_rl.forest.ranking_table`): the
+    teacher's action ranks (rk_mode 0) or each action's cost as the forest's argmax (rk_mode 1); lgn, qcoef
+    (N + 1, mo) the per-count constants of the leaf marginal likelihood
+    (:func:`qbsp_rl._kernels.grow.count_tables`);
     the ranking tilt of the posterior proposal (docs/algorithm.md §3.6): rk_kappa (float, 0 = off), the
-    weight κ of the rank loss in the interval scores; each point's rank term as a step function of this
-    tree's (single) output v: rk_t0 (N,) its value below every breakpoint, rk_pos (N, B) the global
-    positions of its B = m - 1 breakpoints in rk_val (N B,) (all breakpoints, sorted), rk_dlt (N, B) the
-    increments at them.
+    weight κ of the ranking loss in the interval scores; each point's ranking term as a step function of
+    this tree's (single) output v: rk_t0 (N,) its value below every breakpoint, rk_pos (N, B) the global
+    positions of its B breakpoints (m - 1 under rk_mode 0, 1 under rk_mode 1) in rk_val (N B,) (all
+    breakpoints, sorted), rk_dlt (N, B) the increments at them.
 ``Config``  — scalars: min_leaf (leaves with fewer points are never cut), min_child (the posterior
     proposal gives zero likelihood to cuts leaving a child with fewer points), max_leaves, use_rank,
     n_candidates (K: 0 = the paper's prior proposal, K >= 1 = the posterior proposal with K candidate
@@ -26,7 +28,7 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     perimeters, rate (C,) cut rate (a negative value -r means "not computed, at most r": thinning),
     zhat (C,) log Ẑ, the leaf's estimate of E_prior[ρ] (NaN until drawn), cand_p / cand_c / cand_s / cand_u (C,)
     the cut (pair, cos θ, sin θ, offset) its candidates selected, perm (N,), pred (N, mo) posterior mean of each
-    point's leaf, rterm (N,) each point's squared rank difference,
+    point's leaf, rterm (N,) each point's ranking term,
     st = [clock, Σ leaf logm, Σ rterm, log weight accumulated in the current stage],
     ist = [n_nodes, n_leaves].
 ``Scratch`` — per-thread work space (never shared between threads running at once). The ranking tilt
@@ -45,7 +47,7 @@ from .sort import radix_scratch
 SCORE_BINS = 32  # bins of the candidates' selection scores (posterior.direction_score)
 
 Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "amapw", "trank", "lgn", "qcoef",
-                               "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt"])
+                               "rk_mode", "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt"])
 Config = namedtuple("Config", ["min_leaf", "min_child", "max_leaves", "use_rank", "n_candidates", "subsample"])
 Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S",
                                    "logm", "pe", "rate", "zhat", "cand_p", "cand_c", "cand_s", "cand_u",

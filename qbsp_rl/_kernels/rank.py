@@ -74,8 +74,9 @@ def local_breakpoints(w, ids, n, sc):
     L = n B breakpoints of these points, ``sc.lk_val[:L]`` their values sorted (ties in the global order),
     ``sc.fen_a[:L + 1]`` prefix sums of their increments in that order, ``sc.fen_l[:L + 1]`` a zeroed
     Fenwick tree over it. A leaf's rank sums then cost O(log n) in arrays of its own size instead of
-    O(log N) in the window's. The increments are multiples of 1/4, so every sum is exact and equals the
-    one over the window's breakpoints. Returns L.
+    O(log N) in the window's. Under the rank loss the increments are multiples of 1/4, so every sum is
+    exact and equals the one over the window's breakpoints (under the argmax-cost losses, up to rounding).
+    Returns L.
     """
     B = w.rk_pos.shape[1]
     L = n * B
@@ -144,3 +145,27 @@ def rank_steps(base, a, wa, trank, c, t0, dlt):
             else:
                 dlt[i, seg - 1] = term - prev
             prev = term
+
+
+@njit(cache=True, nogil=True)
+def cost_steps(base, a, wa, cost, c, t0, dlt):
+    """Every point's argmax cost (``point_rank_term`` mode 1) as a step function of the output v of a tree
+    feeding action a with weight wa > 0: one breakpoint per point, c (N, 1) = (max_{b != a} base_b -
+    base_a) / wa, where action a overtakes the best other action; t0 (N,) the cost below it (the best other
+    action's, the mean over ties) and dlt (N, 1) the change to action a's cost above it. Crossings among the
+    other actions do not move their argmax, so they are not breakpoints."""
+    N, m = base.shape
+    for i in range(N):
+        best = -np.inf
+        for b in range(m):
+            if b != a and base[i, b] > best:
+                best = base[i, b]
+        t = 0.0
+        k = 0
+        for b in range(m):
+            if b != a and base[i, b] == best:
+                t += cost[i, b]
+                k += 1
+        c[i, 0] = (best - base[i, a]) / wa
+        t0[i] = t / k
+        dlt[i, 0] = cost[i, a] - t0[i]
