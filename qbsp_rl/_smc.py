@@ -65,6 +65,45 @@ def rank_breakpoints(base, amapw, trank, mode=0):
     return t0, np.ascontiguousarray(pos.reshape(N, B)), np.ascontiguousarray(flat[order]), dlt
 
 
+def tilted_leaf_values(leaf, Y, tau2, sigma2, base, amapw, trank, mode, kappa):
+    """The MAP leaf values of the tilted posterior p(T | y) exp(-κ R(T)) given the tree's cuts and the other
+    trees (docs/algorithm.md §3.7): for each leaf, argmin_v (v - μ)² / (2 s²) + κ R_leaf(v), with μ, s² its
+    Normal posterior mean and variance in shifted units (prior N(0, τ²), noise σ²) and R_leaf its points'
+    ranking loss as a step function of v (:func:`rank_breakpoints`' steps, without the global sort).
+
+    ``leaf`` (N,) the leaf of every window point, Y (N, 1) the shifted targets. Returns (leaf ids, values), or
+    ``None`` when the tree has several outputs or feeds several actions.
+    """
+    N, m = base.shape
+    if amapw.shape[0] != 1 or m < 2:
+        return None
+    nz = np.flatnonzero(amapw[0])
+    if nz.size != 1:
+        return None
+    a = int(nz[0])
+    wa = float(amapw[0, a])
+    B = 1 if mode == 1 else m - 1
+    c = np.empty((N, B))
+    t0 = np.empty(N)
+    dlt = np.empty((N, B))
+    if mode == 1:
+        _rank.cost_steps(base, a, wa, trank, c, t0, dlt)
+    else:
+        _rank.rank_steps(base, a, wa, trank, c, t0, dlt)
+    order = np.argsort(leaf, kind="stable")
+    ls = leaf[order]
+    first = np.flatnonzero(np.concatenate(([True], ls[1:] != ls[:-1])))
+    starts = np.append(first, N).astype(np.int64)
+    n = np.diff(starts).astype(np.float64)
+    S = np.add.reduceat(Y[order, 0], first)
+    prec = 1.0 / float(tau2[0]) + n / float(sigma2[0])
+    mu = (S / float(sigma2[0])) / prec
+    sd = np.sqrt(1.0 / prec)
+    out = np.empty(first.size)
+    _rank.tilted_leaf_values(order.astype(np.int64), starts, c, dlt, mu, sd, float(kappa), out)
+    return ls[first], out
+
+
 class TreeData:
     """What every particle of one tree's SMC reads (shared, read-only), and its configuration.
 

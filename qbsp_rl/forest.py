@@ -30,6 +30,7 @@ __all__ = ["QBSPForest", "NotFittedError"]
 _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
 _RANKING_LOSSES = ("rank", "top1", "regret")
+_LEAF_VALUES = ("tilted", "posterior")
 _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 # Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves (max_leaves is also a hard
 # cap and the stage quotas share it out): the posterior proposal fills the leaves the data support.
@@ -46,6 +47,7 @@ _PRIOR_SHARE = 0.0
 # weight of the rank loss in the posterior proposal's interval scores, in units of the selection's
 # η / m (docs/algorithm.md §3.6); 0 = likelihood-only cuts
 _RANK_TILT = 1.0
+_LEAF_TILT_PASSES = 2    # coordinate passes over the ranked trees' leaf values (docs/algorithm.md §3.7)
 _BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
 _SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
@@ -162,6 +164,13 @@ class QBSPForest:
         between the teacher's and the forest's action ranks (paper §3.3's rank loss), ``"top1"`` whether the
         forest's argmax is a teacher argmax, ``"regret"`` the teacher's Q-value lost by the forest's argmax
         (normalised over the window). All three coincide for two actions up to ties and the regret weights.
+    leaf_values : {"tilted", "posterior"}, default "tilted"
+        The value of each leaf of a ranked tree (every action tree when ``ranking_weight > 0`` and the
+        posterior proposal is used): ``"posterior"`` the Normal posterior mean of its targets, ``"tilted"``
+        the MAP of the same tilted posterior the cuts are drawn from, given the cuts and the other trees: the
+        posterior mean moved as far as the ranking loss of the leaf's states pays for (a few posterior
+        standard deviations at most; docs/algorithm.md §3.7). ``"posterior"`` regresses; ``"tilted"`` plays
+        better (measured on LunarLander-v3).
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
         batch size reproduces the paper's literal "the buffer is cleared" reading. The cost per batch grows
@@ -201,7 +210,8 @@ class QBSPForest:
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
-                 ranking_temperature=1.0, ranking_loss="rank", window=30_000, min_leaf_samples=6, min_child_samples=1, n_sweeps=1,
+                 ranking_temperature=1.0, ranking_loss="rank", leaf_values="tilted", window=30_000, min_leaf_samples=6,
+                 min_child_samples=1, n_sweeps=1,
                  feature_bounds=None, seed=None, n_jobs=-1):
         self.n_actions = n_actions
         self.target = target
@@ -215,6 +225,7 @@ class QBSPForest:
         self.ranking_weight = ranking_weight
         self.ranking_temperature = ranking_temperature
         self.ranking_loss = ranking_loss
+        self.leaf_values = leaf_values
         self.window = window
         self.min_leaf_samples = min_leaf_samples
         self.min_child_samples = min_child_samples
@@ -235,6 +246,7 @@ class QBSPForest:
             "n_candidates": self.n_candidates, "n_particles": self.n_particles,
             "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
             "ranking_temperature": self.ranking_temperature, "ranking_loss": self.ranking_loss,
+            "leaf_values": self.leaf_values,
             "window": self.window,
             "min_leaf_samples": self.min_leaf_samples, "min_child_samples": self.min_child_samples,
             "n_sweeps": self.n_sweeps, "feature_bounds": fb,
@@ -249,6 +261,7 @@ class QBSPForest:
         check_option(self.target, "target", owner, _TARGETS)
         check_option(self.proposal, "proposal", owner, _PROPOSALS)
         check_option(self.ranking_loss, "ranking_loss", owner, _RANKING_LOSSES)
+        check_option(self.leaf_values, "leaf_values", owner, _LEAF_VALUES)
         for name in ("trees_per_action", "n_candidates", "n_stages", "window", "min_leaf_samples",
                      "min_child_samples", "n_sweeps"):
             check_int(getattr(self, name), name, owner, low=1)
@@ -606,7 +619,11 @@ class QBSPForest:
             ssr = np.sum((y - fitted) ** 2, axis=0)
             g = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
             rate = _SIGMA_B0_FACTOR * sig_hat + 0.5 * ssr
+            if self.leaf_values == "tilted" and use_rank and data.win.rk_kappa > 0:
+                tilt_info[t] = (m0, tau2, sigma2, data.win.Y, float(data.win.rk_kappa))
             return tree, s.weight * (fitted @ s.amap), rate / g.gamma(_SIGMA_SHAPE + 0.5 * N, 1.0, size=rate.shape)
+
+        tilt_info = {}
 
         for sweep in range(self.n_sweeps):
             todo = [t for t, s in enumerate(slots) if not (s.kind == "value" and sweep > 0)]
@@ -633,7 +650,28 @@ class QBSPForest:
             for t, (tree, c, sigma2) in zip(free, results):
                 slots[t].tree, contrib[t], slots[t].sigma2 = tree, c, sigma2
             total = np.sum(contrib, axis=0)
+        if tilt_info:
+            total = self._tilt_leaf_values(slots, contrib, total, tilt_info, DX, pairs, trank, rank_mode)
         return {"budget": budget, "n_inserted": n_inserted, "background": done}
+
+    def _tilt_leaf_values(self, slots, contrib, total, info, DX, pairs, trank, rank_mode):
+        """With every tree's cuts fixed, move the ranked trees' leaf values to the MAP of the tilted posterior,
+        coordinate by coordinate (each tree against the others' current values), ``_LEAF_TILT_PASSES`` times."""
+        leaves = {t: slots[t].tree.leaves_of(DX, pairs) for t in info}
+        for _ in range(_LEAF_TILT_PASSES):
+            for t in sorted(info):
+                s = slots[t]
+                m0, tau2, sigma2, Y, kappa = info[t]
+                base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
+                res = _smc.tilted_leaf_values(leaves[t], Y, tau2, sigma2, base,
+                                              np.ascontiguousarray(s.weight * s.amap), trank, rank_mode, kappa)
+                if res is None:
+                    continue
+                ids, v = res
+                s.tree.mu[ids, 0] = m0[0] + v
+                contrib[t] = s.weight * (s.tree.mu[leaves[t]] @ s.amap)
+                total = np.sum(contrib, axis=0)
+        return total
 
     @staticmethod
     def _ols_design(X):

@@ -122,6 +122,7 @@ def test_empty_batch_is_a_noop(fitted):
     ({"max_leaves": None}, r"The 'max_leaves' parameter of QBSPForest must be an int >= 1 when 'budget' is None"),
     ({"budget": -1.0}, r"The 'budget' parameter of QBSPForest must be a finite float > 0"),
     ({"ranking_loss": "hinge"}, r"The 'ranking_loss' parameter of QBSPForest must be one of"),
+    ({"leaf_values": "mean"}, r"The 'leaf_values' parameter of QBSPForest must be one of"),
 ])
 def test_invalid_parameters_one_message_form(kw, match):
     X, Q = toy(50)
@@ -425,6 +426,44 @@ def test_top1_and_rank_losses_grow_the_same_two_action_forest():
     f = QBSPForest(2, ranking_loss="rank", seed=1, **SMALL).partial_fit(X, Q)
     g = QBSPForest(2, ranking_loss="top1", seed=1, **SMALL).partial_fit(X, Q)
     np.testing.assert_array_equal(f.predict(X), g.predict(X))
+
+
+def _window_rank_loss(f, X, Q):
+    from qbsp_rl.forest import ranking_table
+
+    ranks, _ = ranking_table(Q, "rank")
+    return float(((ranks - ranking_table(f.predict(X), "rank")[0]) ** 2).sum())
+
+
+@pytest.mark.parametrize("m", [2, 4])
+def test_tilted_leaf_values_keep_the_cuts_and_lower_the_window_rank_loss(m):
+    """On a first batch (no tree to extend, so both forests draw the same cuts) the tilted leaf values leave
+    every cut and the value tree as they are and order the window's actions at least as well."""
+    rng = np.random.default_rng(7)
+    X = rng.uniform(-1, 1, (1500, 3))
+    Q = np.stack([np.sin(2 * X[:, 0] + a) + 0.3 * a * X[:, 1] for a in range(m)], 1)
+    Q += rng.normal(scale=0.3, size=Q.shape)
+    kw = dict(max_leaves=12, window=1500, seed=2)
+    post = QBSPForest(m, leaf_values="posterior", **kw).partial_fit(X, Q)
+    tilt = QBSPForest(m, leaf_values="tilted", **kw).partial_fit(X, Q)
+    moved = 0
+    for sp, st in zip(post._slots, tilt._slots):
+        n = sp.tree.n_nodes
+        for field in ("left", "right", "pair", "cc", "ss", "uu"):
+            np.testing.assert_array_equal(getattr(sp.tree, field)[:n], getattr(st.tree, field)[:n])
+        if sp.kind == "value":
+            np.testing.assert_array_equal(sp.tree.mu[:n], st.tree.mu[:n])
+        else:
+            moved += int(np.sum(sp.tree.mu[:n] != st.tree.mu[:n]))
+    assert moved > 0
+    assert _window_rank_loss(tilt, X, Q) < _window_rank_loss(post, X, Q)
+
+
+def test_tilted_leaf_values_are_off_without_a_ranking_term():
+    X, Q = toy(800, seed=8)
+    a = QBSPForest(2, leaf_values="tilted", ranking_weight=0.0, seed=3, **SMALL).partial_fit(X, Q)
+    b = QBSPForest(2, leaf_values="posterior", ranking_weight=0.0, seed=3, **SMALL).partial_fit(X, Q)
+    np.testing.assert_array_equal(a.predict(X), b.predict(X))
 
 
 def test_format_2_files_load_and_predict_as_saved():

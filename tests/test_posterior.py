@@ -368,6 +368,42 @@ def test_ranking_tables_values_and_two_action_agreement():
     assert not ranking_table(np.ones((4, 3)), "regret")[0].any()
 
 
+@pytest.mark.parametrize("m,loss", [(2, "rank"), (4, "rank"), (4, "top1"), (3, "regret")])
+def test_tilted_leaf_values_minimise_the_tilted_objective(m, loss):
+    """Each leaf's value minimises (v - μ)² / (2 s²) + κ R(v) against a dense grid of v (brute force), sits
+    inside an interval of the step function (no point tied), and never raises the leaf's ranking loss."""
+    rng = np.random.default_rng(20 + m)
+    N = 300
+    Q = rng.normal(size=(N, m))
+    table, mode = ranking_table(Q, loss)
+    base = np.round(rng.normal(scale=0.3, size=(N, m)), 1)  # piecewise-constant other trees: shared breakpoints
+    amapw = np.zeros((1, m))
+    amapw[0, 1] = 1.0
+    leaf = rng.integers(0, 5, size=N)
+    Y = (Q[:, 1] - base[:, 1] + rng.normal(scale=0.5, size=N))[:, None]
+    tau2, sigma2, kappa = np.array([4.0]), np.array([0.5]), 2.0
+    ids, vals = _smc.tilted_leaf_values(leaf, Y, tau2, sigma2, base, amapw, table, mode, kappa)
+    assert sorted(ids.tolist()) == sorted(set(leaf.tolist()))
+    for lid, v in zip(ids, vals):
+        idx = np.flatnonzero(leaf == lid)
+        prec = 1 / tau2[0] + idx.size / sigma2[0]
+        mu, sd = Y[idx, 0].sum() / sigma2[0] / prec, prec ** -0.5
+
+        def R(x):
+            return sum(_rank_term(i, x, base, 1, table, mode) for i in idx)
+
+        def J(x):
+            return (x - mu) ** 2 / (2 * sd * sd) + kappa * R(x)
+
+        # the value keeps s / 100 from the steps: within 6 s of μ that costs (6.01² - 6²) / 2 < 0.07 at most
+        grid = np.linspace(mu - 6 * sd, mu + 6 * sd, 601)
+        assert J(v) <= min(J(x) for x in grid) + 0.07
+        assert R(v) <= R(mu)
+        q = base[idx] + 0.0
+        q[:, 1] += v
+        assert not np.any(np.isclose(q[:, 1:2], np.delete(q, 1, axis=1), rtol=0, atol=1e-12))
+
+
 def test_rank_breakpoints_are_off_for_trees_feeding_several_actions():
     base = np.zeros((4, 3))
     trank = np.ones((4, 3))

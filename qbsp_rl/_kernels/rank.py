@@ -169,3 +169,72 @@ def cost_steps(base, a, wa, cost, c, t0, dlt):
         c[i, 0] = (best - base[i, a]) / wa
         t0[i] = t / k
         dlt[i, 0] = cost[i, a] - t0[i]
+
+
+@njit(cache=True, nogil=True)
+def tilted_leaf_values(order, starts, c, dlt, mu, sd, kappa, out):
+    """Each leaf's value v minimising (v - μ)² / (2 s²) + κ R(v), R the summed ranking term of its points
+    (docs/algorithm.md §3.7).
+
+    ``order`` lists the points leaf by leaf, leaf k being ``order[starts[k]:starts[k + 1]]``; c, dlt (N, B)
+    every point's breakpoints and increments (:func:`rank_steps` / :func:`cost_steps`: R(v) = Σ t0 + Σ of
+    the increments of the breakpoints below v); mu, sd (L,) the leaves' Normal posterior means and standard
+    deviations. Breakpoints equal up to rounding (points routed to the same leaves of the other trees share
+    them) merge into one step. Within each interval between steps the quadratic's minimum is taken, kept
+    s / 100 (at most a quarter of the interval) inside it, so that no training point sits on a tie; the best
+    interval's value goes to out[k].
+    """
+    L = starts.shape[0] - 1
+    B = c.shape[1]
+    for k in range(L):
+        a = starts[k]
+        n = starts[k + 1] - a
+        nb = n * B
+        cs = np.empty(nb)
+        ds = np.empty(nb)
+        for i in range(n):
+            q = order[a + i]
+            for b in range(B):
+                cs[i * B + b] = c[q, b]
+                ds[i * B + b] = dlt[q, b]
+        o = np.argsort(cs, kind="mergesort")
+        m_ = mu[k]
+        s_ = sd[k]
+        inv = 1.0 / (2.0 * s_ * s_)
+        best_v = m_
+        best_j = np.inf
+        lo = -np.inf
+        R = 0.0
+        j = 0
+        while True:
+            # the interval (lo, hi): hi the next step's breakpoint, or +inf after the last
+            if j < nb:
+                hi = cs[o[j]]
+            else:
+                hi = np.inf
+            if hi > lo:
+                mg = 0.01 * s_
+                if lo > -np.inf and hi < np.inf and 0.25 * (hi - lo) < mg:
+                    mg = 0.25 * (hi - lo)
+                v = m_
+                if v < lo + mg:
+                    v = lo + mg
+                if v > hi - mg:
+                    v = hi - mg
+                if lo + mg > hi - mg:
+                    v = 0.5 * (lo + hi)
+                J = (v - m_) * (v - m_) * inv + kappa * R
+                if J < best_j:
+                    best_j = J
+                    best_v = v
+            if j >= nb:
+                break
+            # the step at hi: every breakpoint equal to it up to rounding
+            step = 0.0
+            while j < nb and cs[o[j]] - hi <= 1e-9 * (1.0 + abs(cs[o[j]])):
+                step += ds[o[j]]
+                j += 1
+            # the next interval starts above the cluster's last member
+            lo = cs[o[j - 1]]
+            R += step
+        out[k] = best_v
