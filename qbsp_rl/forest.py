@@ -164,13 +164,13 @@ class QBSPForest:
         between the teacher's and the forest's action ranks (paper §3.3's rank loss), ``"top1"`` whether the
         forest's argmax is a teacher argmax, ``"regret"`` the teacher's Q-value lost by the forest's argmax
         (normalised over the window). All three coincide for two actions up to ties and the regret weights.
-    leaf_values : {"tilted", "posterior"}, default "tilted"
+    leaf_values : {"posterior", "tilted"}, default "posterior"
         The value of each leaf of a ranked tree (every action tree when ``ranking_weight > 0`` and the
         posterior proposal is used): ``"posterior"`` the Normal posterior mean of its targets, ``"tilted"``
         the MAP of the same tilted posterior the cuts are drawn from, given the cuts and the other trees: the
         posterior mean moved as far as the ranking loss of the leaf's states pays for (a few posterior
-        standard deviations at most; docs/algorithm.md §3.7). ``"posterior"`` regresses; ``"tilted"`` plays
-        better (measured on LunarLander-v3).
+        standard deviations at most; docs/algorithm.md §3.7). ``"tilted"`` orders the window's actions
+        better; in play it measured no better than the posterior means (LunarLander-v3, 10 seeds).
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
         batch size reproduces the paper's literal "the buffer is cleared" reading. The cost per batch grows
@@ -210,7 +210,7 @@ class QBSPForest:
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
-                 ranking_temperature=1.0, ranking_loss="rank", leaf_values="tilted", window=30_000, min_leaf_samples=6,
+                 ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", window=30_000, min_leaf_samples=6,
                  min_child_samples=1, n_sweeps=1,
                  feature_bounds=None, seed=None, n_jobs=-1):
         self.n_actions = n_actions

@@ -395,9 +395,21 @@ def test_tilted_leaf_values_minimise_the_tilted_objective(m, loss):
         def J(x):
             return (x - mu) ** 2 / (2 * sd * sd) + kappa * R(x)
 
-        # the value keeps s / 100 from the steps: within 6 s of μ that costs (6.01² - 6²) / 2 < 0.07 at most
+        # v lies in the best interval between the leaf's breakpoints, a quarter of it (a quarter s.d. on the
+        # unbounded ends) away from its ends: J(v) less what that margin costs beats every v on a dense grid
+        def breakpoints(i):
+            others = np.delete(base[i], 1) - base[i, 1]  # where Q̂_1 = base_1 + v meets another action
+            return [others.max()] if mode == 1 else others
+
+        cs = np.unique(np.round(np.concatenate([breakpoints(i) for i in idx]), 9))  # base is on a 0.1 grid
+        lo = cs[cs < v].max() if np.any(cs < v) else -np.inf
+        hi = cs[cs > v].min() if np.any(cs > v) else np.inf
+        mg = 0.25 * sd if not np.isfinite(hi - lo) else 0.25 * (hi - lo)
+        ideal = min(max(mu, lo), hi)
+        assert abs(v - ideal) <= mg + 1e-12
+        margin_cost = ((v - mu) ** 2 - (ideal - mu) ** 2) / (2 * sd * sd)
         grid = np.linspace(mu - 6 * sd, mu + 6 * sd, 601)
-        assert J(v) <= min(J(x) for x in grid) + 0.07
+        assert J(v) - margin_cost <= min(J(x) for x in grid) + 1e-9
         assert R(v) <= R(mu)
         q = base[idx] + 0.0
         q[:, 1] += v

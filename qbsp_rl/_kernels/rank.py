@@ -180,9 +180,10 @@ def tilted_leaf_values(order, starts, c, dlt, mu, sd, kappa, out):
     every point's breakpoints and increments (:func:`rank_steps` / :func:`cost_steps`: R(v) = Σ t0 + Σ of
     the increments of the breakpoints below v); mu, sd (L,) the leaves' Normal posterior means and standard
     deviations. Breakpoints equal up to rounding (points routed to the same leaves of the other trees share
-    them) merge into one step. Within each interval between steps the quadratic's minimum is taken, kept
-    s / 100 (at most a quarter of the interval) inside it, so that no training point sits on a tie; the best
-    interval's value goes to out[k].
+    them) merge into one step. Within each interval between steps the quadratic's minimum is taken, kept a
+    quarter of the interval (a quarter s.d. on the unbounded ends) inside it, so that no training point sits
+    on a tie; the best interval's value goes to out[k]. (A margin of s / 100 played worse on LunarLander-v3,
+    docs/algorithm.md §7.1.)
     """
     L = starts.shape[0] - 1
     B = c.shape[1]
@@ -213,8 +214,9 @@ def tilted_leaf_values(order, starts, c, dlt, mu, sd, kappa, out):
             else:
                 hi = np.inf
             if hi > lo:
-                mg = 0.01 * s_
-                if lo > -np.inf and hi < np.inf and 0.25 * (hi - lo) < mg:
+                if lo == -np.inf or hi == np.inf:
+                    mg = 0.25 * s_
+                else:
                     mg = 0.25 * (hi - lo)
                 v = m_
                 if v < lo + mg:
