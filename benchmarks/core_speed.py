@@ -84,10 +84,13 @@ def bench_env(env_id: str, n_stream: int, batch: int, quick: bool, alternatives=
     out = {"env": env_id, "source": source, "n_stream": n_stream, "batch": batch}
 
     # --- Q-BSP: distil the whole stream with the defaults, batch by batch
-    forest = QBSPForest(m, seed=0)
-    # numba compilation (or cache loading) on a fresh clone, outside the timing: the first batch only grows
-    # trees, the second also extends and truncates them (kernels the timed stream would otherwise compile)
-    forest.partial_fit(S[:batch], Q[:batch]).partial_fit(S[batch:2 * batch], Q[batch:2 * batch])
+    # numba compilation (or cache loading) on a fresh clone, outside the timing, on a forest of its own: a
+    # first window of 3 batches grows trees whose leaves are prepared side by side (groups of >= 2,048
+    # points), the next batch also extends and truncates them and grows the calibration in the pool. With
+    # only two batches of 1,000 here, a fresh clone's CartPole stream still compiled inside the timing
+    # (7.1 s against 3.6 s warm, the same code).
+    warm = QBSPForest(m, seed=0)
+    warm.partial_fit(S[:3 * batch], Q[:3 * batch]).partial_fit(S[3 * batch:4 * batch], Q[3 * batch:4 * batch])
     out["qbsp_stream_s"], out["qbsp_stream_cpu_s"], forest = _qbsp_stream_s(S, Q, batch, {})
     out["qbsp_n_jobs"] = forest.n_jobs
     out["qbsp_fit_per_1k_s"] = out["qbsp_stream_s"] / (n_stream / 1000)
