@@ -33,15 +33,11 @@ _STORED_DTYPES = {"left": np.int32, "right": np.int32, "parent": np.int32, "pair
                   "tst": np.int64}
 
 
-def rank_breakpoints(base, amapw, trank, mode=0):
-    """Each point's ranking loss as a step function of the tree's output v, for a tree with one output
-    that feeds one action a (Q̂_a = base_a + w v, the other actions fixed): the value t0 below every
-    breakpoint, and the breakpoints with the increments at them, positioned in one sorted array of all
-    breakpoints (docs/algorithm.md §3.6). Mode 0 (rank loss Σ_a (trank_a - rank(Q̂)_a)²): m - 1 breakpoints
-    c_b = (base_b - base_a) / w. Mode 1 (``trank`` is a cost per action, the loss the argmax's cost): one
-    breakpoint, where action a overtakes the best other action. ``None`` when the tree has several outputs
-    or feeds several actions (no tilt).
-    """
+def point_steps(base, amapw, trank, mode=0):
+    """Every point's ranking term as a step function of the output v of a tree with one output feeding one
+    action a with a positive weight (Q̂_a = base_a + w v): (c, t0, dlt), c and dlt (N, B) the breakpoints and
+    the increments at them, t0 (N,) the term below them; B = m - 1 under mode 0, 1 under mode 1
+    (:func:`rank_breakpoints`). ``None`` for any other tree (no tilt)."""
     N, m = base.shape
     if amapw.shape[0] != 1 or m < 2:
         return None
@@ -58,6 +54,23 @@ def rank_breakpoints(base, amapw, trank, mode=0):
         _rank.cost_steps(base, a, wa, trank, c, t0, dlt)
     else:
         _rank.rank_steps(base, a, wa, trank, c, t0, dlt)
+    return c, t0, dlt
+
+
+def rank_breakpoints(base, amapw, trank, mode=0):
+    """Each point's ranking loss as a step function of the tree's output v, for a tree with one output
+    that feeds one action a (Q̂_a = base_a + w v, the other actions fixed): the value t0 below every
+    breakpoint, and the breakpoints with the increments at them, positioned in one sorted array of all
+    breakpoints (docs/algorithm.md §3.6). Mode 0 (rank loss Σ_a (trank_a - rank(Q̂)_a)²): m - 1 breakpoints
+    c_b = (base_b - base_a) / w. Mode 1 (``trank`` is a cost per action, the loss the argmax's cost): one
+    breakpoint, where action a overtakes the best other action. ``None`` when the tree has several outputs
+    or feeds several actions (no tilt).
+    """
+    steps = point_steps(base, amapw, trank, mode)
+    if steps is None:
+        return None
+    c, t0, dlt = steps
+    N, B = c.shape
     flat = c.reshape(-1)
     order = np.argsort(flat, kind="stable")
     pos = np.empty(N * B, np.int64)
@@ -74,22 +87,11 @@ def tilted_leaf_values(leaf, Y, tau2, sigma2, base, amapw, trank, mode, kappa):
     ``leaf`` (N,) the leaf of every window point, Y (N, 1) the shifted targets. Returns (leaf ids, values), or
     ``None`` when the tree has several outputs or feeds several actions.
     """
-    N, m = base.shape
-    if amapw.shape[0] != 1 or m < 2:
+    steps = point_steps(base, amapw, trank, mode)
+    if steps is None:
         return None
-    nz = np.flatnonzero(amapw[0])
-    if nz.size != 1:
-        return None
-    a = int(nz[0])
-    wa = float(amapw[0, a])
-    B = 1 if mode == 1 else m - 1
-    c = np.empty((N, B))
-    t0 = np.empty(N)
-    dlt = np.empty((N, B))
-    if mode == 1:
-        _rank.cost_steps(base, a, wa, trank, c, t0, dlt)
-    else:
-        _rank.rank_steps(base, a, wa, trank, c, t0, dlt)
+    c, _, dlt = steps
+    N = c.shape[0]
     order = np.argsort(leaf, kind="stable")
     ls = leaf[order]
     first = np.flatnonzero(np.concatenate(([True], ls[1:] != ls[:-1])))
