@@ -30,7 +30,7 @@ __all__ = ["QBSPForest", "NotFittedError"]
 _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
 _RANKING_LOSSES = ("rank", "top1", "regret")
-_LEAF_VALUES = ("tilted", "posterior")
+_LEAF_VALUES = ("posterior", "tilted")
 _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 # Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves (max_leaves is also a hard
 # cap and the stage quotas share it out): the posterior proposal fills the leaves the data support.

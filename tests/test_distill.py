@@ -51,6 +51,46 @@ def test_teacher_mode_the_teacher_plays_and_every_state_is_labelled():
     assert f.n_batches_ == 3
 
 
+class _ActionLog(gym.Wrapper):
+    """Remembers every (observation, action) the env was stepped with."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.log = []
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self._obs = obs
+        return obs, info
+
+    def step(self, action):
+        self.log.append((np.array(self._obs), int(action)))
+        obs, r, term, trunc, info = self.env.step(action)
+        self._obs = obs
+        return obs, r, term, trunc, info
+
+
+def _off_greedy(env):
+    obs = np.stack([o for o, _ in env.log])
+    acts = np.array([a for _, a in env.log])
+    return float(np.mean(acts != _pd(obs).argmax(1)))
+
+
+def test_teacher_mode_is_the_greedy_teacher_and_epsilon_explores():
+    """By default the teacher plays greedily (the paper); ``epsilon=0.2`` replaces a fifth of the actions by
+    uniform ones (a tenth differ from the teacher's with two actions), in both modes' teacher steps."""
+    kw = dict(n_transitions=2000, batch_size=1000, seed=0, progress=False, eval_every=None)
+    env = _ActionLog(gym.make("CartPole-v1"))
+    distill(CountingTeacher(), env, QBSPForest(2, seed=0, **TINY), mode="teacher", **kw)
+    assert _off_greedy(env) == 0.0
+    env = _ActionLog(gym.make("CartPole-v1"))
+    distill(CountingTeacher(), env, QBSPForest(2, seed=0, **TINY), mode="teacher", epsilon=0.2, **kw)
+    assert 0.07 < _off_greedy(env) < 0.13  # 0.1 expected; binomial s.d. over 2,000 steps 0.007
+    env = _ActionLog(gym.make("CartPole-v1"))
+    distill(CountingTeacher(), env, QBSPForest(2, seed=0, **TINY), mode="dagger", beta=0.0, epsilon=0.2, **kw)
+    assert 0.07 < _off_greedy(env) < 0.13
+
+
 def test_dagger_beta_one_hands_over_after_the_first_batch():
     t = CountingTeacher()
     f = distill(t, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=1500, batch_size=500,
