@@ -54,8 +54,8 @@ def parse_args(argv=None):
                    help="smoke run: 5,000 transitions, 2,000 held-out states, 20 episodes")
     p.add_argument("--out", default="distill_quality.json", help="JSON results file")
     p.add_argument("--no-progress", action="store_true")
-    for flag, typ in (("--target", str), ("--ranking-weight", float), ("--ranking-loss", str), ("--max-leaves", int), ("--window", int),
-                      ("--n-particles", int), ("--n-stages", int), ("--trees-per-action", int),
+    for flag, typ in (("--target", str), ("--ranking-weight", float), ("--ranking-loss", str),
+                      ("--max-leaves", int), ("--window", int), ("--n-particles", int), ("--n-stages", int), ("--trees-per-action", int),
                       ("--min-leaf-samples", int), ("--budget", float)):
         p.add_argument(flag, type=typ, default=None, help="forest setting (default: the library's)")
     args = p.parse_args(argv)
@@ -65,8 +65,8 @@ def parse_args(argv=None):
 
 
 def forest_kwargs(args) -> dict:
-    names = ("target", "ranking_weight", "ranking_loss", "max_leaves", "window", "n_particles", "n_stages", "trees_per_action",
-             "min_leaf_samples", "budget")
+    names = ("target", "ranking_weight", "ranking_loss", "max_leaves", "window", "n_particles", "n_stages",
+             "trees_per_action", "min_leaf_samples", "budget")
     return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
 
 

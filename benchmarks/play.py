@@ -26,8 +26,8 @@ FIRST_SET = 10_000
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("Examples::")[1])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("Examples::")[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="CartPole-v1", help="a bundled zoo environment")
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
     p.add_argument("--forest", type=json.loads, default={}, help="forest_params (JSON object)")
@@ -74,7 +74,8 @@ def main(argv=None) -> dict:
               f"{r['final_seeds'][0]:.1f} ± {r['final_seeds'][1]:.1f} (final seeds), leaves/action "
               f"{max(r['leaves_per_action']):g}, distill {r['distill_s']:.0f} s", flush=True)
     firsts = np.array([r["first_set"][0] for r in rows])
-    summary = {"mean_first_set": float(firsts.mean()), "mean_final_seeds": float(np.mean([r["final_seeds"][0] for r in rows]))}
+    finals = np.array([r["final_seeds"][0] for r in rows])
+    summary = {"mean_first_set": float(firsts.mean()), "mean_final_seeds": float(finals.mean())}
     line = f"mean over {len(rows)} seeds: {summary['mean_first_set']:.1f} / {summary['mean_final_seeds']:.1f}"
     if args.floor is not None:
         summary["n_at_floor"] = int(np.sum(firsts >= args.floor))

@@ -168,8 +168,8 @@ class QBSPForest:
         The value of each leaf of a ranked tree (every action tree when ``ranking_weight > 0`` and the
         posterior proposal is used): ``"posterior"`` the Normal posterior mean of its targets, ``"tilted"``
         the MAP of the same tilted posterior the cuts are drawn from, given the cuts and the other trees: the
-        posterior mean moved as far as the ranking loss of the leaf's states pays for (a few posterior
-        standard deviations at most; docs/algorithm.md §3.7). ``"tilted"`` orders the window's actions
+        posterior mean moved as far as the ranking loss of the leaf's states pays for (k posterior standard
+        deviations cost k² / 2 against κ times the loss saved; docs/algorithm.md §3.7). ``"tilted"`` orders the window's actions
         better; in play it measured no better than the posterior means (LunarLander-v3, 10 seeds).
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
@@ -210,9 +210,8 @@ class QBSPForest:
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
-                 ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", window=30_000, min_leaf_samples=6,
-                 min_child_samples=1, n_sweeps=1,
-                 feature_bounds=None, seed=None, n_jobs=-1):
+                 ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", window=30_000,
+                 min_leaf_samples=6, min_child_samples=1, n_sweeps=1, feature_bounds=None, seed=None, n_jobs=-1):
         self.n_actions = n_actions
         self.target = target
         self.trees_per_action = trees_per_action
@@ -246,8 +245,7 @@ class QBSPForest:
             "n_candidates": self.n_candidates, "n_particles": self.n_particles,
             "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
             "ranking_temperature": self.ranking_temperature, "ranking_loss": self.ranking_loss,
-            "leaf_values": self.leaf_values,
-            "window": self.window,
+            "leaf_values": self.leaf_values, "window": self.window,
             "min_leaf_samples": self.min_leaf_samples, "min_child_samples": self.min_child_samples,
             "n_sweeps": self.n_sweeps, "feature_bounds": fb,
             "seed": self.seed, "n_jobs": self.n_jobs,

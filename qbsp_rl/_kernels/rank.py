@@ -213,22 +213,13 @@ def tilted_leaf_values(order, starts, c, dlt, mu, sd, kappa, out):
                 hi = cs[o[j]]
             else:
                 hi = np.inf
-            if hi > lo:
-                if lo == -np.inf or hi == np.inf:
-                    mg = 0.25 * s_
-                else:
-                    mg = 0.25 * (hi - lo)
-                v = m_
-                if v < lo + mg:
-                    v = lo + mg
-                if v > hi - mg:
-                    v = hi - mg
-                if lo + mg > hi - mg:
-                    v = 0.5 * (lo + hi)
-                J = (v - m_) * (v - m_) * inv + kappa * R
-                if J < best_j:
-                    best_j = J
-                    best_v = v
+            # (merged clusters leave hi > lo + rounding, so every interval holds its margins)
+            mg = 0.25 * s_ if (lo == -np.inf or hi == np.inf) else 0.25 * (hi - lo)
+            v = min(max(m_, lo + mg), hi - mg)
+            J = (v - m_) * (v - m_) * inv + kappa * R
+            if J < best_j:
+                best_j = J
+                best_v = v
             if j >= nb:
                 break
             # the step at hi: every breakpoint equal to it up to rounding
