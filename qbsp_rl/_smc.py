@@ -18,8 +18,8 @@ from ._kernels import grow as _gk
 from ._kernels import posterior as _pk
 from ._kernels import layout as _lay
 from ._kernels import reference as _rk
-from ._kernels import rank as _rank
 from ._kernels import rng as _rng
+from ._ranking import rank_breakpoints
 
 # Leaves born together (a split's two children, a truncated reference's leaves) are prepared side by side
 # in the pool when they hold at least this many points between them (below, a handover costs more than it
@@ -31,79 +31,6 @@ _STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsp
 _STORED_FILL = {"left": -1, "right": -1, "parent": -1, "pair": -1, "tsplit": np.inf}
 _STORED_DTYPES = {"left": np.int32, "right": np.int32, "parent": np.int32, "pair": np.int32, "hlen": np.int32,
                   "tst": np.int64}
-
-
-def point_steps(base, amapw, trank, mode=0):
-    """Every point's ranking term as a step function of the output v of a tree with one output feeding one
-    action a with a positive weight (Q̂_a = base_a + w v): (c, t0, dlt), c and dlt (N, B) the breakpoints and
-    the increments at them, t0 (N,) the term below them; B = m - 1 under mode 0, 1 under mode 1
-    (:func:`rank_breakpoints`). ``None`` for any other tree (no tilt)."""
-    N, m = base.shape
-    if amapw.shape[0] != 1 or m < 2:
-        return None
-    nz = np.flatnonzero(amapw[0])
-    if nz.size != 1 or not amapw[0, nz[0]] > 0:
-        return None
-    a = int(nz[0])
-    wa = float(amapw[0, a])
-    B = 1 if mode == 1 else m - 1
-    c = np.empty((N, B))
-    t0 = np.empty(N)
-    dlt = np.empty((N, B))
-    if mode == 1:
-        _rank.cost_steps(base, a, wa, trank, c, t0, dlt)
-    else:
-        _rank.rank_steps(base, a, wa, trank, c, t0, dlt)
-    return c, t0, dlt
-
-
-def rank_breakpoints(base, amapw, trank, mode=0):
-    """Each point's ranking loss as a step function of the tree's output v, for a tree with one output
-    that feeds one action a (Q̂_a = base_a + w v, the other actions fixed): the value t0 below every
-    breakpoint, and the breakpoints with the increments at them, positioned in one sorted array of all
-    breakpoints (docs/algorithm.md §3.6). Mode 0 (rank loss Σ_a (trank_a - rank(Q̂)_a)²): m - 1 breakpoints
-    c_b = (base_b - base_a) / w. Mode 1 (``trank`` is a cost per action, the loss the argmax's cost): one
-    breakpoint, where action a overtakes the best other action. ``None`` when the tree has several outputs
-    or feeds several actions (no tilt).
-    """
-    steps = point_steps(base, amapw, trank, mode)
-    if steps is None:
-        return None
-    c, t0, dlt = steps
-    N, B = c.shape
-    flat = c.reshape(-1)
-    order = np.argsort(flat, kind="stable")
-    pos = np.empty(N * B, np.int64)
-    pos[order] = np.arange(N * B)
-    return t0, np.ascontiguousarray(pos.reshape(N, B)), np.ascontiguousarray(flat[order]), dlt
-
-
-def tilted_leaf_values(leaf, Y, tau2, sigma2, base, amapw, trank, mode, kappa):
-    """The MAP leaf values of the tilted posterior p(T | y) exp(-κ R(T)) given the tree's cuts and the other
-    trees (docs/algorithm.md §3.7): for each leaf, argmin_v (v - μ)² / (2 s²) + κ R_leaf(v), with μ, s² its
-    Normal posterior mean and variance in shifted units (prior N(0, τ²), noise σ²) and R_leaf its points'
-    ranking loss as a step function of v (:func:`rank_breakpoints`' steps, without the global sort).
-
-    ``leaf`` (N,) the leaf of every window point, Y (N, 1) the shifted targets. Returns (leaf ids, values), or
-    ``None`` when the tree has several outputs or feeds several actions.
-    """
-    steps = point_steps(base, amapw, trank, mode)
-    if steps is None:
-        return None
-    c, _, dlt = steps
-    N = c.shape[0]
-    order = np.argsort(leaf, kind="stable")
-    ls = leaf[order]
-    first = np.flatnonzero(np.concatenate(([True], ls[1:] != ls[:-1])))
-    starts = np.append(first, N).astype(np.int64)
-    n = np.diff(starts).astype(np.float64)
-    S = np.add.reduceat(Y[order, 0], first)
-    prec = 1.0 / float(tau2[0]) + n / float(sigma2[0])
-    mu = (S / float(sigma2[0])) / prec
-    sd = np.sqrt(1.0 / prec)
-    out = np.empty(first.size)
-    _rank.tilted_leaf_values(order.astype(np.int64), starts, c, dlt, mu, sd, float(kappa), out)
-    return ls[first], out
 
 
 class TreeData:

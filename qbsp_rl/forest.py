@@ -17,7 +17,7 @@ from numbers import Integral
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import _persist, _smc
+from . import _persist, _ranking, _smc
 from ._persist import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (re-exported)
 from ._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
 from .buffer import TransitionBuffer
@@ -29,7 +29,6 @@ __all__ = ["QBSPForest", "NotFittedError"]
 
 _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
-_RANKING_LOSSES = ("rank", "top1", "regret")
 _LEAF_VALUES = ("posterior", "tilted")
 _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 # Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves (max_leaves is also a hard
@@ -51,32 +50,6 @@ _LEAF_TILT_PASSES = 2    # coordinate passes over the ranked trees' leaf values 
 _BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
 _SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
-
-
-def ranking_table(DQ: np.ndarray, loss: str) -> tuple[np.ndarray, int]:
-    """The per-state, per-action table the ranking term reads, and its kernel mode (docs/algorithm.md §3.6).
-
-    ``"rank"`` (mode 0): the teacher's action ranks (average ranks on ties, 1 = best); a state's loss is
-    Σ_a (rank_teacher - rank_forest)². ``"top1"`` and ``"regret"`` (mode 1): the cost of each action as the
-    forest's argmax, scaled by m so that κ = η / m and the selection's η N ρ / m keep their meaning (with two
-    actions every loss is 2 per state whose argmax is wrong). ``"top1"``: m · [a is not a teacher argmax].
-    ``"regret"``: m · (max_b Q_b - Q_a) / s, with s chosen so that a uniformly random action has the same mean
-    cost over the window as under ``"top1"`` ((m - 1) / m before the factor m): states where the teacher's
-    Q-values are far apart count more, as in VIPER's weighting and AggreVaTe's cost-sensitive loss.
-    """
-    DQ = np.asarray(DQ, np.float64)
-    m = DQ.shape[1]
-    if loss == "rank":
-        gt = (DQ[:, None, :] > DQ[:, :, None]).sum(axis=2)
-        eq = (DQ[:, None, :] == DQ[:, :, None]).sum(axis=2) - 1
-        return np.ascontiguousarray(1.0 + gt + 0.5 * eq, dtype=np.float64), 0
-    regret = DQ.max(axis=1, keepdims=True) - DQ
-    if loss == "top1":
-        return np.ascontiguousarray(m * (regret > 0), dtype=np.float64), 1
-    scale = regret.mean() * m / max(m - 1, 1)
-    if not scale > 0:
-        return np.zeros_like(DQ), 1
-    return np.ascontiguousarray(m * regret / scale), 1
 
 
 class NotFittedError(ValueError, AttributeError):
@@ -160,7 +133,7 @@ class QBSPForest:
     ranking_temperature : float > 0, default 1.0
         η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight.
     ranking_loss : {"rank", "top1", "regret"}, default "rank"
-        What the ranking term counts per state (:func:`ranking_table`): ``"rank"`` the squared differences
+        What the ranking term counts per state (:func:`qbsp_rl._ranking.ranking_table`): ``"rank"`` the squared differences
         between the teacher's and the forest's action ranks (paper §3.3's rank loss), ``"top1"`` whether the
         forest's argmax is a teacher argmax, ``"regret"`` the teacher's Q-value lost by the forest's argmax
         (normalised over the window). All three coincide for two actions up to ties and the regret weights.
@@ -258,7 +231,7 @@ class QBSPForest:
         check_int(self.n_actions, "n_actions", owner, low=1)
         check_option(self.target, "target", owner, _TARGETS)
         check_option(self.proposal, "proposal", owner, _PROPOSALS)
-        check_option(self.ranking_loss, "ranking_loss", owner, _RANKING_LOSSES)
+        check_option(self.ranking_loss, "ranking_loss", owner, _ranking.LOSSES)
         check_option(self.leaf_values, "leaf_values", owner, _LEAF_VALUES)
         for name in ("trees_per_action", "n_candidates", "n_stages", "window", "min_leaf_samples",
                      "min_child_samples", "n_sweeps"):
@@ -577,7 +550,7 @@ class QBSPForest:
         todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
         n_inserted = int(sum(pool.map(extend, todo) if pool is not None else map(extend, todo)))
 
-        trank, rank_mode = ranking_table(DQ, self.ranking_loss)
+        trank, rank_mode = _ranking.ranking_table(DQ, self.ranking_loss)
         ols = self._ols_design(DX)
         max_leaves = int(max_leaves)
         n_particles = self._resolve_particles()
@@ -649,27 +622,9 @@ class QBSPForest:
                 slots[t].tree, contrib[t], slots[t].sigma2 = tree, c, sigma2
             total = np.sum(contrib, axis=0)
         if tilt_info:
-            total = self._tilt_leaf_values(slots, contrib, total, tilt_info, DX, pairs, trank, rank_mode)
+            total = _ranking.tilt_leaf_values(slots, contrib, total, tilt_info, DX, pairs, trank, rank_mode,
+                                              _LEAF_TILT_PASSES)
         return {"budget": budget, "n_inserted": n_inserted, "background": done}
-
-    def _tilt_leaf_values(self, slots, contrib, total, info, DX, pairs, trank, rank_mode):
-        """With every tree's cuts fixed, move the ranked trees' leaf values to the MAP of the tilted posterior,
-        coordinate by coordinate (each tree against the others' current values), ``_LEAF_TILT_PASSES`` times."""
-        leaves = {t: slots[t].tree.leaves_of(DX, pairs) for t in info}
-        for _ in range(_LEAF_TILT_PASSES):
-            for t in sorted(info):
-                s = slots[t]
-                m0, tau2, sigma2, Y, kappa = info[t]
-                base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
-                res = _smc.tilted_leaf_values(leaves[t], Y, tau2, sigma2, base,
-                                              np.ascontiguousarray(s.weight * s.amap), trank, rank_mode, kappa)
-                if res is None:
-                    continue
-                ids, v = res
-                s.tree.mu[ids, 0] = m0[0] + v
-                contrib[t] = s.weight * (s.tree.mu[leaves[t]] @ s.amap)
-                total = np.sum(contrib, axis=0)
-        return total
 
     @staticmethod
     def _ols_design(X):

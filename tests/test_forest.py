@@ -429,7 +429,7 @@ def test_top1_and_rank_losses_grow_the_same_two_action_forest():
 
 
 def _window_rank_loss(f, X, Q):
-    from qbsp_rl.forest import ranking_table
+    from qbsp_rl._ranking import ranking_table
 
     ranks, _ = ranking_table(Q, "rank")
     return float(((ranks - ranking_table(f.predict(X), "rank")[0]) ** 2).sum())

@@ -6,7 +6,8 @@ import pytest
 from scipy import stats
 
 from qbsp_rl import _smc
-from qbsp_rl.forest import ranking_table
+from qbsp_rl import _ranking
+from qbsp_rl._ranking import ranking_table
 from qbsp_rl._kernels import grow as gk
 from qbsp_rl._kernels import posterior as pk
 from qbsp_rl._kernels import rank as rk
@@ -307,7 +308,7 @@ def test_rank_breakpoints_reproduce_every_point_rank_term(m):
     for action in range(m):
         amapw = np.zeros((1, m))
         amapw[0, action] = 1.0
-        t0, pos, val, dlt = _smc.rank_breakpoints(base, amapw, trank)
+        t0, pos, val, dlt = _ranking.rank_breakpoints(base, amapw, trank)
         assert np.all(np.diff(val) >= 0) and sorted(pos.ravel().tolist()) == list(range(N * (m - 1)))
         for v in rng.normal(scale=2.0, size=25):
             for i in range(N):
@@ -332,7 +333,7 @@ def test_cost_breakpoints_reproduce_every_argmax_cost(m, loss):
     for action in range(m):
         amapw = np.zeros((1, m))
         amapw[0, action] = 1.0
-        t0, pos, val, dlt = _smc.rank_breakpoints(base, amapw, cost, mode=1)
+        t0, pos, val, dlt = _ranking.rank_breakpoints(base, amapw, cost, mode=1)
         assert pos.shape == (N, 1) and np.all(np.diff(val) >= 0)
         for v in rng.normal(scale=2.0, size=25):
             for i in range(N):
@@ -382,7 +383,8 @@ def test_tilted_leaf_values_minimise_the_tilted_objective(m, loss):
     leaf = rng.integers(0, 5, size=N)
     Y = (Q[:, 1] - base[:, 1] + rng.normal(scale=0.5, size=N))[:, None]
     tau2, sigma2, kappa = np.array([4.0]), np.array([0.5]), 2.0
-    ids, vals = _smc.tilted_leaf_values(leaf, Y, tau2, sigma2, base, amapw, table, mode, kappa)
+    groups = _ranking.LeafGroups(leaf, Y, tau2, sigma2)
+    ids, vals = groups.ids, _ranking.tilted_leaf_values(groups, base, amapw, table, mode, kappa)
     assert sorted(ids.tolist()) == sorted(set(leaf.tolist()))
     for lid, v in zip(ids, vals):
         idx = np.flatnonzero(leaf == lid)
@@ -419,8 +421,8 @@ def test_tilted_leaf_values_minimise_the_tilted_objective(m, loss):
 def test_rank_breakpoints_are_off_for_trees_feeding_several_actions():
     base = np.zeros((4, 3))
     trank = np.ones((4, 3))
-    assert _smc.rank_breakpoints(base, np.ones((1, 3)), trank) is None
-    assert _smc.rank_breakpoints(base, np.eye(3), trank) is None
+    assert _ranking.rank_breakpoints(base, np.ones((1, 3)), trank) is None
+    assert _ranking.rank_breakpoints(base, np.eye(3), trank) is None
 
 
 def _tilted_problem(m, N, seed):

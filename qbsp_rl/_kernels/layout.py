@@ -8,7 +8,7 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     X (N, d) scaled states; Y (N, mo) targets shifted by the tree's prior mean; pairs (P, 2);
     tau2, sigma2 (mo,) prior and noise variances; base (N, m) the other trees' contribution to Q̂ plus
     this tree's prior mean mapped to actions; amapw (mo, m) the weighted map from this tree's outputs to
-    actions; trank (N, m) what the ranking loss reads (:func:`qbsp_rl.forest.ranking_table`): the
+    actions; trank (N, m) what the ranking loss reads (:func:`qbsp_rl._ranking.ranking_table`): the
     teacher's action ranks (rk_mode 0) or each action's cost as the forest's argmax (rk_mode 1); lgn, qcoef
     (N + 1, mo) the per-count constants of the leaf marginal likelihood
     (:func:`qbsp_rl._kernels.grow.count_tables`);
