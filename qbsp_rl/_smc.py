@@ -46,7 +46,8 @@ class TreeData:
         base = np.ascontiguousarray(base, np.float64)
         amapw = np.ascontiguousarray(amapw, np.float64)
         trank = np.ascontiguousarray(trank, np.float64)
-        tilt = rank_breakpoints(base, amapw, trank, rank_mode) if (use_rank and rank_tilt > 0 and n_candidates > 0) else None
+        tilted = use_rank and rank_tilt > 0 and n_candidates > 0
+        tilt = rank_breakpoints(base, amapw, trank, rank_mode) if tilted else None
         if tilt is None:
             kappa, t0, pos, val, dlt = 0.0, np.zeros(N), np.zeros((N, 0), np.int64), np.zeros(0), np.zeros((N, 0))
         else:
