@@ -36,6 +36,9 @@ _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 _PRIOR_LEAF_FRACTION = 1.0
 _CALIBRATION_REPLICATES = 10
 _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algorithm.md §7.1)
+# n_candidates="auto": 4 angles per pair, and at least this many candidates per leaf (docs/algorithm.md §7.1)
+_AUTO_CANDIDATES_PER_PAIR = 4
+_AUTO_MIN_CANDIDATES = 16
 _CALIBRATION_FRESH = 2   # prior trees grown per batch once a calibration exists (the rest are the last batches')
 # SMC selection by the realised gain in log marginal likelihood (docs/algorithm.md §3.5: the
 # normaliser weights picked clones that left their largest leaf whole on 2 of 8 CartPole fits)
@@ -116,8 +119,11 @@ class QBSPForest:
         exact interval posterior and decides split / no split per leaf with the likelihood (largest gain
         first); each stage's winner is selected by its realised likelihood gain (docs/algorithm.md §3). Measured: Q-RMSE 0.76 x CART's at
         equal leaves on the CartPole-v1 stream (window 30,000) against 1.4-2.3 x for the prior.
-    n_candidates : int, default 4
-        K: candidate angles per dimension pair for each leaf (``proposal="posterior"``); M = K P in all.
+    n_candidates : int or "auto", default "auto"
+        K: candidate angles per dimension pair for each leaf (``proposal="posterior"``); M = K P in all,
+        for P = d (d - 1) / 2 pairs. ``"auto"`` is ``max(4, ceil(16 / P))`` (:attr:`n_candidates_`): 4 from
+        d = 4 up (24 candidates on CartPole-v1, 112 on LunarLander-v3), 16 on MountainCar-v0's single pair,
+        where 4 angles per leaf regressed 1.05x CART's RMSE and 16 measured 0.97x (docs/algorithm.md §7.1).
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
@@ -182,7 +188,7 @@ class QBSPForest:
     """
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
-                 proposal="posterior", n_candidates=4, n_particles="auto", n_stages=8, ranking_weight=0.9,
+                 proposal="posterior", n_candidates="auto", n_particles="auto", n_stages=8, ranking_weight=0.9,
                  ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", window=30_000,
                  min_leaf_samples=6, min_child_samples=1, n_sweeps=1, feature_bounds=None, seed=None, n_jobs=-1):
         self.n_actions = n_actions
@@ -233,15 +239,16 @@ class QBSPForest:
         check_option(self.proposal, "proposal", owner, _PROPOSALS)
         check_option(self.ranking_loss, "ranking_loss", owner, _ranking.LOSSES)
         check_option(self.leaf_values, "leaf_values", owner, _LEAF_VALUES)
-        for name in ("trees_per_action", "n_candidates", "n_stages", "window", "min_leaf_samples",
-                     "min_child_samples", "n_sweeps"):
+        for name in ("trees_per_action", "n_stages", "window", "min_leaf_samples", "min_child_samples",
+                     "n_sweeps"):
             check_int(getattr(self, name), name, owner, low=1)
-        if isinstance(self.n_particles, str):
-            if self.n_particles != "auto":
-                raise ParameterValueError(param_message("n_particles", owner, "an int >= 1 or 'auto'",
-                                                        self.n_particles))
-        else:
-            check_int(self.n_particles, "n_particles", owner, low=1)
+        for name in ("n_candidates", "n_particles"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                if value != "auto":
+                    raise ParameterValueError(param_message(name, owner, "an int >= 1 or 'auto'", value))
+            else:
+                check_int(value, name, owner, low=1)
         if self.max_leaves is None and self.budget is None:
             raise ParameterValueError(param_message("max_leaves", owner, "an int >= 1 when 'budget' is None",
                                                     self.max_leaves))
@@ -267,6 +274,19 @@ class QBSPForest:
         if isinstance(self.n_particles, str):  # "auto" (validated)
             return _AUTO_PARTICLES[self.proposal]
         return int(self.n_particles)
+
+    def _resolve_candidates(self, n_features) -> int:
+        if isinstance(self.n_candidates, str):  # "auto" (validated)
+            n_pairs = max(1, int(n_features) * (int(n_features) - 1) // 2)
+            return max(_AUTO_CANDIDATES_PER_PAIR, -(-_AUTO_MIN_CANDIDATES // n_pairs))
+        return int(self.n_candidates)
+
+    @property
+    def n_candidates_(self) -> int:
+        """Candidate angles per dimension pair in use: ``n_candidates``, or what ``"auto"`` resolved to for
+        this forest's features (16 for two features, 6 for three, 4 from four up)."""
+        self._check_fitted()
+        return self._resolve_candidates(self.n_features_in_)
 
     def _resolve_max_leaves(self, n_features):
         if isinstance(self.max_leaves, str):  # "auto" (validated)
@@ -555,7 +575,7 @@ class QBSPForest:
         ols = self._ols_design(DX)
         max_leaves = int(max_leaves)
         n_particles = self._resolve_particles()
-        n_cand = int(self.n_candidates) if self.proposal == "posterior" else 0
+        n_cand = self._resolve_candidates(DX.shape[1]) if self.proposal == "posterior" else 0
 
         def fit(t, sweep, total, inner=None):
             """Ordered SMC for slot t against the other trees' contributions in ``total`` (``inner``: a pool for

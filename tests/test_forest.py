@@ -155,6 +155,33 @@ def test_auto_particles_follow_the_proposal():
     assert QBSPForest(2).get_params()["n_particles"] == "auto"
 
 
+def test_auto_candidates_give_every_leaf_at_least_16(tmp_path):
+    """n_candidates="auto" (the default) is max(4, ceil(16 / P)) angles per pair for P = d (d - 1) / 2 pairs:
+    16 for two features, 6 for three, 4 from four up; the fit uses exactly that, and "auto" is what is saved."""
+    resolved = {}
+    for d in (2, 3, 4, 8):
+        X, Q = toy(300, d=d)
+        resolved[d] = QBSPForest(2, seed=0, **SMALL).partial_fit(X, Q).n_candidates_
+    assert resolved == {2: 16, 3: 6, 4: 4, 8: 4}
+    X, Q = toy(400, d=2)
+    auto = QBSPForest(2, seed=3, **SMALL).partial_fit(X, Q)
+    same = QBSPForest(2, seed=3, n_candidates=16, **SMALL).partial_fit(X, Q)
+    four = QBSPForest(2, seed=3, n_candidates=4, **SMALL).partial_fit(X, Q)
+    assert np.array_equal(auto.predict(X), same.predict(X))
+    assert not np.array_equal(auto.predict(X), four.predict(X))
+    assert four.n_candidates_ == 4 and QBSPForest(2, n_candidates=7).get_params()["n_candidates"] == 7
+    auto.save(tmp_path / "auto.qbsp")
+    again = QBSPForest.load(tmp_path / "auto.qbsp")
+    assert again.n_candidates == "auto" and again.n_candidates_ == 16
+    assert np.array_equal(again.predict(X), auto.predict(X))
+    with pytest.raises(ValueError, match=r"The 'n_candidates' parameter of QBSPForest must be an int >= 1 or 'auto'. Got 'many'"):
+        QBSPForest(2, n_candidates="many").partial_fit(X, Q)
+    with pytest.raises(ValueError, match=r"The 'n_candidates' parameter of QBSPForest must be an int >= 1. Got 0"):
+        QBSPForest(2, n_candidates=0).partial_fit(X, Q)
+    with pytest.raises(NotFittedError):
+        QBSPForest(2).n_candidates_
+
+
 def test_env_info_is_saved_checked_and_reloaded(tmp_path):
     from qbsp_rl.env_info import EnvInfo
 

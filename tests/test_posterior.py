@@ -530,7 +530,9 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
             old = fm._RANK_TILT
             fm._RANK_TILT = tilt
             try:
-                f = QBSPForest(2, max_leaves=8, n_particles=2, n_stages=4, window=3000, seed=seed)
+                # four angles per leaf, as measured below: with the 16 of n_candidates="auto" for two
+                # features the untilted trees find the sign change too (mean 0.972, tilted 0.991)
+                f = QBSPForest(2, max_leaves=8, n_particles=2, n_stages=4, window=3000, seed=seed, n_candidates=4)
                 for i in range(0, 3000, 500):
                     f.partial_fit(X[i:i + 500], Q[i:i + 500])
             finally:
