@@ -9,15 +9,13 @@ ranking loss over all actions' predictions: the action trees one after another i
 """
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from numbers import Integral
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import _flatten, _persist, _ranking, _smc
+from . import _fitting, _flatten, _persist, _ranking, _smc
 from ._persist import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (re-exported)
 from ._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
 from .buffer import TransitionBuffer
@@ -31,40 +29,12 @@ _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
 _LEAF_VALUES = ("posterior", "tilted")
 _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
-# Prior mean leaf count aimed at by leaf control, as a fraction of max_leaves (max_leaves is also a hard
-# cap and the stage quotas share it out): the posterior proposal fills the leaves the data support.
-_PRIOR_LEAF_FRACTION = 1.0
-_CALIBRATION_REPLICATES = 10
 _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algorithm.md §7.1)
 # n_candidates="auto": 4 angles per pair, and at least this many candidates per leaf (docs/algorithm.md §7.1)
 _AUTO_CANDIDATES_PER_PAIR = 4
 _AUTO_MIN_CANDIDATES = 16
-_CALIBRATION_FRESH = 2   # prior trees grown per batch once a calibration exists (the rest are the last batches')
-# SMC selection by the realised gain in log marginal likelihood (docs/algorithm.md §3.5: the
-# normaliser weights picked clones that left their largest leaf whole on 2 of 8 CartPole fits)
-_WEIGHTING = "realised"
-# share of a ranked tree's particles given prior cuts (docs/algorithm.md §7.1: 0.5 raised CartPole agreement
-# on teacher states from 0.55 to 0.70 at an RMSE of 0.90x CART instead of 0.72x); not the default
-_PRIOR_SHARE = 0.0
-# weight of the rank loss in the posterior proposal's interval scores, in units of the selection's
-# η / m (docs/algorithm.md §3.6); 0 = likelihood-only cuts
-_RANK_TILT = 1.0
-_LEAF_TILT_PASSES = 2    # coordinate passes over the ranked trees' leaf values (docs/algorithm.md §3.7)
-_BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
-_SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
-_SIGMA_B0_FACTOR = 0.29219  # b0 = σ̂² · gammaincinv(1.5, 0.1): P(σ² <= σ̂²) = 0.9
-
-
 class NotFittedError(ValueError, AttributeError):
     """Raised when a forest is used before its first ``partial_fit``."""
-
-
-def _usable_cores() -> int:
-    """Cores this process may run on (its CPU affinity where the OS reports it)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
 
 
 def _is_int(v):
@@ -411,18 +381,6 @@ class QBSPForest:
                     slots.append(slot(self.target, a, amap))
         return slots
 
-    @staticmethod
-    def _targets(kind, action, Q):
-        if kind == "q":
-            return Q[:, [action]]
-        mean = Q.mean(axis=1, keepdims=True)
-        if kind == "value":
-            return mean
-        A = Q - mean
-        if kind == "advantage":
-            return A[:, [action]]
-        return A  # shared
-
     def partial_fit(self, states: ArrayLike, q_values: ArrayLike) -> "QBSPForest":
         """Learn from a batch: extend every tree online, then re-cut the window with Ordered SMC.
 
@@ -492,177 +450,9 @@ class QBSPForest:
         return np.ascontiguousarray((X - self._lo) / self._scale)
 
     def _fit_batch(self, X, Q, slots, window, first, max_leaves_cap):
-        entropy = self._entropy
-        window.add(X, Q)
-        Xn = self._scale_x(X)
-        DX = self._scale_x(window.states)
-        DQ = window.q_values
-        N = DX.shape[0]
-        pairs = self._pairs
+        """One batch on ``slots`` / ``window`` (copies): :func:`qbsp_rl._fitting.fit_batch`."""
+        return _fitting.fit_batch(self, X, Q, slots, window, first, max_leaves_cap)
 
-        # contributions of every tree to Q̂ on the window, from the trees as they were (docs/bsp-process.md §6)
-        contrib = []
-        for s in slots:
-            y = self._targets(s.kind, s.action, DQ)
-            if first:
-                vals = np.broadcast_to(y.mean(axis=0), y.shape)
-            else:
-                vals = s.tree.mu[s.tree.leaves_of(DX, pairs)]
-            contrib.append(s.weight * (vals @ s.amap))
-        total = np.sum(contrib, axis=0)
-
-        max_leaves = max_leaves_cap if max_leaves_cap is not None else 2 * N + 1
-        cap = int(min(max_leaves, 256))
-        n_jobs = _usable_cores() if self.n_jobs == -1 else self.n_jobs
-        pool = ThreadPoolExecutor(n_jobs) if n_jobs > 1 else None
-        # The budget calibration (docs/algorithm.md §3.3): split times of _CALIBRATION_REPLICATES prior trees.
-        # The first batch (or a changed leaf cap) grows them all on the window before the fit; afterwards the
-        # budget comes from the last batches' trees and this batch's _CALIBRATION_FRESH trees grow beside its
-        # fits, for the next batch's calibration (off the critical path: they were 16 % of a CartPole batch).
-        target = None if self.budget is not None else max(1.0, _PRIOR_LEAF_FRACTION * max_leaves_cap)
-        ccap = _smc.calibration_cap(target, cap)
-        cal_ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(1 << 21))
-        previous = None if first else getattr(self, "_calibration", None)
-        lagged = previous is not None and previous.shape == (_CALIBRATION_REPLICATES, max(ccap - 1, 1))
-
-        def grow_times(streams, in_pool):
-            return _smc.prior_split_times(DX, pairs, min_leaf=self.min_leaf_samples, cap=ccap, streams=streams,
-                                          pool=pool if in_pool else None)
-
-        try:
-            if lagged:
-                times = previous
-                fresh = [(lambda ss=ss: grow_times([ss], False)) for ss in cal_ss.spawn(_CALIBRATION_FRESH)]
-            else:
-                times = grow_times(cal_ss.spawn(_CALIBRATION_REPLICATES), True)
-                fresh = []
-            budget, bounds = _smc.schedule_from_times(
-                times, n_stages=int(self.n_stages), target_leaves=target,
-                budget=None if self.budget is None else float(self.budget))
-            state = self._fit_window(Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-                                     background=fresh)
-            fresh_times = state.pop("background")
-            state["calibration"] = np.concatenate(fresh_times + [times])[:_CALIBRATION_REPLICATES] if lagged else times
-            return state
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)  # an interrupted fit does not start queued trees
-
-    def _fit_window(self, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-                    background=()):
-        """Extend every tree with the batch, then re-cut the window: the action trees Gauss-Seidel, the value
-        trees beside them, and the ``background`` callables (results independent of the fits) in the pool
-        while the action trees grow; returns their results under "background"."""
-        from ._kernels.rng import make_state
-
-        entropy = self._entropy
-        pairs = self._pairs
-        N = DX.shape[0]
-        m = self.n_actions
-
-        # online expansion of every stored tree (Alg. 2): the references of this batch's SMC. Trees are
-        # extended independently (own arrays, own random stream), side by side with n_jobs > 1
-        def extend(t):
-            s = slots[t]
-            ss = np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, 1 << 22))
-            order = np.random.default_rng(ss).permutation(Xn.shape[0]).astype(np.int64)
-            return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
-
-        todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
-        n_inserted = int(sum(pool.map(extend, todo) if pool is not None else map(extend, todo)))
-
-        trank, rank_mode = _ranking.ranking_table(DQ, self.ranking_loss)
-        ols = self._ols_design(DX)
-        max_leaves = int(max_leaves)
-        n_particles = self._resolve_particles()
-        n_cand = self._resolve_candidates(DX.shape[1]) if self.proposal == "posterior" else 0
-
-        def fit(t, sweep, total, inner=None):
-            """Ordered SMC for slot t against the other trees' contributions in ``total`` (``inner``: a pool for
-            its reference truncation beside its clones); returns (tree, its contribution, σ²) and changes
-            nothing shared."""
-            s = slots[t]
-            y = self._targets(s.kind, s.action, DQ)
-            y_lo, y_hi = y.min(axis=0), y.max(axis=0)
-            m0 = 0.5 * (y_lo + y_hi)
-            tau = (y_hi - y_lo) / (2.0 * _BART_K)
-            tau2 = np.maximum(tau * tau, 1e-12 * (1.0 + m0 * m0))
-            sig_hat = self._ols_residual_variance(ols, y)
-            sigma2_state = sig_hat.copy() if first and sweep == 0 else s.sigma2
-            sigma2 = np.maximum(sigma2_state, 1e-12 * (1.0 + tau2))
-            use_rank = s.kind != "value" and self.ranking_weight > 0 and m > 1
-            # particles predict y - m0 (shifted units): their m0 goes into the base
-            base = np.ascontiguousarray(total - contrib[t] + s.weight * (m0 @ s.amap))
-            data = _smc.TreeData(
-                X=DX, Y=np.ascontiguousarray(y - m0), pairs=pairs, m0=m0, tau2=tau2, sigma2=sigma2,
-                min_leaf=int(self.min_leaf_samples), max_leaves=max_leaves, use_rank=use_rank,
-                base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
-                n_candidates=n_cand, min_child=int(self.min_child_samples),
-                rank_tilt=_RANK_TILT * float(self.ranking_temperature) / m if use_rank else 0.0,
-                rank_mode=rank_mode)
-            winner = _smc.ordered_smc(
-                data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,
-                n_stages=self.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
-                ranking_weight=float(self.ranking_weight), eta=float(self.ranking_temperature),
-                seed_key=self._seed_key(t, sweep), entropy=entropy, pool=inner)
-            tree = _smc.StoredTree.from_particle(winner, data)
-            fitted = winner.pred + m0
-            # σ² Gibbs step (docs/bsp-process.md §2.4): IG(a0 + N/2, b0 + SSR/2), b0 from this window's σ̂²
-            ssr = np.sum((y - fitted) ** 2, axis=0)
-            g = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=self._seed_key(t, sweep, 1 << 23)))
-            rate = _SIGMA_B0_FACTOR * sig_hat + 0.5 * ssr
-            if self.leaf_values == "tilted" and use_rank and data.win.rk_kappa > 0:
-                tilt_info[t] = (m0, tau2, sigma2, data.win.Y, float(data.win.rk_kappa))
-            return tree, s.weight * (fitted @ s.amap), rate / g.gamma(_SIGMA_SHAPE + 0.5 * N, 1.0, size=rate.shape)
-
-        tilt_info = {}
-
-        for sweep in range(self.n_sweeps):
-            todo = [t for t, s in enumerate(slots) if not (s.kind == "value" and sweep > 0)]
-            # The value trees have no ranking term, so nothing of the other trees enters their fit: they
-            # grow side by side with the action trees when n_jobs > 1. The action trees go Gauss-Seidel in
-            # slot order, each against the latest fits of the other action trees and the value trees' fits
-            # from before the sweep (they add the same number to every action, so the ranks do not see
-            # them), in both paths: the result does not depend on n_jobs (docs/algorithm.md §3.6).
-            free = [t for t in todo if slots[t].kind == "value"]
-            chain = [t for t in todo if slots[t].kind != "value"]
-            snapshot = total
-            jobs = [lambda t=t: fit(t, sweep, snapshot) for t in free]
-            if sweep == 0:
-                jobs += list(background)
-            pending = [pool.submit(j) for j in jobs] if pool is not None else None
-            for t in chain:
-                slots[t].tree, contrib[t], slots[t].sigma2 = fit(t, sweep, total, pool)
-                total = np.sum(contrib, axis=0)
-            # a job no worker has started is done here (the pool may have been busy with the chain's work)
-            results = [_smc.result_or_run(f, j) for f, j in zip(pending, jobs)] if pending is not None else [j() for j in jobs]
-            if sweep == 0:
-                done = results[len(free):]
-                results = results[:len(free)]
-            for t, (tree, c, sigma2) in zip(free, results):
-                slots[t].tree, contrib[t], slots[t].sigma2 = tree, c, sigma2
-            total = np.sum(contrib, axis=0)
-        if tilt_info:
-            total = _ranking.tilt_leaf_values(slots, contrib, total, tilt_info, DX, pairs, trank, rank_mode,
-                                              _LEAF_TILT_PASSES)
-        return {"budget": budget, "n_inserted": n_inserted, "background": done}
-
-    @staticmethod
-    def _ols_design(X):
-        """The window's OLS design [1, x] and a pseudo-inverse of its Gram matrix (shared by all trees)."""
-        A = np.hstack([np.ones((X.shape[0], 1)), X])
-        return A, np.linalg.pinv(A.T @ A)
-
-    @staticmethod
-    def _ols_residual_variance(ols, y):
-        """σ̂²: residual variance of an OLS fit of y on [1, x] (BART / BSP-forest default)."""
-        A, gram_pinv = ols
-        coef = gram_pinv @ (A.T @ y)
-        res = y - A @ coef
-        dof = max(A.shape[0] - A.shape[1], 1)
-        var = np.sum(res * res, axis=0) / dof
-        floor = 1e-6 * np.var(y, axis=0) + 1e-12
-        return np.maximum(var, floor)
 
     # ------------------------------------------------------------------ the frozen view
     def flat(self) -> FlatForest:

@@ -262,7 +262,7 @@ def test_same_seed_same_forest_whatever_n_jobs(n_particles, extra):
 def test_calibration_grows_beside_the_fit_for_the_next_batch(n_jobs):
     """From the second batch on, a batch's budget comes from the calibration the previous batches left,
     and the batch adds its own fresh prior trees (grown on its window) at the head of the next one."""
-    from qbsp_rl import forest as fmod
+    from qbsp_rl import _fitting as fmod
 
     X, Q = toy(900, seed=4)
     f = QBSPForest(2, seed=3, n_jobs=n_jobs, **SMALL)

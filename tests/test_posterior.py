@@ -518,7 +518,7 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
     """A target whose variance sits in a few large values and whose sign (the action) flips elsewhere: the
     likelihood-driven cuts follow the large values, the tilted ones also find the sign change."""
     from qbsp_rl import QBSPForest
-    import qbsp_rl.forest as fm
+    import qbsp_rl._fitting as fitting
 
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, size=(3000, 2))
@@ -527,8 +527,8 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
     agree = {0.0: [], 1.0: []}
     for seed in range(20):
         for tilt in (0.0, 1.0):
-            old = fm._RANK_TILT
-            fm._RANK_TILT = tilt
+            old = fitting._RANK_TILT
+            fitting._RANK_TILT = tilt
             try:
                 # four angles per leaf, as measured below: with the 16 of n_candidates="auto" for two
                 # features the untilted trees find the sign change too (mean 0.972, tilted 0.991)
@@ -536,7 +536,7 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
                 for i in range(0, 3000, 500):
                     f.partial_fit(X[i:i + 500], Q[i:i + 500])
             finally:
-                fm._RANK_TILT = old
+                fitting._RANK_TILT = old
             agree[tilt].append(np.mean(f.act(X) == Q.argmax(1)))
     # measured (every leaf's candidates on their own stream): tilted mean 0.954 over the 20 seeds, untilted
     # 0.780; per seed the tilted forest was as good within 0.02 on 18 of 20 (seed 1: 0.528 against 0.973, an
