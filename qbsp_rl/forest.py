@@ -30,9 +30,10 @@ _PROPOSALS = ("posterior", "prior")
 _LEAF_VALUES = ("posterior", "tilted")
 _STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
 _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algorithm.md §7.1)
-# n_candidates="auto": 4 angles per pair, and at least this many candidates per leaf (docs/algorithm.md §7.1)
-_AUTO_CANDIDATES_PER_PAIR = 4
-_AUTO_MIN_CANDIDATES = 16
+# n_candidates="auto": about this many candidate directions per leaf, shared out over the pairs with at least
+# 4 and at most 16 angles per pair (docs/algorithm.md §7.1, session 11)
+_AUTO_CANDIDATE_BUDGET = 96
+_AUTO_CANDIDATES_PER_PAIR = (4, 16)
 class NotFittedError(ValueError, AttributeError):
     """Raised when a forest is used before its first ``partial_fit``."""
 
@@ -91,9 +92,12 @@ class QBSPForest:
         equal leaves on the CartPole-v1 stream (window 30,000) against 1.4-2.3 x for the prior.
     n_candidates : int or "auto", default "auto"
         K: candidate angles per dimension pair for each leaf (``proposal="posterior"``); M = K P in all,
-        for P = d (d - 1) / 2 pairs. ``"auto"`` is ``max(4, ceil(16 / P))`` (:attr:`n_candidates_`): 4 from
-        d = 4 up (24 candidates on CartPole-v1, 112 on LunarLander-v3), 16 on MountainCar-v0's single pair,
-        where 4 angles per leaf regressed 1.05x CART's RMSE and 16 measured 0.97x (docs/algorithm.md §7.1).
+        for P = d (d - 1) / 2 pairs. ``"auto"`` spends about 96 candidates per leaf: K = floor(96 / P)
+        clipped to [4, 16] (:attr:`n_candidates_`): 16 up to d = 4 (MountainCar-v0 16 candidates per leaf,
+        CartPole-v1 96), 6 on Acrobot-v1 (90), 4 on LunarLander-v3 (112). Measured against the previous 4 per
+        pair: MountainCar-v0 Q-RMSE 0.97x CART's instead of 1.05x, CartPole-v1 0.66x instead of 0.81x and
+        teacher-mode play >= 400 on 9 of 10 seeds instead of 5, at 1.2x the CartPole stream's time
+        (docs/algorithm.md §7.1).
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
@@ -248,13 +252,14 @@ class QBSPForest:
     def _resolve_candidates(self, n_features) -> int:
         if isinstance(self.n_candidates, str):  # "auto" (validated)
             n_pairs = max(1, int(n_features) * (int(n_features) - 1) // 2)
-            return max(_AUTO_CANDIDATES_PER_PAIR, -(-_AUTO_MIN_CANDIDATES // n_pairs))
+            low, high = _AUTO_CANDIDATES_PER_PAIR
+            return min(high, max(low, _AUTO_CANDIDATE_BUDGET // n_pairs))
         return int(self.n_candidates)
 
     @property
     def n_candidates_(self) -> int:
         """Candidate angles per dimension pair in use: ``n_candidates``, or what ``"auto"`` resolved to for
-        this forest's features (16 for two features, 6 for three, 4 from four up)."""
+        this forest's features (16 up to four features, 9 for five, 6 for six, 4 from seven up)."""
         self._check_fitted()
         return self._resolve_candidates(self.n_features_in_)
 

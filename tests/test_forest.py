@@ -155,14 +155,14 @@ def test_auto_particles_follow_the_proposal():
     assert QBSPForest(2).get_params()["n_particles"] == "auto"
 
 
-def test_auto_candidates_give_every_leaf_at_least_16(tmp_path):
-    """n_candidates="auto" (the default) is max(4, ceil(16 / P)) angles per pair for P = d (d - 1) / 2 pairs:
-    16 for two features, 6 for three, 4 from four up; the fit uses exactly that, and "auto" is what is saved."""
+def test_auto_candidates_spend_about_96_per_leaf(tmp_path):
+    """n_candidates="auto" (the default) is floor(96 / P) angles per pair clipped to [4, 16], for
+    P = d (d - 1) / 2 pairs; the fit uses exactly that, and "auto" is what is saved."""
     resolved = {}
-    for d in (2, 3, 4, 8):
+    for d in (2, 3, 4, 5, 6, 7, 8):
         X, Q = toy(300, d=d)
         resolved[d] = QBSPForest(2, seed=0, **SMALL).partial_fit(X, Q).n_candidates_
-    assert resolved == {2: 16, 3: 6, 4: 4, 8: 4}
+    assert resolved == {2: 16, 3: 16, 4: 16, 5: 9, 6: 6, 7: 4, 8: 4}
     X, Q = toy(400, d=2)
     auto = QBSPForest(2, seed=3, **SMALL).partial_fit(X, Q)
     same = QBSPForest(2, seed=3, n_candidates=16, **SMALL).partial_fit(X, Q)
@@ -470,7 +470,7 @@ def test_tilted_leaf_values_keep_the_cuts_and_lower_the_window_rank_loss(m):
     X = rng.uniform(-1, 1, (1500, 3))
     Q = np.stack([np.sin(2 * X[:, 0] + a) + 0.3 * a * X[:, 1] for a in range(m)], 1)
     Q += rng.normal(scale=0.3, size=Q.shape)
-    kw = dict(max_leaves=12, window=1500, seed=2)
+    kw = dict(max_leaves=12, window=1500, seed=2, n_candidates=4)  # the forests the figures below were measured on
     post = QBSPForest(m, leaf_values="posterior", **kw).partial_fit(X, Q)
     tilt = QBSPForest(m, leaf_values="tilted", **kw).partial_fit(X, Q)
     moved = 0
