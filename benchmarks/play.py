@@ -15,30 +15,23 @@ Examples::
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 
 import numpy as np
+
+from benchmarks import _per_seed
 
 FIRST_SET = 10_000
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("Examples::")[1],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="CartPole-v1", help="a bundled zoo environment")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--forest", type=json.loads, default={}, help="forest_params (JSON object)")
+    p = _per_seed.parser(__doc__)
     p.add_argument("--distill", type=json.loads, default={}, help="other distill keyword arguments (JSON object)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--floor", type=float, default=None, help="count the runs whose first-set mean reaches this")
-    p.add_argument("--json", default=None, help="write every row here")
     args = p.parse_args(argv)
-    for name in ("forest", "distill"):
-        if not isinstance(getattr(args, name), dict):
-            p.error(f"--{name} must be a JSON object, got {getattr(args, name)!r}")
+    _per_seed.require_objects(p, args, "forest", "distill")
     return args
 
 
@@ -59,20 +52,11 @@ def run_one(teacher, env_id: str, seed: int, args) -> dict:
 
 
 def main(argv=None) -> dict:
-    import torch
-
-    torch.set_num_threads(1)
-    from qbsp_rl.zoo import resolve_teacher
-
     args = parse_args(argv)
-    teacher = resolve_teacher(None, args.env)
-    rows = []
-    for seed in args.seeds:
-        r = run_one(teacher, args.env, seed, args)
-        rows.append(r)
-        print(f"{args.env} seed {seed}: {r['first_set'][0]:.1f} ± {r['first_set'][1]:.1f} (env seeds {FIRST_SET}+) / "
-              f"{r['final_seeds'][0]:.1f} ± {r['final_seeds'][1]:.1f} (final seeds), leaves/action "
-              f"{max(r['leaves_per_action']):g}, distill {r['distill_s']:.0f} s", flush=True)
+    rows = _per_seed.run_seeds(args, run_one, lambda r: (
+        f"{r['first_set'][0]:.1f} ± {r['first_set'][1]:.1f} (env seeds {FIRST_SET}+) / "
+        f"{r['final_seeds'][0]:.1f} ± {r['final_seeds'][1]:.1f} (final seeds), leaves/action "
+        f"{max(r['leaves_per_action']):g}, distill {r['distill_s']:.0f} s"))
     firsts = np.array([r["first_set"][0] for r in rows])
     finals = np.array([r["final_seeds"][0] for r in rows])
     summary = {"mean_first_set": float(firsts.mean()), "mean_final_seeds": float(finals.mean())}
@@ -80,12 +64,7 @@ def main(argv=None) -> dict:
     if args.floor is not None:
         summary["n_at_floor"] = int(np.sum(firsts >= args.floor))
         line += f"; first set >= {args.floor:g} on {summary['n_at_floor']} of {len(rows)}"
-    print(line)
-    out = {"rows": rows, "summary": summary, "command": " ".join(sys.argv)}
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
-    return out
+    return _per_seed.finish(args, rows, summary, line)
 
 
 if __name__ == "__main__":

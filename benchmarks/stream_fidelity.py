@@ -16,27 +16,20 @@ Examples::
 """
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
 
 import numpy as np
 
+from benchmarks import _per_seed
+
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("Examples::")[1],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="CartPole-v1", help="a bundled zoo environment")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--forest", type=json.loads, default={}, help="QBSPForest parameters (JSON object)")
+    p = _per_seed.parser(__doc__)
     p.add_argument("--train", type=int, default=30_000)
     p.add_argument("--test", type=int, default=10_000)
     p.add_argument("--batch", type=int, default=1_000)
-    p.add_argument("--json", default=None, help="write every row here")
     args = p.parse_args(argv)
-    if not isinstance(args.forest, dict):
-        p.error(f"--forest must be a JSON object, got {args.forest!r}")
+    _per_seed.require_objects(p, args, "forest")
     if min(args.train, args.test, args.batch) < 1:
         p.error(f"--train, --test and --batch must be >= 1, got {args.train}, {args.test}, {args.batch}")
     return args
@@ -66,32 +59,19 @@ def run_one(teacher, env_id: str, seed: int, args) -> dict:
 
 
 def main(argv=None) -> dict:
-    import torch
-
-    torch.set_num_threads(1)
-    from qbsp_rl.zoo import resolve_teacher
-
     args = parse_args(argv)
-    teacher = resolve_teacher(None, args.env)
-    rows = []
-    for seed in args.seeds:
-        r = run_one(teacher, args.env, seed, args)
-        rows.append(r)
-        print(f"{args.env} seed {seed}: RMSE {r['rmse']:.3f} (CART {r['cart_rmse']:.3f}, "
-              f"{r['rmse'] / r['cart_rmse']:.2f}x), agreement {r['agreement']:.3f} (CART {r['cart_agreement']:.3f}), "
-              f"{r['leaves_per_action']} leaves/action, fit {r['fit_s']:.1f} s", flush=True)
+    rows = _per_seed.run_seeds(args, run_one, lambda r: (
+        f"RMSE {r['rmse']:.3f} (CART {r['cart_rmse']:.3f}, {r['rmse'] / r['cart_rmse']:.2f}x), agreement "
+        f"{r['agreement']:.3f} (CART {r['cart_agreement']:.3f}), {r['leaves_per_action']} leaves/action, "
+        f"fit {r['fit_s']:.1f} s"))
     rmse = np.array([r["rmse"] for r in rows])
     cart = np.array([r["cart_rmse"] for r in rows])
     agree = np.array([r["agreement"] for r in rows])
     summary = {"mean_rmse": float(rmse.mean()), "mean_cart_rmse": float(cart.mean()),
                "ratio_of_means": float(rmse.mean() / cart.mean()), "mean_agreement": float(agree.mean())}
-    print(f"mean over {len(rows)} seeds: RMSE {summary['mean_rmse']:.3f} against CART {summary['mean_cart_rmse']:.3f} "
-          f"({summary['ratio_of_means']:.3f}x), agreement {summary['mean_agreement']:.3f}")
-    out = {"rows": rows, "summary": summary, "command": " ".join(sys.argv)}
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
-    return out
+    line = (f"mean over {len(rows)} seeds: RMSE {summary['mean_rmse']:.3f} against CART {summary['mean_cart_rmse']:.3f} "
+            f"({summary['ratio_of_means']:.3f}x), agreement {summary['mean_agreement']:.3f}")
+    return _per_seed.finish(args, rows, summary, line)
 
 
 if __name__ == "__main__":
