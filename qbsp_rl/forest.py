@@ -95,9 +95,10 @@ class QBSPForest:
         for P = d (d - 1) / 2 pairs. ``"auto"`` spends about 96 candidates per leaf: K = floor(96 / P)
         clipped to [4, 16] (:attr:`n_candidates_`): 16 up to d = 4 (MountainCar-v0 16 candidates per leaf,
         CartPole-v1 96), 6 on Acrobot-v1 (90), 4 on LunarLander-v3 (112). Measured against the previous 4 per
-        pair: MountainCar-v0 Q-RMSE 0.97x CART's instead of 1.05x, CartPole-v1 0.66x instead of 0.81x and
-        teacher-mode play >= 400 on 9 of 10 seeds instead of 5, at 1.2x the CartPole stream's time
-        (docs/algorithm.md §7.1).
+        pair: MountainCar-v0 Q-RMSE 0.97x CART's instead of 1.05x; CartPole-v1 0.66x instead of 0.81x,
+        ``distill(mode="teacher")`` >= 400 on 9 of 10 seeds instead of 5 (its best-iterate selection finds
+        the good iterates; the last one plays no better) and agreement 0.843 instead of 0.853, at 1.2x the
+        CartPole stream's time (docs/algorithm.md §7.1).
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
