@@ -110,7 +110,7 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
             times, n_stages=int(forest.n_stages), target_leaves=target,
             budget=None if forest.budget is None else float(forest.budget))
         state = fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-                                 background=fresh)
+                           background=fresh)
         fresh_times = state.pop("background")
         state["calibration"] = np.concatenate(fresh_times + [times])[:_CALIBRATION_REPLICATES] if lagged else times
         return state
@@ -118,8 +118,9 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
         if pool is not None:
             pool.shutdown(cancel_futures=True)  # an interrupted fit does not start queued trees
 
+
 def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-                background=()):
+               background=()):
     """Extend every tree with the batch, then re-cut the window: the action trees Gauss-Seidel, the value
     trees beside them, and the ``background`` callables (results independent of the fits) in the pool
     while the action trees grow; returns their results under "background"."""
@@ -215,10 +216,12 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
                                           _LEAF_TILT_PASSES)
     return {"budget": budget, "n_inserted": n_inserted, "background": done}
 
+
 def ols_design(X):
     """The window's OLS design [1, x] and a pseudo-inverse of its Gram matrix (shared by all trees)."""
     A = np.hstack([np.ones((X.shape[0], 1)), X])
     return A, np.linalg.pinv(A.T @ A)
+
 
 def ols_residual_variance(ols, y):
     """σ̂²: residual variance of an OLS fit of y on [1, x] (BART / BSP-forest default)."""

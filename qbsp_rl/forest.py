@@ -34,6 +34,8 @@ _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algo
 # 4 and at most 16 angles per pair (docs/algorithm.md §7.1, session 11)
 _AUTO_CANDIDATE_BUDGET = 96
 _AUTO_CANDIDATES_PER_PAIR = (4, 16)
+
+
 class NotFittedError(ValueError, AttributeError):
     """Raised when a forest is used before its first ``partial_fit``."""
 
@@ -458,7 +460,6 @@ class QBSPForest:
     def _fit_batch(self, X, Q, slots, window, first, max_leaves_cap):
         """One batch on ``slots`` / ``window`` (copies): :func:`qbsp_rl._fitting.fit_batch`."""
         return _fitting.fit_batch(self, X, Q, slots, window, first, max_leaves_cap)
-
 
     # ------------------------------------------------------------------ the frozen view
     def flat(self) -> FlatForest:
