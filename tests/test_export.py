@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
+from qbsp_rl._partition import _leaf_polygons
 from qbsp_rl.export import (
-    _leaf_polygons,
     export_graphviz,
     export_text,
     from_json,

@@ -59,6 +59,7 @@ def run(args) -> int:
 
 def _run(args) -> int:
     from .. import export
+    from .._reading import _default_names
 
     forest = export.load_forest(args.forest)
     fnames = _names(args.feature_names)
@@ -71,7 +72,7 @@ def _run(args) -> int:
             )
         fnames = fnames or list(export.KNOWN_FEATURE_NAMES[args.env])
         anames = anames or list(export.KNOWN_ACTION_NAMES[args.env])
-    fnames, anames = export._default_names(forest, fnames, anames)  # else the names the file records
+    fnames, anames = _default_names(forest, fnames, anames)  # else the names the file records
     if args.precision < 0:
         raise ValueError(f"--precision must be >= 0. Got {args.precision} instead.")
     precision = None if args.precision == 0 else args.precision

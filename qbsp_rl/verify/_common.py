@@ -8,7 +8,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from ..export import _as_flat
+from .._reading import _as_flat
 from ..flat import FlatForest
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from ..export import _as_flat
+from .._reading import _as_flat
 from ._common import VerificationResult, _ExactForest, _System
 from ._reach import ProofTree, Problem, Reach, falsify
 from ._smt import smt_decide

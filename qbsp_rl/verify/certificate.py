@@ -26,7 +26,7 @@ from fractions import Fraction
 import numpy as np
 
 from .. import __version__
-from ..export import _as_flat
+from .._reading import _as_flat
 from ._common import _exact, _first_violation, simulate_linear
 
 __all__ = ["forest_hash", "make_certificate", "check_certificate", "CertificateCheck"]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..export import _as_flat
+from .._reading import _as_flat
 from ._reach import FloatPolicy, _clip
 
 __all__ = ["PolicyRegion", "policy_regions", "export_policy_text", "region_polygons", "plot_policy_regions"]
@@ -195,7 +195,7 @@ def region_polygons(forest, dims, x0, box) -> list:
     ``box`` is ``((umin, umax), (vmin, vmax))`` for the two features; the other features are fixed at
     ``x0``. :func:`plot_policy_regions` draws them.
     """
-    from ..export import _clip as _clip2d
+    from .._partition import _clip as _clip2d
 
     flat = _as_flat(forest)
     i, j = (int(v) for v in dims)
@@ -245,7 +245,7 @@ def plot_policy_regions(forest, dims=(0, 1), fixed=None, *, bounds=None, path=No
     >>> len(fig.axes[0].lines)
     2
     """
-    from ..export import _slice, plot_partition
+    from .._partition import _slice, plot_partition
 
     flat = _as_flat(forest)
     fig = plot_partition(flat, dims, fixed, bounds=bounds, **kwargs)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..export import _as_flat
+from .._reading import _as_flat
 from ._reach import FloatPolicy, _clip
 
 __all__ = ["RobustnessResult", "robustness", "certify_ball", "AttackResult", "pgd_attack"]
