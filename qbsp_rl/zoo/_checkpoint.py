@@ -248,7 +248,7 @@ def save_teacher(
         np.savez(buf, **state)
         fh.write(buf.getvalue())
 
-    from ..teachers import ObsNormalization, as_obs_normalization
+    from .._obs_norm import ObsNormalization, as_obs_normalization
 
     if isinstance(vec_normalize, str) and vec_normalize == "auto":
         vn = model.get_vec_normalize_env()
@@ -359,7 +359,7 @@ def _read_vec_normalize(meta: dict, stem: Path):
     data = meta.get("vec_normalize")
     if data is None:
         return None
-    from ..teachers import ObsNormalization
+    from .._obs_norm import ObsNormalization
 
     try:
         return ObsNormalization.from_dict(data)
