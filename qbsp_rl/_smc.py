@@ -95,7 +95,7 @@ class TreeData:
         if sc is None or sc.absr.shape[0] < cap:
             sc = _lay.make_scratch(self.N, self.pairs.shape[0], self.mo, self.base.shape[1],
                                    self.cfg.n_candidates, max(cap, 16), self.win.rk_val.shape[0],
-                                   self.win.X.shape[1])
+                                   self.win.X.shape[1], self.win.rk_pos.shape[1])
             self._scratch.sc = sc
         return sc
 

@@ -114,6 +114,7 @@ def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(
     assert np.exp(lz) == pytest.approx(z_k, rel=1e-9)
     # the selection scores, recomputed on the same (whole, m = n) sample
     sub = np.ascontiguousarray(p.perm[:n])
+    pk.gather_subsample(data.win, sub, n, sc)
     log_a = np.log(P * pe[[q for q, _, _ in cands]] / pe.sum())
     score = np.array([pk.direction_score(data.win, sub, n, *data.pairs[q], cc, ss, p.S[0], p.logm[0], min_child, sc)
                       for q, cc, ss in cands])
@@ -141,6 +142,7 @@ def test_selection_score_is_the_binned_interval_sum():
     p = _smc.Particle.root(data, 8)
     sc = data.scratch(8)
     c, s = np.cos(0.7), np.sin(0.7)
+    pk.gather_subsample(data.win, np.arange(n), n, sc)
     got = pk.direction_score(data.win, np.arange(n), n, 0, 1, c, s, p.S[0], p.logm[0], 2, sc)
     z = c * X[:, 0] + s * X[:, 1]
     B = _lay.SCORE_BINS
@@ -490,6 +492,7 @@ def test_tilted_selection_score_equals_brute_force(m):
     SS = np.array([y[sub].sum()])
     g_sub = gk.leaf_g(n, SS, data.win.lgn, data.win.qcoef)
     rk.local_breakpoints(data.win, sub, n, sc)
+    pk.gather_subsample(data.win, sub, n, sc)
     tau2, sigma2 = data.tau2[0], data.sigma2[0]
 
     def logm_rank(idx):

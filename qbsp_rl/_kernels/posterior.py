@@ -129,25 +129,59 @@ def sample_offset(n, logz, rng, sc):
 
 
 @njit(cache=True, nogil=True)
+def gather_subsample(w, sub, m, sc):
+    """The rows of the subsample ``sub[:m]`` into contiguous scratch: features ``sc.sx`` (d, m), targets
+    ``sc.sy`` (m, mo), rank terms ``sc.st0`` (m,) and increments ``sc.sdlt`` (m, B); with the ranking tilt,
+    for the breakpoints in the sorted order ``local_breakpoints(w, sub, m, sc)`` left (call it first), the
+    subsample slot ``sc.pos_pt`` and the increment ``sc.pos_dlt`` of each. Every candidate's
+    :func:`direction_score` then reads these in place of M gathers through the window."""
+    if sc.sx.shape[1] < m:  # numba does not check bounds: never write past the buffer
+        raise ValueError("gather_subsample: the scratch buffer is smaller than the subsample")
+    d = w.X.shape[1]
+    mo = w.Y.shape[1]
+    nb = w.rk_pos.shape[1]
+    for i in range(m):
+        q = sub[i]
+        for f in range(d):
+            sc.sx[f, i] = w.X[q, f]
+        for o in range(mo):
+            sc.sy[i, o] = w.Y[q, o]
+        sc.st0[i] = w.rk_t0[q]
+        for k in range(nb):
+            sc.sdlt[i, k] = w.rk_dlt[q, k]
+    if w.rk_kappa > 0.0:
+        # the breakpoints in their sorted order (local_breakpoints): whose they are and their increments
+        for r in range(m * nb):
+            slot = sc.lk_idx[r]
+            i = slot // nb
+            sc.pos_pt[r] = i
+            sc.pos_dlt[r] = sc.sdlt[i, slot - i * nb]
+
+
+@njit(cache=True, nogil=True)
 def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
     """A cheap estimate of log Z(p, θ) on the subsample ``sub[:m]``, used only to select a candidate.
 
-    The projections are bucketed into ``SCORE_BINS`` equal-width bins over their range (a counting
-    sort, no comparison sort) and ρ is evaluated at the bin boundaries, each standing for 1 / B of the
-    width: log Z̃ = log Σ_k (1/B) ρ(bins < k). The ranking tilt enters as in :func:`direction_logz`; it needs
-    ``local_breakpoints(w, sub, m, sc)`` called first (:func:`choose_direction` does it once for all candidates).
-    The multiple-try estimate Ẑ stays unbiased whatever the selection scores are (the selected
-    direction's Z is computed exactly on all points), so only the quality of the choice depends on this
-    approximation (docs/algorithm.md §3.2).
+    The projections are bucketed into ``SCORE_BINS`` equal-width bins over their range and ρ is evaluated at
+    the bin boundaries, each standing for 1 / B of the width: log Z̃ = log Σ_k (1/B) ρ(bins < k). The ranking
+    tilt enters as in :func:`direction_logz`. Reads the subsample's rows gathered by :func:`gather_subsample`
+    and, with the tilt, its breakpoints compressed by ``local_breakpoints(w, sub, m, sc)`` (:func:`choose_direction`
+    does both once for all candidates). The multiple-try estimate Ẑ stays unbiased whatever the selection
+    scores are (the selected direction's Z is computed exactly on all points), so only the quality of the
+    choice depends on this approximation (docs/algorithm.md §3.2).
+
+    Cost O(m + B + L) for L = m B' breakpoints: per-bin sums give every boundary's children without
+    ordering the points; with the tilt, a child's rank loss needs the increments of the points left of the
+    boundary whose breakpoints lie below the child's value, and the 2 (B - 1) such queries are answered in
+    one sweep over the breakpoints in their sorted order, with per-bin sums of the increments passed so far.
     """
     if m < 2:
         return -np.inf
-    X = w.X
+    sx = sc.sx
     zmin = np.inf
     zmax = -np.inf
     for i in range(m):
-        q = sub[i]
-        z = c * X[q, d1] + s * X[q, d2]
+        z = c * sx[d1, i] + s * sx[d2, i]
         sc.z[i] = z
         zmin = min(zmin, z)
         zmax = max(zmax, z)
@@ -156,71 +190,98 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
         return -np.inf
     B = SCORE_BINS
     scale = B / width
+    mo = SS.shape[0]
+    tilt = w.rk_kappa > 0.0
     cnt = sc.bcnt
-    for k in range(B + 1):
+    bsum = sc.bsum
+    bt0 = sc.bt0
+    for k in range(B):
         cnt[k] = 0
+        bt0[k] = 0.0
+        for o in range(mo):
+            bsum[k, o] = 0.0
     for i in range(m):
         bi = int((sc.z[i] - zmin) * scale)
         if bi >= B:
             bi = B - 1
         sc.idx[i] = bi
-        cnt[bi + 1] += 1
-    for k in range(B):
-        cnt[k + 1] += cnt[k]
-    for i in range(m):
-        bi = sc.idx[i]
-        sc.order[cnt[bi]] = sub[i]
-        sc.oidx[cnt[bi]] = i
         cnt[bi] += 1
-    # now cnt[k] = end of bin k in sc.order (bins are contiguous)
-    mo = SS.shape[0]
+        for o in range(mo):
+            bsum[bi, o] += sc.sy[i, o]
+        bt0[bi] += sc.st0[i]
+    lo = max(min_child, 1)
+    nb = w.rk_pos.shape[1]
+    L = m * nb if tilt else 0
+    vals = sc.lk_val[:L]
+    t0_all = 0.0
+    r_parent = 0.0
+    if tilt:
+        for k in range(B):
+            t0_all += bt0[k]
+        r_parent = t0_all + sc.fen_a[count_below(vals, L, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]), 0)]
     for o in range(mo):
         sc.SL[o] = 0.0
-    lo = max(min_child, 1)
-    tilt = w.rk_kappa > 0.0
-    nb = w.rk_pos.shape[1]
-    t0_all = 0.0
-    t0_left = 0.0
-    r_parent = 0.0
-    L = m * nb if tilt else 0
-    fen = sc.fen_l[:L + 1]
-    vals = sc.lk_val[:L]
-    if tilt:
-        # the subsample's breakpoints were compressed once for all candidates (local_breakpoints(w, sub, m));
-        # the left child's Fenwick tree starts empty for each candidate
-        for i in range(L + 1):
-            fen[i] = 0.0
-        for i in range(m):
-            t0_all += w.rk_t0[sub[i]]
-        r_parent = t0_all + sc.fen_a[np.searchsorted(vals, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]))]
-    best = -np.inf
     j = 0
+    t0_left = 0.0
+    il = 0
+    ir = L
+    nq = 0
     for k in range(1, B):
-        while j < cnt[k - 1]:
-            q = sc.order[j]
-            for o in range(mo):
-                sc.SL[o] += w.Y[q, o]
-            if tilt:
-                t0_left += w.rk_t0[q]
-                slot = sc.oidx[j] * nb
-                for kk in range(nb):
-                    fenwick_add(fen, sc.lk_pos[slot + kk], w.rk_dlt[q, kk])
-            j += 1
+        j += cnt[k - 1]
+        t0_left += bt0[k - 1]
+        for o in range(mo):
+            sc.SL[o] += bsum[k - 1, o]
         if j < lo or m - j < lo:
             sc.blw[k] = -np.inf
             continue
         for o in range(mo):
             sc.SR[o] = SS[o] - sc.SL[o]
-        lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(m - j, sc.SR, w.lgn, w.qcoef) - g_sub
+        sc.blw[k] = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(m - j, sc.SR, w.lgn, w.qcoef) - g_sub
         if tilt:
-            il = np.searchsorted(vals, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]))
-            ir = np.searchsorted(vals, post_mean(m - j, sc.SR[0], w.tau2[0], w.sigma2[0]))
-            r_l = t0_left + fenwick_prefix(fen, il)
-            r_r = (t0_all - t0_left) + sc.fen_a[ir] - fenwick_prefix(fen, ir)
-            lr -= w.rk_kappa * (r_l + r_r - r_parent)
-        sc.blw[k] = lr
-        if lr > best:
-            best = lr
+            # the children's rank losses: t0 + the increments below their values (left: of the points in
+            # bins < k; right: of all points minus those); the left points' part is a query of the sweep
+            il = count_below(vals, L, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), il)
+            ir = count_below(vals, L, post_mean(m - j, sc.SR[0], w.tau2[0], w.sigma2[0]), ir)
+            sc.blw[k] -= w.rk_kappa * (t0_left + (t0_all - t0_left) + sc.fen_a[ir] - r_parent)
+            sc.q_k[nq] = k
+            sc.q_at[nq] = il
+            sc.q_sign[nq] = -1.0  # + κ Σ_left(below v_L) enters r_l: lowers log ρ
+            sc.q_k[nq + 1] = k
+            sc.q_at[nq + 1] = ir
+            sc.q_sign[nq + 1] = 1.0  # − Σ_left(below v_R) enters r_r
+            nq += 2
+    if nq > 0:
+        # the queries in order of their breakpoint position (a counting sort), then one sweep: before
+        # passing position r, answer the queries at r with the per-bin sums of the increments below r
+        qh = sc.q_hist
+        for r in range(L + 2):
+            qh[r] = 0
+        for q in range(nq):
+            qh[sc.q_at[q] + 1] += 1
+        for r in range(L + 1):
+            qh[r + 1] += qh[r]
+        for q in range(nq):
+            t = sc.q_at[q]
+            sc.q_ord[qh[t]] = q
+            qh[t] += 1
+        acc_b = sc.bacc
+        for k in range(B):
+            acc_b[k] = 0.0
+        r = 0
+        for qi in range(nq):
+            q = sc.q_ord[qi]
+            t = sc.q_at[q]
+            while r < t:
+                acc_b[sc.idx[sc.pos_pt[r]]] += sc.pos_dlt[r]
+                r += 1
+            tot = 0.0
+            for bb in range(sc.q_k[q]):
+                tot += acc_b[bb]
+            sc.blw[sc.q_k[q]] += sc.q_sign[q] * w.rk_kappa * tot
+    best = -np.inf
+    for k in range(1, B):
+        if sc.blw[k] > best:
+            best = sc.blw[k]
     if best == -np.inf:
         return -np.inf
     acc = 0.0
@@ -298,6 +359,7 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
     beta = n / m
     if w.rk_kappa > 0.0:
         local_breakpoints(w, sc.sub, m, sc)
+    gather_subsample(w, sc.sub, m, sc)
     for j in range(M):
         p = sc.cand_p[j]
         if pe_row[p] <= 0.0:
