@@ -3,7 +3,13 @@
 Tests in this project's own files carry ``@pytest.mark.slow`` where they are defined. The few slow tests in
 files whose owners mark them later are listed here by node id, so ``python -m pytest -m "not slow"`` stays
 under 3 minutes on 2 cores today.
+
+SB3's ``learn()`` without a log folder makes an empty ``SB3-<date>`` folder in the system temp directory per call
+(its logger's default, unless ``SB3_LOGDIR`` is set); a test run made about a hundred. They go under pytest's
+own temporary directory instead.
 """
+import os
+
 import pytest
 
 _SLOW_ELSEWHERE = {
@@ -22,3 +28,15 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.nodeid in _SLOW_ELSEWHERE:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _sb3_log_folders(tmp_path_factory):
+    """Point SB3's default log folders at one directory of this run (restored afterwards)."""
+    previous = os.environ.get("SB3_LOGDIR")
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3-logs"))
+    yield
+    if previous is None:
+        os.environ.pop("SB3_LOGDIR", None)
+    else:
+        os.environ["SB3_LOGDIR"] = previous

@@ -157,7 +157,7 @@ def _encode(ef: _ExactForest, sy: _System, steps: list, margin: float):
         return r
 
     fl = ef.flat
-    d, m, T = sy.d, sy.m, sy.horizon
+    d, T = sy.d, sy.horizon
     mag = [max(Fraction(1), abs(sy.lo[j]), abs(sy.hi[j])) for j in range(d)]
     if margin > 0:
         for st in steps:

@@ -142,7 +142,7 @@ def linearization_error(env, A, B, trajectories, *, x0=None, horizons=(10, 50)) 
     """
     env, _ = _env(env)
     A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
-    S, Y, P, D = [], [], [], []
+    S, Y, P = [], [], []
     drift = {int(k): [] for k in horizons}
     for states, actions in trajectories:
         states, actions = np.asarray(states, dtype=np.float64), np.asarray(actions, dtype=np.int64)
