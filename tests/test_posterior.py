@@ -549,3 +549,23 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
     as_good = np.array(agree[1.0]) >= np.array(agree[0.0]) - 0.02
     assert as_good.mean() >= 0.75, (agree, as_good)
     assert np.mean(agree[1.0]) > 0.9 and np.mean(agree[1.0]) > np.mean(agree[0.0]) + 0.1
+
+
+def test_value_groups_partition_the_sorted_breakpoints_by_value():
+    """value_groups: one group per distinct value, in order; the groups below v (count_below on the group values)
+    hold exactly the breakpoints below v, whatever the runs of equal values."""
+    N = 60
+    *_, data = _tilted_problem(3, N, seed=41)
+    sc = data.scratch(16)
+    vals = np.sort(np.random.default_rng(5).integers(0, 7, size=40).astype(float) / 4.0)
+    L = vals.size
+    G = rk.value_groups(vals, L, sc)
+    distinct = np.unique(vals)
+    assert G == distinct.size
+    np.testing.assert_array_equal(sc.g_val[:G], distinct)
+    np.testing.assert_array_equal(sc.g_start[:G + 1], np.append(np.searchsorted(vals, distinct), L))
+    np.testing.assert_array_equal(sc.g_of[:L], np.searchsorted(distinct, vals))
+    assert np.all(sc.g_sum[:G] == 0.0)
+    for v in (-1.0, 0.0, 0.3, 0.75, 1.5, 9.0):
+        g = rk.count_below(sc.g_val[:G], G, v, G // 2)
+        assert sc.g_start[g] == np.searchsorted(vals, v)

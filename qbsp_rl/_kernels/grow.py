@@ -252,6 +252,7 @@ def init_root(w, cfg, p, sc):
     p.ist[0] = 1
     p.ist[1] = 1
 
+
 @njit(cache=True, nogil=True)
 def split_leaf(w, cfg, p, k, pp, c, s, u, t, sc):
     """Cut leaf k at time t; children get bounded rates (thinning). Returns log ρ of the cut."""

@@ -34,7 +34,8 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
 ``Scratch`` — per-thread work space (never shared between threads running at once). The ranking tilt
     works on the breakpoints of one point set at a time, compressed to their own order
     (:func:`qbsp_rl._kernels.rank.local_breakpoints`): lk_val their sorted values, lk_pos the local
-    position of every (point slot, breakpoint), fen_l a Fenwick tree and fen_a prefix sums over them.
+    position of every (point slot, breakpoint), fen_a prefix sums over them; g_val, g_start, g_of, g_sum their
+    groups of equal value (:func:`qbsp_rl._kernels.rank.value_groups`) and the left child's sum per group.
     xt (d, N): one node's points gathered feature by feature (:func:`qbsp_rl._kernels.grow.gather_node`), so
     the hulls of all pairs read contiguous rows instead of gathering through perm pair after pair.
     sx (d, S), sy (S, mo), st0 (S,), sdlt (S, B): the rows of a leaf's scoring subsample (S = SUBSAMPLE),
@@ -59,10 +60,10 @@ Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "t
                                    "perm", "pred", "rterm", "st", "ist"])
 Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", "order", "idx", "lw", "SL", "SR",
                                  "cand_p", "cand_c", "cand_s", "cand_lz", "cand_w", "qbuf", "rbuf", "pair_w",
-                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_l", "fen_a", "bcnt", "blw",
+                                 "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_a", "bcnt", "blw",
                                  "lk_z", "lk_idx", "lk_k1", "lk_k2", "lk_i2", "lk_hist", "lk_pos", "lk_val",
                                  "xt", "sx", "sy", "st0", "sdlt", "bsum", "bt0", "bacc", "q_k", "q_at", "q_sign",
-                                 "q_ord", "q_hist", "pos_pt", "pos_dlt"])
+                                 "q_ord", "q_hist", "pos_pt", "pos_dlt", "g_val", "g_start", "g_of", "g_sum"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
 NODE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S", "logm", "pe", "rate", "zhat",
@@ -94,7 +95,7 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         SL=np.empty(mo), SR=np.empty(mo), cand_p=np.empty(K, np.int64), cand_c=np.empty(K), cand_s=np.empty(K),
         cand_lz=np.empty(K), cand_w=np.empty(K), qbuf=np.empty(m), rbuf=np.empty(m), pair_w=np.empty(P),
         absr=np.empty(cap), rk1=rk1, rk2=rk2, ri2=ri2, rhist=rhist, sub=np.empty(SUBSAMPLE, np.int64),
-        SS=np.empty(mo), fen_l=np.zeros(n_breaks + 1), fen_a=np.zeros(n_breaks + 1),
+        SS=np.empty(mo), fen_a=np.zeros(n_breaks + 1),
         bcnt=np.empty(SCORE_BINS + 1, np.int64), blw=np.empty(SCORE_BINS),
         lk_z=np.empty(n_breaks), lk_idx=np.empty(n_breaks, np.int64), lk_k1=lk1, lk_k2=lk2, lk_i2=li2,
         lk_hist=lhist, lk_pos=np.empty(n_breaks, np.int64), lk_val=np.empty(n_breaks), xt=np.empty((d, N)),
@@ -103,4 +104,5 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         bacc=np.empty(SCORE_BINS), q_k=np.empty(2 * SCORE_BINS, np.int64), q_at=np.empty(2 * SCORE_BINS, np.int64),
         q_sign=np.empty(2 * SCORE_BINS), q_ord=np.empty(2 * SCORE_BINS, np.int64),
         q_hist=np.empty(SUBSAMPLE * nb + 2, np.int64), pos_pt=np.empty(SUBSAMPLE * nb, np.int64),
-        pos_dlt=np.empty(SUBSAMPLE * nb))
+        pos_dlt=np.empty(SUBSAMPLE * nb), g_val=np.empty(n_breaks), g_start=np.empty(n_breaks + 1, np.int64),
+        g_of=np.empty(n_breaks, np.int64), g_sum=np.empty(n_breaks))

@@ -13,7 +13,7 @@ from .geometry import perimeter, sample_cut, sample_theta
 from .grow import gather_node, gathered_hull, leaf_g, node_perimeters, pair_hull, post_mean, split_leaf
 from .layout import SCORE_BINS
 from .rng import categorical, node_stream, uniform, uniform_pos
-from .rank import count_below, fenwick_add, fenwick_prefix, local_breakpoints
+from .rank import count_below, local_breakpoints, value_groups
 from .sort import argsort_into
 
 
@@ -55,19 +55,26 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     t0_left = 0.0
     r_parent = 0.0
     L = 0
+    G = 0
     if tilt:
         # the leaf's rank terms as step functions of its value, over its own breakpoints: all of them as
-        # prefix sums (fen_a), the left child's (growing with j) in the Fenwick tree fen_l; a child's rank
-        # loss is t0 + (sum of the increments below its value)
+        # prefix sums (fen_a); a child's rank loss is t0 + (sum of the increments below its value). The
+        # breakpoints are grouped by value (equal values: points in the same leaves of the other trees), and
+        # the left child's sums below its value (pl) and below the right child's (pr) are carried from one
+        # interval to the next: a point entering the left adds its increments to its group's sum (and to pl /
+        # pr when the group lies below), a child's value moving across groups adds or removes their sums
         L = local_breakpoints(w, sc.order, n, sc)
         for i in range(n):
             t0_all += w.rk_t0[sc.order[i]]
         v_par = post_mean(n, S_row[0], w.tau2[0], w.sigma2[0])
         r_parent = t0_all + sc.fen_a[np.searchsorted(sc.lk_val[:L], v_par)]
-    fen = sc.fen_l[:L + 1]
-    vals = sc.lk_val[:L]
-    il = 0
-    ir = L
+        G = value_groups(sc.lk_val, L, sc)
+    gvals = sc.g_val[:G]
+    gsum = sc.g_sum
+    gl = 0
+    gr = G
+    pl = 0.0
+    pr = 0.0
     # first pass: log ρ_j of every admissible interval and their maximum; second: Σ gap_j e^(log ρ_j - max)
     best = -np.inf
     for j in range(1, n):
@@ -77,7 +84,13 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
         if tilt:
             t0_left += w.rk_t0[q]
             for k in range(nb):
-                fenwick_add(fen, sc.lk_pos[(j - 1) * nb + k], w.rk_dlt[q, k])
+                g = sc.g_of[sc.lk_pos[(j - 1) * nb + k]]
+                dv = w.rk_dlt[q, k]
+                gsum[g] += dv
+                if g < gl:
+                    pl += dv
+                if g < gr:
+                    pr += dv
         if sc.zs[j] <= sc.zs[j - 1] or j < lo or n - j < lo:
             sc.lw[j] = -np.inf
             continue
@@ -85,10 +98,22 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
             sc.SR[o] = S_row[o] - sc.SL[o]
         lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(n - j, sc.SR, w.lgn, w.qcoef) - g_parent
         if tilt:
-            il = count_below(vals, L, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), il)
-            ir = count_below(vals, L, post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0]), ir)
-            r_l = t0_left + fenwick_prefix(fen, il)
-            r_r = (t0_all - t0_left) + sc.fen_a[ir] - fenwick_prefix(fen, ir)
+            h = count_below(gvals, G, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), gl)
+            while gl < h:
+                pl += gsum[gl]
+                gl += 1
+            while gl > h:
+                gl -= 1
+                pl -= gsum[gl]
+            h = count_below(gvals, G, post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0]), gr)
+            while gr < h:
+                pr += gsum[gr]
+                gr += 1
+            while gr > h:
+                gr -= 1
+                pr -= gsum[gr]
+            r_l = t0_left + pl
+            r_r = (t0_all - t0_left) + sc.fen_a[sc.g_start[gr]] - pr
             lr -= w.rk_kappa * (r_l + r_r - r_parent)
         sc.lw[j] = lr
         if lr > best:

@@ -1,32 +1,12 @@
 """The rank terms of the ranking tilt (docs/algorithm.md §3.6): every point's rank loss as a step function of
 a tree's output (:func:`rank_steps`), a leaf's breakpoints compressed to its own order
-(:func:`local_breakpoints`), and the Fenwick tree and galloping search the sorted passes of
-:mod:`.posterior` use to sum them.
+(:func:`local_breakpoints`) and grouped by value (:func:`value_groups`), and the galloping search the sorted
+passes of :mod:`.posterior` use to find a child's value among them.
 """
 import numpy as np
 from numba import njit
 
 from .sort import argsort_into
-
-
-@njit(cache=True, nogil=True, inline="always")
-def fenwick_add(tree, pos, delta):
-    """Add ``delta`` at 0-based position ``pos`` of a Fenwick (binary indexed) tree."""
-    i = pos + 1
-    n = tree.shape[0]
-    while i < n:
-        tree[i] += delta
-        i += i & (-i)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def fenwick_prefix(tree, i):
-    """Sum of the first i entries (0-based positions < i) of a Fenwick tree."""
-    t = 0.0
-    while i > 0:
-        t += tree[i]
-        i -= i & (-i)
-    return t
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -72,10 +52,10 @@ def local_breakpoints(w, ids, n, sc):
 
     Slot ``i * B + k`` is point ``ids[i]``'s k-th breakpoint: ``sc.lk_pos[slot]`` its position among the
     L = n B breakpoints of these points, ``sc.lk_val[:L]`` their values sorted (ties in the global order),
-    ``sc.fen_a[:L + 1]`` prefix sums of their increments in that order, ``sc.fen_l[:L + 1]`` a zeroed
-    Fenwick tree over it. A leaf's rank sums then cost O(log n) in arrays of its own size instead of
-    O(log N) in the window's. Under the rank loss the increments are multiples of 1/4, so every sum is
-    exact and equals the one over the window's breakpoints (under the argmax-cost losses, up to rounding).
+    ``sc.fen_a[:L + 1]`` prefix sums of their increments in that order. A leaf's rank sums then work in
+    arrays of its own size instead of the window's. Under the rank loss the increments are multiples of 1/4,
+    so every sum is exact and equals the one over the window's breakpoints (under the argmax-cost losses, up
+    to rounding).
     Returns L.
     """
     B = w.rk_pos.shape[1]
@@ -95,9 +75,25 @@ def local_breakpoints(w, ids, n, sc):
         sc.lk_pos[slot] = r
         sc.lk_val[r] = w.rk_val[w.rk_pos[q, k]]
         pre[r + 1] = pre[r] + w.rk_dlt[q, k]
-        sc.fen_l[r + 1] = 0.0
-    sc.fen_l[0] = 0.0
     return L
+
+
+@njit(cache=True, nogil=True)
+def value_groups(vals, L, sc):
+    """Group the sorted ``vals[:L]`` by value: ``sc.g_val[g]`` the g-th distinct value, ``sc.g_start[g]`` the
+    position of its first entry (``sc.g_start[G] = L``), ``sc.g_of[r]`` the group of entry r, ``sc.g_sum[:G]``
+    zeroed. ``count_below(g_val, G, v)`` groups lie below v, i.e. the first ``g_start[that]`` entries.
+    Returns G."""
+    G = 0
+    for r in range(L):
+        if r == 0 or vals[r] > vals[r - 1]:
+            sc.g_val[G] = vals[r]
+            sc.g_start[G] = r
+            sc.g_sum[G] = 0.0
+            G += 1
+        sc.g_of[r] = G - 1
+    sc.g_start[G] = L
+    return G
 
 
 @njit(cache=True, nogil=True)
