@@ -332,16 +332,21 @@ def grow_stage(w, cfg, p, t_end, rng, sc):
             return 0
         p.st[0] = t
         k = categorical(rng, sc.absr, nn)                    # leaf ∝ Σ_p PE (Alg. 1 l. 7)
+        gathered = False
         if p.rate[k] < 0.0:
             bound = -p.rate[k]
             exact = node_perimeters(w.X, p.perm, p.start[k], p.end[k], w.pairs, p.pe[k], sc)
             p.rate[k] = exact
+            gathered = True                                  # sc.xt holds leaf k's points
             if uniform(rng) * bound >= exact:
                 continue                                     # a thinned (rejected) event
         for q in range(P):
             sc.pair_w[q] = p.pe[k, q]
         pp = categorical(rng, sc.pair_w, P)                  # pair ∝ PE (l. 8)
-        h = pair_hull(w.X, p.perm, p.start[k], p.end[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
+        if gathered:
+            h = gathered_hull(p.end[k] - p.start[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
+        else:
+            h = pair_hull(w.X, p.perm, p.start[k], p.end[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
         theta, c, s, u = sample_cut(sc.hx, sc.hy, h, rng)    # θ ∝ l(θ), u uniform (l. 9-11)
         p.st[3] += split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
 
