@@ -17,6 +17,18 @@ from .rank import count_below, local_breakpoints, value_groups
 from .sort import argsort_into
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _carry(gsum, g, h, acc):
+    """A running sum over the groups below g, moved to the groups below h: returns (h, the new sum)."""
+    while g < h:
+        acc += gsum[g]
+        g += 1
+    while g > h:
+        g -= 1
+        acc -= gsum[g]
+    return h, acc
+
+
 @njit(cache=True, nogil=True)
 def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     """log Z(p, θ) = log E_u[ρ | p, θ] for the points perm[a:b] (docs/algorithm.md §3.2).
@@ -98,20 +110,9 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
             sc.SR[o] = S_row[o] - sc.SL[o]
         lr = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(n - j, sc.SR, w.lgn, w.qcoef) - g_parent
         if tilt:
-            h = count_below(gvals, G, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), gl)
-            while gl < h:
-                pl += gsum[gl]
-                gl += 1
-            while gl > h:
-                gl -= 1
-                pl -= gsum[gl]
-            h = count_below(gvals, G, post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0]), gr)
-            while gr < h:
-                pr += gsum[gr]
-                gr += 1
-            while gr > h:
-                gr -= 1
-                pr -= gsum[gr]
+            gl, pl = _carry(gsum, gl, count_below(gvals, G, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), gl), pl)
+            gr, pr = _carry(gsum, gr, count_below(gvals, G, post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0]), gr),
+                            pr)
             r_l = t0_left + pl
             r_r = (t0_all - t0_left) + sc.fen_a[sc.g_start[gr]] - pr
             lr -= w.rk_kappa * (r_l + r_r - r_parent)
