@@ -38,8 +38,8 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     groups of equal value (:func:`qbsp_rl._kernels.rank.value_groups`) and the left child's sum per group.
     xt (d, N): one node's points gathered feature by feature (:func:`qbsp_rl._kernels.grow.gather_node`), so
     the hulls of all pairs read contiguous rows instead of gathering through perm pair after pair.
-    sx (d, S), sy (S, mo), st0 (S,), sdlt (S, B): the rows of a leaf's scoring subsample (S = SUBSAMPLE),
-    gathered once for its M candidates (:func:`qbsp_rl._kernels.posterior.gather_subsample`); bsum, bt0, bacc
+    sx (d, S), sy (S, mo), sdlt (S, B): the rows of a leaf's scoring subsample (S = SUBSAMPLE),
+    gathered once for its M candidates (:func:`qbsp_rl._kernels.posterior.gather_subsample`); bsum, bacc
     (B bins) and q_* (the 2 (B - 1) rank queries of one candidate and their counting sort): the work space of
     :func:`qbsp_rl._kernels.posterior.direction_score`; pos_pt, pos_dlt (S B): the subsample's breakpoints in
     sorted order, whose slot and what increment each is.
@@ -62,7 +62,7 @@ Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", 
                                  "cand_p", "cand_c", "cand_s", "cand_lz", "cand_w", "qbuf", "rbuf", "pair_w",
                                  "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_a", "bcnt", "blw",
                                  "lk_z", "lk_idx", "lk_k1", "lk_k2", "lk_i2", "lk_hist", "lk_pos", "lk_val",
-                                 "xt", "sx", "sy", "st0", "sdlt", "bsum", "bt0", "bacc", "q_k", "q_at", "q_sign",
+                                 "xt", "sx", "sy", "sdlt", "bsum", "bacc", "q_k", "q_at", "q_sign",
                                  "q_ord", "q_hist", "pos_pt", "pos_dlt", "g_val", "g_start", "g_of", "g_sum"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
@@ -96,11 +96,11 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         cand_lz=np.empty(K), cand_w=np.empty(K), qbuf=np.empty(m), rbuf=np.empty(m), pair_w=np.empty(P),
         absr=np.empty(cap), rk1=rk1, rk2=rk2, ri2=ri2, rhist=rhist, sub=np.empty(SUBSAMPLE, np.int64),
         SS=np.empty(mo), fen_a=np.zeros(n_breaks + 1),
-        bcnt=np.empty(SCORE_BINS + 1, np.int64), blw=np.empty(SCORE_BINS),
+        bcnt=np.empty(SCORE_BINS, np.int64), blw=np.empty(SCORE_BINS),
         lk_z=np.empty(n_breaks), lk_idx=np.empty(n_breaks, np.int64), lk_k1=lk1, lk_k2=lk2, lk_i2=li2,
         lk_hist=lhist, lk_pos=np.empty(n_breaks, np.int64), lk_val=np.empty(n_breaks), xt=np.empty((d, N)),
-        sx=np.empty((d, SUBSAMPLE)), sy=np.empty((SUBSAMPLE, mo)), st0=np.empty(SUBSAMPLE),
-        sdlt=np.empty((SUBSAMPLE, nb)), bsum=np.empty((SCORE_BINS, mo)), bt0=np.empty(SCORE_BINS),
+        sx=np.empty((d, SUBSAMPLE)), sy=np.empty((SUBSAMPLE, mo)),
+        sdlt=np.empty((SUBSAMPLE, nb)), bsum=np.empty((SCORE_BINS, mo)),
         bacc=np.empty(SCORE_BINS), q_k=np.empty(2 * SCORE_BINS, np.int64), q_at=np.empty(2 * SCORE_BINS, np.int64),
         q_sign=np.empty(2 * SCORE_BINS), q_ord=np.empty(2 * SCORE_BINS, np.int64),
         q_hist=np.empty(SUBSAMPLE * nb + 2, np.int64), pos_pt=np.empty(SUBSAMPLE * nb, np.int64),

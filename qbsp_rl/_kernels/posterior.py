@@ -63,23 +63,20 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
     lo = max(min_child, 1)
     tilt = w.rk_kappa > 0.0
     nb = w.rk_pos.shape[1]
-    t0_all = 0.0
-    t0_left = 0.0
     r_parent = 0.0
     L = 0
     G = 0
     if tilt:
         # the leaf's rank terms as step functions of its value, over its own breakpoints: all of them as
-        # prefix sums (fen_a); a child's rank loss is t0 + (sum of the increments below its value). The
+        # prefix sums (fen_a); a child's rank loss is Σ t0 + (sum of the increments below its value), and the
+        # Σ t0 of the two children add up to the parent's, so only the increments enter the change. The
         # breakpoints are grouped by value (equal values: points in the same leaves of the other trees), and
         # the left child's sums below its value (pl) and below the right child's (pr) are carried from one
         # interval to the next: a point entering the left adds its increments to its group's sum (and to pl /
         # pr when the group lies below), a child's value moving across groups adds or removes their sums
         L = local_breakpoints(w, sc.order, n, sc)
-        for i in range(n):
-            t0_all += w.rk_t0[sc.order[i]]
         v_par = post_mean(n, S_row[0], w.tau2[0], w.sigma2[0])
-        r_parent = t0_all + sc.fen_a[np.searchsorted(sc.lk_val[:L], v_par)]
+        r_parent = sc.fen_a[np.searchsorted(sc.lk_val[:L], v_par)]
         G = value_groups(sc.lk_val, L, sc)
     gvals = sc.g_val[:G]
     gsum = sc.g_sum
@@ -94,7 +91,6 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
         for o in range(mo):
             sc.SL[o] += w.Y[q, o]
         if tilt:
-            t0_left += w.rk_t0[q]
             for k in range(nb):
                 g = sc.g_of[sc.lk_pos[(j - 1) * nb + k]]
                 dv = w.rk_dlt[q, k]
@@ -113,9 +109,8 @@ def direction_logz(w, perm, a, b, d1, d2, c, s, S_row, g_parent, min_child, sc):
             gl, pl = _carry(gsum, gl, count_below(gvals, G, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), gl), pl)
             gr, pr = _carry(gsum, gr, count_below(gvals, G, post_mean(n - j, sc.SR[0], w.tau2[0], w.sigma2[0]), gr),
                             pr)
-            r_l = t0_left + pl
-            r_r = (t0_all - t0_left) + sc.fen_a[sc.g_start[gr]] - pr
-            lr -= w.rk_kappa * (r_l + r_r - r_parent)
+            # left child pl, right child (all increments below its value) - pr, against the parent's
+            lr -= w.rk_kappa * (pl + sc.fen_a[sc.g_start[gr]] - pr - r_parent)
         sc.lw[j] = lr
         if lr > best:
             best = lr
@@ -157,7 +152,7 @@ def sample_offset(n, logz, rng, sc):
 @njit(cache=True, nogil=True)
 def gather_subsample(w, sub, m, sc):
     """The rows of the subsample ``sub[:m]`` into contiguous scratch: features ``sc.sx`` (d, m), targets
-    ``sc.sy`` (m, mo), rank terms ``sc.st0`` (m,) and increments ``sc.sdlt`` (m, B); with the ranking tilt,
+    ``sc.sy`` (m, mo) and rank-term increments ``sc.sdlt`` (m, B); with the ranking tilt,
     for the breakpoints in the sorted order ``local_breakpoints(w, sub, m, sc)`` left (call it first), the
     subsample slot ``sc.pos_pt`` and the increment ``sc.pos_dlt`` of each. Every candidate's
     :func:`direction_score` then reads these in place of M gathers through the window."""
@@ -172,7 +167,6 @@ def gather_subsample(w, sub, m, sc):
             sc.sx[f, i] = w.X[q, f]
         for o in range(mo):
             sc.sy[i, o] = w.Y[q, o]
-        sc.st0[i] = w.rk_t0[q]
         for k in range(nb):
             sc.sdlt[i, k] = w.rk_dlt[q, k]
     if w.rk_kappa > 0.0:
@@ -220,10 +214,8 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
     tilt = w.rk_kappa > 0.0
     cnt = sc.bcnt
     bsum = sc.bsum
-    bt0 = sc.bt0
     for k in range(B):
         cnt[k] = 0
-        bt0[k] = 0.0
         for o in range(mo):
             bsum[k, o] = 0.0
     for i in range(m):
@@ -234,27 +226,21 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
         cnt[bi] += 1
         for o in range(mo):
             bsum[bi, o] += sc.sy[i, o]
-        bt0[bi] += sc.st0[i]
     lo = max(min_child, 1)
     nb = w.rk_pos.shape[1]
     L = m * nb if tilt else 0
     vals = sc.lk_val[:L]
-    t0_all = 0.0
     r_parent = 0.0
     if tilt:
-        for k in range(B):
-            t0_all += bt0[k]
-        r_parent = t0_all + sc.fen_a[count_below(vals, L, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]), 0)]
+        r_parent = sc.fen_a[count_below(vals, L, post_mean(m, SS[0], w.tau2[0], w.sigma2[0]), 0)]
     for o in range(mo):
         sc.SL[o] = 0.0
     j = 0
-    t0_left = 0.0
     il = 0
     ir = L
     nq = 0
     for k in range(1, B):
         j += cnt[k - 1]
-        t0_left += bt0[k - 1]
         for o in range(mo):
             sc.SL[o] += bsum[k - 1, o]
         if j < lo or m - j < lo:
@@ -264,11 +250,12 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
             sc.SR[o] = SS[o] - sc.SL[o]
         sc.blw[k] = leaf_g(j, sc.SL, w.lgn, w.qcoef) + leaf_g(m - j, sc.SR, w.lgn, w.qcoef) - g_sub
         if tilt:
-            # the children's rank losses: t0 + the increments below their values (left: of the points in
-            # bins < k; right: of all points minus those); the left points' part is a query of the sweep
+            # the change in rank loss: the increments below the children's values (left: of the points in
+            # bins < k; right: of all points minus those) against the parent's (the t0 terms cancel, as in
+            # direction_logz); the left points' parts are queries of the sweep below
             il = count_below(vals, L, post_mean(j, sc.SL[0], w.tau2[0], w.sigma2[0]), il)
             ir = count_below(vals, L, post_mean(m - j, sc.SR[0], w.tau2[0], w.sigma2[0]), ir)
-            sc.blw[k] -= w.rk_kappa * (t0_left + (t0_all - t0_left) + sc.fen_a[ir] - r_parent)
+            sc.blw[k] -= w.rk_kappa * (sc.fen_a[ir] - r_parent)
             sc.q_k[nq] = k
             sc.q_at[nq] = il
             sc.q_sign[nq] = -1.0  # + κ Σ_left(below v_L) enters r_l: lowers log ρ
