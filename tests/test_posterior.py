@@ -9,6 +9,7 @@ from qbsp_rl import _smc
 from qbsp_rl import _ranking
 from qbsp_rl._ranking import ranking_table
 from qbsp_rl._kernels import grow as gk
+from qbsp_rl._kernels import direction as dk
 from qbsp_rl._kernels import posterior as pk
 from qbsp_rl._kernels import rank as rk
 from qbsp_rl._kernels import layout as _lay
@@ -114,9 +115,9 @@ def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(
     assert np.exp(lz) == pytest.approx(z_k, rel=1e-9)
     # the selection scores, recomputed on the same (whole, m = n) sample
     sub = np.ascontiguousarray(p.perm[:n])
-    pk.gather_subsample(data.win, sub, n, sc)
+    dk.gather_subsample(data.win, sub, n, sc)
     log_a = np.log(P * pe[[q for q, _, _ in cands]] / pe.sum())
-    score = np.array([pk.direction_score(data.win, sub, n, *data.pairs[q], cc, ss, p.S[0], p.logm[0], min_child, sc)
+    score = np.array([dk.direction_score(data.win, sub, n, *data.pairs[q], cc, ss, p.S[0], p.logm[0], min_child, sc)
                       for q, cc, ss in cands])
     logit = log_a + score
     log_pi = logit - np.logaddexp.reduce(logit)
@@ -142,8 +143,8 @@ def test_selection_score_is_the_binned_interval_sum():
     p = _smc.Particle.root(data, 8)
     sc = data.scratch(8)
     c, s = np.cos(0.7), np.sin(0.7)
-    pk.gather_subsample(data.win, np.arange(n), n, sc)
-    got = pk.direction_score(data.win, np.arange(n), n, 0, 1, c, s, p.S[0], p.logm[0], 2, sc)
+    dk.gather_subsample(data.win, np.arange(n), n, sc)
+    got = dk.direction_score(data.win, np.arange(n), n, 0, 1, c, s, p.S[0], p.logm[0], 2, sc)
     z = c * X[:, 0] + s * X[:, 1]
     B = _lay.SCORE_BINS
     bins = np.minimum(((z - z.min()) * (B / np.ptp(z))).astype(int), B - 1)
@@ -454,15 +455,15 @@ def test_tilted_interval_scores_equal_brute_force(m):
     S = np.array([y.sum()])
     g_par = gk.leaf_g(N, S, data.win.lgn, data.win.qcoef)
     c, s = np.cos(0.4), np.sin(0.4)
-    lz = pk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc)
+    lz = dk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc)
     lw = sc.lw[:N].copy()
     order = sc.order[:N].copy()
     # nothing carries over in the scratch: another leaf's pass in between, then the same pass again
-    pk.direction_logz(data.win, perm, 3, N - 5, 0, 1, s, c, np.array([y[perm[3:N - 5]].sum()]), g_par, 1, sc)
-    assert pk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc) == lz
+    dk.direction_logz(data.win, perm, 3, N - 5, 0, 1, s, c, np.array([y[perm[3:N - 5]].sum()]), g_par, 1, sc)
+    assert dk.direction_logz(data.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc) == lz
     np.testing.assert_array_equal(sc.lw[:N], lw)
     sc0 = flat.scratch(16)
-    pk.direction_logz(flat.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc0)
+    dk.direction_logz(flat.win, perm, 0, N, 0, 1, c, s, S, g_par, 1, sc0)
     tau2, sigma2 = data.tau2[0], data.sigma2[0]
 
     def rank_of(idx):
@@ -492,7 +493,7 @@ def test_tilted_selection_score_equals_brute_force(m):
     SS = np.array([y[sub].sum()])
     g_sub = gk.leaf_g(n, SS, data.win.lgn, data.win.qcoef)
     rk.local_breakpoints(data.win, sub, n, sc)
-    pk.gather_subsample(data.win, sub, n, sc)
+    dk.gather_subsample(data.win, sub, n, sc)
     tau2, sigma2 = data.tau2[0], data.sigma2[0]
 
     def logm_rank(idx):
@@ -504,7 +505,7 @@ def test_tilted_selection_score_equals_brute_force(m):
     B = _lay.SCORE_BINS
     for theta in (0.3, 1.1, 2.5):
         c, s = np.cos(theta), np.sin(theta)
-        got = pk.direction_score(data.win, sub, n, 0, 1, c, s, SS, g_sub, 1, sc)
+        got = dk.direction_score(data.win, sub, n, 0, 1, c, s, SS, g_sub, 1, sc)
         z = c * X[sub, 0] + s * X[sub, 1]
         bins = np.minimum(((z - z.min()) * (B / np.ptp(z))).astype(int), B - 1)
         terms = []

@@ -8,7 +8,8 @@ import numpy as np
 from numba import njit
 
 from .grow import node_perimeters, partition_range, post_mean, rank_total, set_leaf
-from .posterior import _logaddexp, choose_direction, direction_logz
+from .direction import direction_logz
+from .posterior import _logaddexp, choose_direction
 
 
 @njit(cache=True, nogil=True)
