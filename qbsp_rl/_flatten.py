@@ -7,9 +7,10 @@ import numpy as np
 from .flat import FlatForest
 
 
-def flatten(slots, lo, scale, pairs, n_features: int, n_actions: int) -> FlatForest:
+def flatten(slots, lo, scale, pairs, directions, n_actions: int) -> FlatForest:
     """The frozen view of ``slots`` (each with ``tree``, ``weight``, ``amap``, ``kind``, ``action``), the states
-    having been scaled as x' = (x - lo) / scale and cut on the dimension ``pairs``."""
+    having been extended by their derived features ``directions @ x`` (k, d), scaled as x' = (x - lo) / scale
+    and cut on the dimension ``pairs`` (indices into the d + k features)."""
     m = n_actions
     offsets = [0]
     cols = {k: [] for k in ("left", "f1", "f2", "w1", "w2", "b", "value", "n_samples", "sse")}
@@ -57,7 +58,7 @@ def flatten(slots, lo, scale, pairs, n_features: int, n_actions: int) -> FlatFor
     cat = {k: np.concatenate(v) for k, v in cols.items()}
     cat["left"] = np.where(cat["left"] >= 0, cat["left"], -1)
     return FlatForest(
-        n_features=int(n_features),
+        n_features=int(directions.shape[1]), directions=directions,
         n_actions=m, tree_offset=np.array(offsets), left=cat["left"], f1=cat["f1"], f2=cat["f2"],
         w1=cat["w1"], w2=cat["w2"], b=cat["b"], value=cat["value"], bias=np.zeros(m),
         n_samples=cat["n_samples"], sse=cat["sse"], lo=lo, scale=scale, tree_kind=tuple(kinds),

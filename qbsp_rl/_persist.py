@@ -1,8 +1,8 @@
 """The forest file format: a zip of NumPy arrays plus JSON metadata (no pickle), versioned, written
 atomically. :meth:`QBSPForest.save` / :meth:`QBSPForest.load` are the public entry points.
 
-Versions: 3 adds ``env_info``; 2 the posterior proposal's parameters and fixed-size hull slots; 1 kept every
-hull in one vertex pool. Every version up to :data:`FORMAT_VERSION` is read (older ones converted on load); a
+Versions: 4 adds the derived features (``n_directions``, the ``directions`` array); 3 adds ``env_info``; 2 the
+posterior proposal's parameters and fixed-size hull slots; 1 kept every hull in one vertex pool. Every version up to :data:`FORMAT_VERSION` is read (older ones converted on load); a
 newer one is refused with a message that says so.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from .buffer import TransitionBuffer
 from .env_info import EnvInfo
 
 FORMAT_NAME = "qbsp-rl-forest"
-FORMAT_VERSION = 3  # 3: env_info; 2: proposal / n_candidates, fixed-size hull slots (1 and 2 are read)
+FORMAT_VERSION = 4  # 4: derived features; 3: env_info; 2: proposal / n_candidates, fixed-size hull slots
 
 
 def write_forest(forest, path) -> None:
@@ -38,7 +38,7 @@ def write_forest(forest, path) -> None:
         "env_info": forest.env_info.to_dict(),
     }
     arrays = {
-        "lo": forest._lo, "scale": forest._scale, "pairs": forest._pairs,
+        "lo": forest._lo, "scale": forest._scale, "pairs": forest._pairs, "directions": forest._directions,
         "window_states": forest._window.states, "window_q": forest._window.q_values,
         "window_seen": np.array([forest._window.n_seen], np.int64),
     }
@@ -88,6 +88,9 @@ def read_forest(cls, slot_cls, path):
         if version < 2:
             # format 1 predates the posterior proposal: the forest keeps learning as it was trained
             params.setdefault("proposal", "prior")
+        if version < 4:
+            # formats 1-3 predate derived features: the trees cut the raw features only
+            params.setdefault("n_directions", 0)
         fb = params.get("feature_bounds")
         if fb is not None:
             params["feature_bounds"] = (np.asarray(fb[0]), np.asarray(fb[1]))
@@ -99,6 +102,7 @@ def read_forest(cls, slot_cls, path):
         forest._scale = np.asarray(arrays["scale"], np.float64)
         forest._pairs = np.asarray(arrays["pairs"], np.int64)
         d = int(meta["n_features"])
+        forest._directions = np.ascontiguousarray(arrays.get("directions", np.zeros((0, d))), dtype=np.float64)
         win = TransitionBuffer(int(params["window"]), d, int(n_actions))
         win.add(arrays["window_states"], arrays["window_q"])
         win.n_seen = int(arrays["window_seen"][0])

@@ -45,6 +45,9 @@ class FlatForest:
 
     Node ``k`` of the concatenation is internal iff ``left[k] >= 0``; its children are ``left[k]``
     (taken when ``w1[k] * x[f1[k]] + w2[k] * x[f2[k]] < b[k]``) and ``left[k] + 1`` (otherwise).
+    ``x`` is the raw state followed by its derived features, if the forest has any: feature
+    ``d + j`` is ``directions[j] @ state`` (:meth:`cut_features`); :meth:`cut_weights` gives every cut
+    as one inequality over the raw state.
     Tree ``t`` owns rows ``tree_offset[t]:tree_offset[t + 1]``, its root first.
 
     The Q-estimate is ``bias + sum_t value[leaf_t(x)]``: ``value[k]`` is the contribution of the
@@ -65,13 +68,17 @@ class FlatForest:
     sse : (N,) float64
         Sum over those points and the tree's outputs of squared deviations of the tree's targets from
         the node mean (the node's "impurity" mass; a cut's gain is ``sse[k] - sse[L] - sse[R]``).
-    lo, scale : (n_features,) float64
-        The fixed affine map the forest learned in: ``x_scaled = (x - lo) / scale``. A cut's
-        coefficients in scaled units are ``w1 * scale[f1]`` and ``w2 * scale[f2]`` (= cos θ, sin θ).
+    lo, scale : (n_features + k,) float64
+        The fixed affine map the forest learned in: ``x_scaled = (x - lo) / scale``, for the raw features
+        then the k derived ones. A cut's coefficients in scaled units are ``w1 * scale[f1]`` and
+        ``w2 * scale[f2]`` (= cos θ, sin θ).
     tree_kind : tuple of str
         Per tree: ``"q"``, ``"advantage"``, ``"value"`` or ``"shared"``.
     tree_action : (T,) int32
         The action a per-action tree regresses, -1 for value and shared trees.
+    directions : (k, n_features) float64
+        The derived features' coefficients (``QBSPForest(n_directions=...)``); k = 0 (the default) when the
+        cuts read raw features only.
     """
 
     n_features: int
@@ -91,6 +98,7 @@ class FlatForest:
     scale: np.ndarray
     tree_kind: tuple = field(default_factory=tuple)
     tree_action: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    directions: np.ndarray = None
 
     # the one-state kernel and the dtype it takes, reachable from QBSPForest.act in one attribute look-up
     _act1 = staticmethod(_pk.act_one)
@@ -111,6 +119,18 @@ class FlatForest:
             object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.float64))
         object.__setattr__(self, "tree_action", np.ascontiguousarray(self.tree_action, dtype=np.int32))
         object.__setattr__(self, "tree_kind", tuple(str(k) for k in self.tree_kind))
+        d = int(self.n_features)
+        D = np.zeros((0, d)) if self.directions is None else np.asarray(self.directions, dtype=np.float64)
+        if D.size == 0:
+            D = np.zeros((0, d))
+        if D.ndim != 2 or D.shape[1] != d or not np.all(np.isfinite(D)):
+            raise ValueError(f"FlatForest.directions must be a finite (k, {d}) array. Got shape {D.shape} instead.")
+        object.__setattr__(self, "directions", np.ascontiguousarray(D))
+        nc = d + D.shape[0]
+        for name in ("lo", "scale"):
+            if getattr(self, name).shape != (nc,):
+                raise ValueError(f"FlatForest.{name} must have shape ({nc},) (the {d} features and "
+                                 f"{D.shape[0]} derived ones). Got {getattr(self, name).shape} instead.")
         n = self.left.shape[0]
         if self.value.shape != (n, self.n_actions):
             raise ValueError(
@@ -125,8 +145,8 @@ class FlatForest:
             raise ValueError("FlatForest.left points past the last node.")
         for name in ("f1", "f2"):
             f = getattr(self, name)[internal]
-            if f.size and (f.min() < 0 or f.max() >= self.n_features):
-                raise ValueError(f"FlatForest.{name} must index features 0..{self.n_features - 1}.")
+            if f.size and (f.min() < 0 or f.max() >= nc):
+                raise ValueError(f"FlatForest.{name} must index features 0..{nc - 1}.")
         self._pack()
 
     def _pack(self):
@@ -178,7 +198,8 @@ class FlatForest:
         # the one-state buffer (features are packed in 16 bits: wider states take the batch path). value and
         # bias become views of its value and bias sections, so every kernel reads one copy of them and an
         # in-place edit of flat.value or flat.bias reaches act and predict alike, as it always did.
-        buf = _pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary], self.bias, self.n_features)
+        buf = _pk.pack_act_buffer(node_i, node_f, self.value, tinfo[rows_vary], self.bias, self.n_features,
+                                  self.directions)
         val_off, bias_off = (int(v) for v in buf.view(np.int64)[4:6])
         m = self.n_actions
         object.__setattr__(self, "_act_buf", buf)
@@ -240,6 +261,50 @@ class FlatForest:
         return slice(int(self.tree_offset[t]), int(self.tree_offset[t + 1]))
 
     @property
+    def n_directions(self) -> int:
+        """Number k of derived features (linear combinations of the raw state that cuts may read)."""
+        return int(self.directions.shape[0])
+
+    def cut_features(self, X) -> np.ndarray:
+        """``[X, X @ directions.T]`` (n, n_features + k): the features the cuts read, computed exactly as
+        prediction computes them (X itself when there are no derived features)."""
+        X, single = self._states(X)
+        out = self._cut_x(X)
+        return out[0] if single else out
+
+    def _cut_x(self, X):
+        if self.directions.shape[0] == 0:
+            return X
+        out = np.empty((X.shape[0], X.shape[1] + self.directions.shape[0]))
+        _pk.cut_features(X, self.directions, out)
+        return out
+
+    def cut_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every cut as one inequality over the raw state: ``(W, b)`` with W (N, n_features), b (N,), such
+        that internal node k sends x left iff ``W[k] @ x < b[k]`` (up to float rounding: prediction sums
+        ``w1 x[f1] + w2 x[f2]`` with derived features computed first). Leaves have ``W[k] = 0``.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+        ...     f1=[0, 0, 0], f2=[2, 0, 0], w1=[1.0, 0, 0], w2=[2.0, 0, 0], b=[0.5, 0, 0],
+        ...     value=np.zeros((3, 2)), bias=np.zeros(2), n_samples=np.ones(3), sse=np.zeros(3),
+        ...     lo=np.zeros(3), scale=np.ones(3), directions=[[1.0, -1.0]])
+        >>> W, b = flat.cut_weights()
+        >>> W[0].tolist(), float(b[0])
+        ([3.0, -2.0], 0.5)
+        """
+        d = int(self.n_features)
+        n = self.left.shape[0]
+        basis = np.vstack([np.eye(d), self.directions])  # row f: feature f as a raw-state vector
+        internal = self.left >= 0
+        W = np.zeros((n, d))
+        W[internal] = (self.w1[internal, None] * basis[self.f1[internal]]
+                       + self.w2[internal, None] * basis[self.f2[internal]])
+        return W, np.where(internal, self.b, 0.0)
+
+    @property
     def n_features_in_(self) -> int:
         """Number of state features (the same name as on :class:`~qbsp_rl.QBSPForest`)."""
         return int(self.n_features)
@@ -299,6 +364,7 @@ class FlatForest:
         ``for_act`` the greedy actions instead, from the trees that can change the argmax summed as
         :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
         n, m = X.shape[0], self.n_actions
+        X = self._cut_x(X)
         qs = self._qs
         if qs is not None:
             out = np.empty((0, m)) if for_act else np.empty((n, m))
@@ -341,6 +407,7 @@ class FlatForest:
         """Leaf reached in every tree, as a node index local to that tree; shape (n, T)."""
         X, _ = self._check(X)
         out = np.empty((X.shape[0], self.n_trees), dtype=np.int64)
+        X = self._cut_x(X)
         _run(n_jobs, (_pk.apply_serial, _pk.apply_parallel), X, self._node_i, self._node_f, self._tinfo, out)
         return out
 
@@ -354,11 +421,15 @@ class FlatForest:
         }
         arrays = {name: getattr(self, name) for name in _INT_FIELDS + _FLOAT_FIELDS}
         arrays["tree_action"] = self.tree_action
+        if self.n_directions:
+            arrays["directions"] = self.directions
         return meta, arrays
 
     @classmethod
     def from_arrays(cls, meta: dict, arrays: dict) -> "FlatForest":
         kw = {name: np.asarray(arrays[name]) for name in _INT_FIELDS + _FLOAT_FIELDS + ("tree_action",)}
+        if "directions" in arrays:  # (written only by forests with derived features)
+            kw["directions"] = np.asarray(arrays["directions"])
         return cls(
             n_features=int(meta["n_features"]),
             n_actions=int(meta["n_actions"]),

@@ -15,7 +15,8 @@ from numbers import Integral
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import _fitting, _flatten, _persist, _ranking, _smc
+from . import _directions, _fitting, _flatten, _persist, _ranking, _smc
+from ._kernels.predict import cut_features as _cut_features
 from ._persist import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (re-exported)
 from ._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
 from .buffer import TransitionBuffer
@@ -28,7 +29,7 @@ __all__ = ["QBSPForest", "NotFittedError"]
 _TARGETS = ("q", "advantage", "shared")
 _PROPOSALS = ("posterior", "prior")
 _LEAF_VALUES = ("posterior", "tilted")
-_STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed")
+_STRUCTURAL = ("n_actions", "target", "trees_per_action", "window", "seed", "n_directions")
 _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algorithm.md §7.1)
 # n_candidates="auto": about this many candidate directions per leaf, shared out over the pairs with at least
 # 4 and at most 16 angles per pair (docs/algorithm.md §7.1, session 11)
@@ -127,6 +128,17 @@ class QBSPForest:
         posterior mean moved as far as the ranking loss of the leaf's states pays for (k posterior standard
         deviations cost k² / 2 against κ times the loss saved; docs/algorithm.md §3.7). ``"tilted"`` orders the window's actions
         better; in play it measured no better than the posterior means (LunarLander-v3, 10 seeds).
+    n_directions : int or "auto", default "auto"
+        Derived features: k linear combinations of the state, fixed at the first batch, that the pairwise
+        cuts may read beside the raw features (a cut on a derived feature is an oblique cut over all the
+        features it combines). The directions are the leading singular vectors of a least-squares fit of
+        the first batch's advantages on the scaled state (:mod:`qbsp_rl._directions`): where a linear model
+        of the teacher's action preferences changes. ``"auto"`` is min(m - 1, d - 2) (:attr:`n_directions_`):
+        3 on LunarLander-v3, 1 on CartPole-v1, 2 on Acrobot-v1, none on MountainCar-v0 (two features: a
+        pairwise cut already takes every direction of the plane). ``0`` is the paper's raw-feature cuts.
+        Measured on LunarLander-v3 (``distill`` defaults, 100 episodes, docs/algorithm.md §7.1):
+        see the session 13 entry. The flat view, export, importance and verification express such cuts
+        over the raw state (:meth:`FlatForest.cut_weights <qbsp_rl.flat.FlatForest.cut_weights>`).
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
         batch size reproduces the paper's literal "the buffer is cleared" reading. The cost per batch grows
@@ -166,7 +178,8 @@ class QBSPForest:
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
                  proposal="posterior", n_candidates="auto", n_particles="auto", n_stages=8, ranking_weight=0.9,
-                 ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", window=30_000,
+                 ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", n_directions="auto",
+                 window=30_000,
                  min_leaf_samples=6, min_child_samples=1, n_sweeps=1, feature_bounds=None, seed=None, n_jobs=-1):
         self.n_actions = n_actions
         self.target = target
@@ -181,6 +194,7 @@ class QBSPForest:
         self.ranking_temperature = ranking_temperature
         self.ranking_loss = ranking_loss
         self.leaf_values = leaf_values
+        self.n_directions = n_directions
         self.window = window
         self.min_leaf_samples = min_leaf_samples
         self.min_child_samples = min_child_samples
@@ -201,7 +215,7 @@ class QBSPForest:
             "n_candidates": self.n_candidates, "n_particles": self.n_particles,
             "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
             "ranking_temperature": self.ranking_temperature, "ranking_loss": self.ranking_loss,
-            "leaf_values": self.leaf_values, "window": self.window,
+            "leaf_values": self.leaf_values, "n_directions": self.n_directions, "window": self.window,
             "min_leaf_samples": self.min_leaf_samples, "min_child_samples": self.min_child_samples,
             "n_sweeps": self.n_sweeps, "feature_bounds": fb,
             "seed": self.seed, "n_jobs": self.n_jobs,
@@ -219,6 +233,12 @@ class QBSPForest:
         for name in ("trees_per_action", "n_stages", "window", "min_leaf_samples", "min_child_samples",
                      "n_sweeps"):
             check_int(getattr(self, name), name, owner, low=1)
+        if isinstance(self.n_directions, str):
+            if self.n_directions != "auto":
+                raise ParameterValueError(param_message("n_directions", owner, "an int >= 0 or 'auto'",
+                                                        self.n_directions))
+        else:
+            check_int(self.n_directions, "n_directions", owner, low=0)
         for name in ("n_candidates", "n_particles"):
             value = getattr(self, name)
             if isinstance(value, str):
@@ -264,12 +284,19 @@ class QBSPForest:
         """Candidate angles per dimension pair in use: ``n_candidates``, or what ``"auto"`` resolved to for
         this forest's features (16 up to four features, 9 for five, 6 for six, 4 from seven up)."""
         self._check_fitted()
-        return self._resolve_candidates(self.n_features_in_)
+        return self._resolve_candidates(self._lo.shape[0])
 
     def _resolve_max_leaves(self, n_features):
         if isinstance(self.max_leaves, str):  # "auto" (validated)
             return max(32, 8 * int(n_features))
         return self.max_leaves
+
+    @property
+    def n_directions_(self) -> int:
+        """Derived features in use (``n_directions``, or what ``"auto"`` resolved to, capped by the rank of the
+        first batch's linear fit)."""
+        self._check_fitted()
+        return int(self._directions.shape[0])
 
     @property
     def max_leaves_(self) -> int | None:
@@ -346,13 +373,13 @@ class QBSPForest:
             raise NotFittedError("This QBSPForest is not fitted yet: call partial_fit with some data first.")
 
     # ------------------------------------------------------------------ learning
-    def _init_scaling(self, X):
+    def _init_scaling(self, X, bounds=True):
         d = X.shape[1]
         q_lo = np.quantile(X, 0.01, axis=0)
         q_hi = np.quantile(X, 0.99, axis=0)
         lo = q_lo.copy()
         hi = q_hi.copy()
-        if self.feature_bounds is not None:
+        if bounds and self.feature_bounds is not None:
             b_lo = np.broadcast_to(np.asarray(self.feature_bounds[0], dtype=np.float64), (d,))
             b_hi = np.broadcast_to(np.asarray(self.feature_bounds[1], dtype=np.float64), (d,))
             ok = np.isfinite(b_lo) & np.isfinite(b_hi) & (b_hi > b_lo)
@@ -364,6 +391,24 @@ class QBSPForest:
             full = X.max(axis=0) - X.min(axis=0)
             span[narrow] = np.where(full[narrow] > 1e-12, full[narrow], 1.0)
         return lo, span
+
+    def _resolve_directions(self, n_features) -> int:
+        if isinstance(self.n_directions, str):  # "auto" (validated)
+            return _directions.auto_directions(n_features, self.n_actions)
+        return int(self.n_directions)
+
+    def _init_features(self, X, Q):
+        """The first batch fixes the features the trees cut: the raw ones' scaling, the derived features'
+        directions (:mod:`qbsp_rl._directions`) and their scaling (the same quantile rule, no bounds)."""
+        lo, scale = self._init_scaling(X)
+        D = _directions.fit_directions(X, Q, lo, scale, self._resolve_directions(X.shape[1]))
+        if D.shape[0]:
+            Xa = np.empty((X.shape[0], X.shape[1] + D.shape[0]))
+            _cut_features(X, D, Xa)
+            Z = Xa[:, X.shape[1]:]
+            zlo, zscale = self._init_scaling(Z, bounds=False)
+            lo, scale = np.concatenate([lo, zlo]), np.concatenate([scale, zscale])
+        self._lo, self._scale, self._directions = lo, scale, D
 
     def _make_slots(self):
         m = self.n_actions
@@ -416,10 +461,11 @@ class QBSPForest:
         if not fitted:
             entropy = self.seed if self.seed is not None else int(np.random.SeedSequence().entropy)
             self._entropy = entropy
-            self._lo, self._scale = self._init_scaling(X)
-            d = X.shape[1]
+            self._init_features(X, Q)
+            d = self._lo.shape[0]  # raw and derived features: the cuts' dimension pairs range over both
             self._pairs = (np.array([(i, j) for i in range(d) for j in range(i + 1, d)], dtype=np.int64)
                            if d >= 2 else np.zeros((1, 2), np.int64))
+            d = X.shape[1]
             self._slots = self._make_slots()
             self._window = TransitionBuffer(self.window, d, self.n_actions)
             self._n_batches = 0
@@ -431,7 +477,8 @@ class QBSPForest:
             state = self._fit_batch(X, Q, slots, window, not fitted, self._resolve_max_leaves(X.shape[1]))
         except BaseException:
             if not fitted:
-                for name in ("_entropy", "_lo", "_scale", "_pairs", "_slots", "_window", "_n_batches"):
+                for name in ("_entropy", "_lo", "_scale", "_directions", "_pairs", "_slots", "_window",
+                             "_n_batches"):
                     self.__dict__.pop(name, None)
             raise
         # commit
@@ -448,13 +495,19 @@ class QBSPForest:
     def _commit_structure(self) -> None:
         """Record the structural parameters the trees were built with and freeze the prediction view."""
         self._structure = {name: getattr(self, name) for name in _STRUCTURAL}
-        n_features = self.n_features_in_ if hasattr(self, "n_features_in_") else self._lo.shape[0]
-        self.flat_ = _flatten.flatten(self._slots, self._lo, self._scale, self._pairs, n_features, self.n_actions)
+        self.flat_ = _flatten.flatten(self._slots, self._lo, self._scale, self._pairs, self._directions,
+                                      self.n_actions)
 
     def _seed_key(self, *key):
         return (self._n_batches,) + tuple(int(k) for k in key)
 
     def _scale_x(self, X):
+        """Raw states (n, d) → the scaled features the trees cut: raw then derived, (n, d + k)."""
+        D = self._directions
+        if D.shape[0]:
+            Xa = np.empty((X.shape[0], X.shape[1] + D.shape[0]))
+            _cut_features(np.ascontiguousarray(X, dtype=np.float64), D, Xa)
+            X = Xa
         return np.ascontiguousarray((X - self._lo) / self._scale)
 
     def _fit_batch(self, X, Q, slots, window, first, max_leaves_cap):

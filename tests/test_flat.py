@@ -14,8 +14,20 @@ def threaded_kernels_on_small_batches(monkeypatch):
     monkeypatch.setattr(flat_module, "_PARALLEL_ROWS", 1)
 
 
+def _python_cut_x(flat, x):
+    """The raw state then its derived features, each summed in feature order (what the kernels compute)."""
+    z = []
+    for row in flat.directions:
+        acc = 0.0
+        for j in range(len(x)):
+            acc += row[j] * x[j]
+        z.append(acc)
+    return np.concatenate([np.asarray(x, dtype=np.float64), z])
+
+
 def _oracle_predict(flat, X):
     out = np.tile(flat.bias, (len(X), 1))
+    X = [_python_cut_x(flat, x) for x in X]
     for t in range(flat.n_trees):
         for i, x in enumerate(X):
             k = int(flat.tree_offset[t])
@@ -115,6 +127,7 @@ def test_flat_view_reads_like_the_forest():
 def _python_leaf(flat, t, x):
     """Reference traversal of the public arrays: left child iff w1 x[f1] + w2 x[f2] < b, right = left + 1."""
     k = int(flat.tree_offset[t])
+    x = _python_cut_x(flat, x)
     while flat.left[k] >= 0:
         k = int(flat.left[k]) + (0 if flat.w1[k] * x[flat.f1[k]] + flat.w2[k] * x[flat.f2[k]] < flat.b[k] else 1)
     return k
@@ -127,7 +140,7 @@ def _python_q(flat, x, trees):
     return q
 
 
-def _random_forest(n_leaves, n_trees=3, d=4, m=2, seed=0, depth_first=True, ties=False):
+def _random_forest(n_leaves, n_trees=3, d=4, m=2, seed=0, depth_first=True, ties=False, n_dir=0):
     """A hand-made FlatForest: unbalanced trees (the deepest leaf is split most of the time), dyadic cuts
     so that grid states land exactly on cut lines, and leaf values from a small set (frequent Q ties,
     including ties broken by the last bit; the same bias for every action). Tree 0 is a value tree (a constant row per node)."""
@@ -148,8 +161,8 @@ def _random_forest(n_leaves, n_trees=3, d=4, m=2, seed=0, depth_first=True, ties
             depth += [depth[k] + 1] * 2
         n = len(left)
         cols["left"] += left
-        f1 = rng.integers(0, d, n)
-        f2 = rng.integers(0, d, n)
+        f1 = rng.integers(0, d + n_dir, n)
+        f2 = rng.integers(0, d + n_dir, n)
         cols["f1"] += f1.tolist()
         cols["f2"] += f2.tolist()
         cols["w1"] += rng.choice([1.0, -1.0, 0.5, 2.0], n).tolist()
@@ -172,10 +185,11 @@ def _random_forest(n_leaves, n_trees=3, d=4, m=2, seed=0, depth_first=True, ties
         s = slice(offsets[t], offsets[t + 1])
         glob[s] = np.where(glob[s] >= 0, glob[s] + offsets[t], -1)
     n = offsets[-1]
+    directions = rng.choice([0.0, 0.5, -1.0, 0.25], (n_dir, d))  # dyadic: derived features of grid states are exact
     return FlatForest(n_features=d, n_actions=m, tree_offset=offsets, left=glob, f1=cols["f1"], f2=cols["f2"],
                       w1=cols["w1"], w2=cols["w2"], b=cols["b"], value=np.vstack(values),
-                      bias=np.full(m, 0.125), n_samples=np.ones(n), sse=np.zeros(n), lo=np.zeros(d),
-                      scale=np.ones(d), tree_kind=tuple(kinds), tree_action=actions)
+                      bias=np.full(m, 0.125), n_samples=np.ones(n), sse=np.zeros(n), lo=np.zeros(d + n_dir),
+                      scale=np.ones(d + n_dir), tree_kind=tuple(kinds), tree_action=actions, directions=directions)
 
 
 def _grid_states(n, d, seed):
@@ -183,19 +197,23 @@ def _grid_states(n, d, seed):
     return rng.integers(-6, 7, (n, d)) * 0.125  # dyadic: w1 x1 + w2 x2 is exact, often exactly b
 
 
-@pytest.mark.parametrize("n_leaves, m, bitvector", [
-    ((1, 32, 32), 2, True),        # CartPole-sized, a one-leaf value tree
-    ((64, 64, 7, 64), 3, True),    # 64 leaves: the last bit of the mask is a leaf
-    ((20, 100, 30), 2, False),     # > 64 leaves: the traversal kernels
+@pytest.mark.parametrize("n_leaves, m, bitvector, k", [
+    ((1, 32, 32), 2, True, 0),        # CartPole-sized, a one-leaf value tree
+    ((64, 64, 7, 64), 3, True, 0),    # 64 leaves: the last bit of the mask is a leaf
+    ((20, 100, 30), 2, False, 0),     # > 64 leaves: the traversal kernels
+    ((1, 48, 40), 2, True, 2),        # cuts on two derived features as well
+    ((20, 100, 30), 3, False, 1),
 ])
-def test_kernels_match_a_python_traversal_on_unbalanced_trees(n_leaves, m, bitvector):
-    flat = _random_forest(n_leaves, n_trees=len(n_leaves), m=m, seed=len(n_leaves) + m)
+def test_kernels_match_a_python_traversal_on_unbalanced_trees(n_leaves, m, bitvector, k):
+    flat = _random_forest(n_leaves, n_trees=len(n_leaves), m=m, seed=len(n_leaves) + m, n_dir=k)
+    assert flat.n_directions == k
     assert (flat._qs is not None) == bitvector
     depths = flat._tinfo[:, 1]
     assert depths.max() >= 12  # unbalanced and deep
     X = np.vstack([_grid_states(3000, 4, 1), np.random.default_rng(2).normal(size=(1001, 4))])
-    on_a_cut = [flat.w1[k] * x[flat.f1[k]] + flat.w2[k] * x[flat.f2[k]] == flat.b[k]
-                for x in X[:200] for k in np.flatnonzero(flat.left >= 0)]
+    Xc = flat.cut_features(X)
+    on_a_cut = [flat.w1[j] * x[flat.f1[j]] + flat.w2[j] * x[flat.f2[j]] == flat.b[j]
+                for x in Xc[:200] for j in np.flatnonzero(flat.left >= 0)]
     assert np.mean(on_a_cut) > 0.02  # many (state, cut) pairs sit exactly on the line
     ref = np.array([_python_q(flat, x, range(flat.n_trees)) for x in X])
     np.testing.assert_array_equal(flat.predict(X), ref)  # bit for bit, summed in tree order
@@ -205,9 +223,10 @@ def test_kernels_match_a_python_traversal_on_unbalanced_trees(n_leaves, m, bitve
     np.testing.assert_array_equal(flat.apply(X), leaves)
 
 
-@pytest.mark.parametrize("n_leaves", [(1, 32, 32), (16, 64, 64), (8, 90, 70)])
-def test_batch_act_is_single_state_act_bit_for_bit_at_near_ties(n_leaves):
-    flat = _random_forest(n_leaves, seed=sum(n_leaves), ties=True)
+@pytest.mark.parametrize("n_leaves, k", [((1, 32, 32), 0), ((16, 64, 64), 0), ((8, 90, 70), 0), ((1, 32, 32), 3),
+                                         ((8, 90, 70), 1)])
+def test_batch_act_is_single_state_act_bit_for_bit_at_near_ties(n_leaves, k):
+    flat = _random_forest(n_leaves, seed=sum(n_leaves), ties=True, n_dir=k)
     X = np.vstack([_grid_states(4000, 4, 3), np.random.default_rng(4).normal(size=(500, 4))])
     act_trees = [t for t in range(flat.n_trees) if flat.tree_kind[t] != "value"]
     q = np.array([_python_q(flat, x, act_trees) for x in X])
@@ -329,3 +348,32 @@ print("ok")
     env = {**os.environ, "NUMBA_THREADING_LAYER": "workqueue", "NUMBA_NUM_THREADS": "2"}
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+
+
+def test_derived_features_are_validated_carried_and_read_as_raw_inequalities():
+    """``directions`` must be (k, n_features) and finite, with lo / scale covering the d + k cut features; the
+    arrays round trip carries them; ``cut_weights`` routes every state as the kernels do (dyadic grid: exact)."""
+    flat = _random_forest((1, 40, 40), n_dir=2, seed=9)
+    X = _grid_states(2000, 4, 8)
+    W, b = flat.cut_weights()
+    internal = np.flatnonzero(flat.left >= 0)
+    Xc = flat.cut_features(X)
+    pair = flat.w1[internal] * Xc[:, flat.f1[internal]] + flat.w2[internal] * Xc[:, flat.f2[internal]]
+    np.testing.assert_array_equal(X @ W[internal].T < b[internal], pair < flat.b[internal])
+    assert np.all(W[flat.left < 0] == 0)
+    meta, arrays = flat.to_arrays()
+    back = FlatForest.from_arrays(meta, arrays)
+    np.testing.assert_array_equal(back.directions, flat.directions)
+    np.testing.assert_array_equal(back.predict(X), flat.predict(X))
+    plain = _random_forest((1, 8, 8), seed=9)
+    assert "directions" not in plain.to_arrays()[1] and plain.n_directions == 0
+    assert plain.cut_features(X) is not None and np.array_equal(plain.cut_features(X), X)
+    kw = {name: arrays[name] for name in arrays}
+    with pytest.raises(ValueError, match=r"directions must be a finite \(k, 4\) array. Got shape \(2, 3\)"):
+        FlatForest(n_features=4, n_actions=2, tree_kind=tuple(meta["tree_kind"]),
+                   **{**kw, "directions": np.ones((2, 3))})
+    with pytest.raises(ValueError, match=r"lo must have shape \(6,\) \(the 4 features and 2 derived ones\)"):
+        FlatForest(n_features=4, n_actions=2, tree_kind=tuple(meta["tree_kind"]), **{**kw, "lo": np.zeros(4)})
+    with pytest.raises(ValueError, match=r"f1 must index features 0..3"):
+        FlatForest(n_features=4, n_actions=2, tree_kind=tuple(meta["tree_kind"]),
+                   **{**kw, "directions": np.zeros((0, 4)), "lo": np.zeros(4), "scale": np.ones(4)})

@@ -157,12 +157,15 @@ def test_auto_particles_follow_the_proposal():
 
 def test_auto_candidates_spend_about_96_per_leaf(tmp_path):
     """n_candidates="auto" (the default) is floor(96 / P) angles per pair clipped to [4, 16], for
-    P = d (d - 1) / 2 pairs; the fit uses exactly that, and "auto" is what is saved."""
+    P = c (c - 1) / 2 pairs of the c features the cuts read (raw and derived); the fit uses exactly that,
+    and "auto" is what is saved."""
     resolved = {}
     for d in (2, 3, 4, 5, 6, 7, 8):
         X, Q = toy(300, d=d)
-        resolved[d] = QBSPForest(2, seed=0, **SMALL).partial_fit(X, Q).n_candidates_
+        resolved[d] = QBSPForest(2, seed=0, n_directions=0, **SMALL).partial_fit(X, Q).n_candidates_
     assert resolved == {2: 16, 3: 16, 4: 16, 5: 9, 6: 6, 7: 4, 8: 4}
+    X, Q = toy(300, d=4)  # two actions: "auto" adds one derived feature, so 5 features, 10 pairs
+    assert QBSPForest(2, seed=0, **SMALL).partial_fit(X, Q).n_candidates_ == 9
     X, Q = toy(400, d=2)
     auto = QBSPForest(2, seed=3, **SMALL).partial_fit(X, Q)
     same = QBSPForest(2, seed=3, n_candidates=16, **SMALL).partial_fit(X, Q)
@@ -545,3 +548,95 @@ def test_auto_max_leaves_grows_with_the_features_and_caps_the_trees():
         QBSPForest(2, max_leaves="many").partial_fit(X3, Q3)
     with pytest.raises(NotFittedError):
         QBSPForest(2).max_leaves_
+
+
+def linear_policy(n, seed=0, d=5):
+    """Advantages that switch on one linear form of every feature (as LunarLander's teacher steers)."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, size=(n, d))
+    w = np.array([1.0, -2.0, 0.5, 1.5, -1.0])[:d]
+    z = X @ w
+    V = 1.0 + 0.5 * X[:, 0]
+    return X, np.stack([V + z, V - z, V + 0.2 * X[:, 1]], axis=1), w
+
+
+def test_derived_features_follow_the_linear_advantages_and_are_saved(tmp_path):
+    """``n_directions="auto"`` (min(m - 1, d - 2)) appends derived features fitted at the first batch: here the
+    advantages vary along w (actions 0 / 1) and along x_1 (action 2), so the two directions span those two
+    vectors; the flat view computes them, batch and single-state ``act`` agree, and a save keeps them."""
+    X, Q, w = linear_policy(1500)
+    f = QBSPForest(3, seed=0, **{**SMALL, "window": 1500}).partial_fit(X[:800], Q[:800])
+    D = f._directions
+    assert D.shape == (2, 5) and f.flat().n_directions == 2
+    assert f._lo.shape == (7,) and f._pairs.shape == (21, 2)
+    # w and e_1 lie in the span of the rows of D (in raw units): the least-squares residual is ~0
+    for target in (w, np.eye(5)[1]):
+        coef, *_ = np.linalg.lstsq(D.T, target, rcond=None)
+        assert np.linalg.norm(D.T @ coef - target) < 1e-8 * np.linalg.norm(target)
+    f.partial_fit(X[800:], Q[800:])
+    flat = f.flat()
+    np.testing.assert_array_equal(flat.cut_features(X)[:, :5], X)
+    np.testing.assert_allclose(flat.cut_features(X)[:, 5:], X @ D.T, rtol=1e-12, atol=1e-12)
+    batch = f.act(X[:400])
+    assert [f.act(x) for x in X[:400]] == batch.tolist()
+    assert [flat.act(x) for x in X[:400]] == batch.tolist()
+    f.save(tmp_path / "derived.qbsp")
+    again = QBSPForest.load(tmp_path / "derived.qbsp")
+    np.testing.assert_array_equal(again._directions, D)
+    np.testing.assert_array_equal(again.predict(X), f.predict(X))
+    assert again.get_params()["n_directions"] == "auto"
+
+
+def test_derived_features_cut_linear_policies_better_and_can_be_turned_off():
+    """With the same leaves, trees that may cut the learnt linear form order the actions better than trees
+    on the raw features alone; ``n_directions=0`` gives the raw-feature forest (no directions anywhere)."""
+    X, Q, _ = linear_policy(2400, seed=1)
+    Xt, Qt, _ = linear_policy(2000, seed=2)
+    agree = {}
+    for k in ("auto", 0):
+        f = QBSPForest(3, seed=0, n_directions=k, **{**SMALL, "window": 2400})
+        f.partial_fit(X[:1200], Q[:1200]).partial_fit(X[1200:], Q[1200:])
+        agree[k] = np.mean(f.act(Xt) == Qt.argmax(1))
+        assert f.flat().n_directions == (2 if k == "auto" else 0)
+    assert agree["auto"] > agree[0] + 0.03, agree
+
+
+def test_n_directions_is_validated_and_structural():
+    X, Q, _ = linear_policy(300)
+    with pytest.raises(ValueError, match=r"The 'n_directions' parameter of QBSPForest must be an int >= 0 or 'auto'. "
+                                         r"Got 'some'"):
+        QBSPForest(3, n_directions="some").partial_fit(X, Q)
+    with pytest.raises(ValueError, match=r"The 'n_directions' parameter of QBSPForest must be an int >= 0. Got -1"):
+        QBSPForest(3, n_directions=-1).partial_fit(X, Q)
+    with pytest.raises(TypeError, match="n_directions"):
+        QBSPForest(3, n_directions=1.5).partial_fit(X, Q)
+    f = QBSPForest(3, seed=0, n_directions=1, **SMALL).partial_fit(X, Q)
+    assert f._directions.shape == (1, 5)
+    f.n_directions = 2
+    with pytest.raises(ValueError, match="'n_directions' parameter of QBSPForest cannot change"):
+        f.partial_fit(X, Q)
+    # more directions asked than the fit has rank for: the rank decides (three actions: at most two)
+    g = QBSPForest(3, seed=0, n_directions=4, **SMALL).partial_fit(X, Q)
+    assert g._directions.shape == (2, 5)
+
+
+def test_format_3_files_without_derived_features_load_with_none(tmp_path):
+    """A format-3 file (before derived features: no ``n_directions`` parameter, no ``directions`` array) loads
+    as a forest on the raw features that predicts what it predicted and goes on learning without any."""
+    import json
+
+    X, Q = toy(900, seed=4)
+    f = QBSPForest(2, seed=2, n_directions=0, **SMALL).partial_fit(X[:600], Q[:600])
+    f.save(tmp_path / "now.qbsp")
+    with np.load(tmp_path / "now.qbsp", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "directions"}
+    meta = json.loads(str(arrays["__meta__"]))
+    meta["version"] = 3
+    del meta["params"]["n_directions"]
+    arrays["__meta__"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "v3.npz", **arrays)
+    old = QBSPForest.load(tmp_path / "v3.npz")
+    assert old.n_directions == 0 and old.flat().n_directions == 0
+    np.testing.assert_array_equal(old.predict(X), f.predict(X))
+    old.partial_fit(X[600:], Q[600:])
+    assert old._directions.shape == (0, 3) and old.n_batches_ == 2

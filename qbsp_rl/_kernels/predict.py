@@ -34,6 +34,11 @@ Three layouts, all built once per view by :meth:`FlatForest._pack`:
   :func:`pack_act_buffer`); node records of 32 bytes, two per cache line, and trees descended two at
   a time so the two chains of dependent loads overlap.
 
+**Derived features** (``QBSPForest(n_directions=...)``): a cut may read feature ``f >= d``, the linear
+feature ``z = D[f - d] . x`` of the raw state. :func:`cut_features` writes ``[x, D x]`` for a batch (the
+batch kernels then read it as states of ``d + k`` features) and :func:`act_one` computes the same sums in
+the same order (a plain loop over j, no BLAS), so batch and single-state results still agree bit for bit.
+
 Batch kernels also check that every state is finite (they return the number of non-finite entries),
 so the caller makes no extra pass over the states. Batch ``act`` and ``act_one`` sum the same trees
 (those that can change the argmax) in the same order, so they agree bit for bit, ties included.
@@ -241,7 +246,8 @@ predict_serial, predict_parallel = _twins(_predict_impl)
 # ---------------------------------------------------------------------------- one state
 # Buffer layout (float64, with an int64 view of the same memory):
 #   ints [0:8]         : n_features d (-1: no fast path), n_actions m, number of trees T, node offset,
-#                        value offset, bias offset
+#                        value offset, bias offset, number of derived features k, their offset
+#   float [dir offset + d j : + d] : the coefficients of derived feature j (z_j = D[j] . x)
 #   ints [8:8+2T]      : root record and depth of every tree that can change the argmax
 #   node record r at node offset + 4 r: [w1, w2, b, (next << 32) | (f1 << 16) | f2]
 #                        (a leaf: w1 = w2 = 0, b = 1, next = r, so a step stays there)
@@ -249,24 +255,30 @@ predict_serial, predict_parallel = _twins(_predict_impl)
 _HDR = 8
 
 
-def pack_act_buffer(node_i, node_f, value, tinfo, bias, n_features):
-    """The single float64 buffer :func:`act_one` reads (``tinfo``: root and depth of the trees to sum)."""
+def pack_act_buffer(node_i, node_f, value, tinfo, bias, n_features, directions=None):
+    """The single float64 buffer :func:`act_one` reads (``tinfo``: root and depth of the trees to sum;
+    ``directions`` (k, n_features): the derived features' coefficients, if any)."""
     n, m = value.shape
     T = tinfo.shape[0]
+    D = np.zeros((0, n_features)) if directions is None else np.asarray(directions, np.float64)
+    k = D.shape[0]
     node_off = _HDR + 2 * T
     node_off += node_off % 2  # 16-byte aligned records: two per cache line
     val_off = node_off + 4 * n
     bias_off = val_off + m * n
-    buf = np.zeros(bias_off + m)
+    dir_off = bias_off + m
+    buf = np.zeros(dir_off + D.size)
     bi = buf.view(np.int64)
-    bi[:6] = (n_features if n_features < 1 << 16 else -1, m, T, node_off, val_off, bias_off)
+    fast = n_features + k < 1 << 16
+    bi[:8] = (n_features if fast else -1, m, T, node_off, val_off, bias_off, k, dir_off)
+    buf[dir_off:] = D.ravel()
     bi[_HDR:_HDR + 2 * T] = np.asarray(tinfo, np.int64).ravel()
     rec = buf[node_off:val_off].reshape(n, 4)
     rec[:, :3] = node_f
     code = (node_i[:, 0].astype(np.int64) << 32) | (node_i[:, 1].astype(np.int64) << 16) | node_i[:, 2]
     bi[node_off:val_off].reshape(n, 4)[:, 3] = code
     buf[val_off:bias_off] = value.ravel()
-    buf[bias_off:] = bias
+    buf[bias_off:dir_off] = bias
     return buf
 
 
@@ -308,6 +320,38 @@ def act_one(x, buf):
     for j in range(d):
         if not np.isfinite(x[j]):
             return -1
+    k = bi[6]
+    if k == 0:
+        return _act_core(x, buf, bi)
+    xa = np.empty(d + k)
+    _augment_row(x, buf[bi[7]:bi[7] + k * d], d, k, xa)
+    return _act_core(xa, buf, bi)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _augment_row(x, dflat, d, k, out):
+    """``out = [x, D x]`` for one state, D (k, d) read row-major from ``dflat``; sums in j order."""
+    for j in range(d):
+        out[j] = x[j]
+    for i in range(k):
+        z = 0.0
+        for j in range(d):
+            z += dflat[i * d + j] * x[j]
+        out[d + i] = z
+
+
+@njit(cache=True, nogil=True)
+def cut_features(X, D, out):
+    """``out[i] = [X[i], D X[i]]`` (n, d + k): the features the cuts read, summed as :func:`act_one` sums them."""
+    n, d = X.shape
+    k = D.shape[0]
+    dflat = D.ravel()
+    for i in range(n):
+        _augment_row(X[i], dflat, d, k, out[i])
+
+
+@njit(cache=True, nogil=True)
+def _act_core(x, buf, bi):
     m = bi[1]
     T = bi[2]
     val_off = bi[4]
