@@ -12,7 +12,7 @@ ordinary least squares A ≈ c + x' B gives a (d, m) coefficient matrix B whose 
 linear model's action preferences change; its leading left singular vectors u_1, …, u_k (singular values
 above 10⁻⁸ of the largest) are the directions, returned in raw units D_j = u_j / scale (up to a constant
 that the forest's own scaling of z_j absorbs). A linear model of m advantages that sum to zero has rank at
-most m - 1, hence ``"auto"``'s k = min(m - 1, d - 2) (docs/algorithm.md §6).
+most m - 1, hence ``"auto"``'s k = min(m - 1, d - 2), from six features on (docs/algorithm.md §6).
 """
 from __future__ import annotations
 
@@ -56,11 +56,18 @@ def fit_directions(X: np.ndarray, Q: np.ndarray, lo: np.ndarray, scale: np.ndarr
     return np.ascontiguousarray(Us / scale)
 
 
-def auto_directions(n_features: int, n_actions: int) -> int:
-    """``n_directions="auto"``: min(m - 1, d - 2), none up to two features (a pairwise cut already takes
-    every direction of a plane).
+#: ``n_directions="auto"`` adds derived features from this many raw features on (docs/algorithm.md §6, §7.1)
+AUTO_MIN_FEATURES = 6
 
-    >>> auto_directions(8, 4), auto_directions(4, 2), auto_directions(2, 3)
-    (3, 1, 0)
+
+def auto_directions(n_features: int, n_actions: int) -> int:
+    """``n_directions="auto"``: min(m - 1, d - 2) from d = 6 features on, none below. Measured: on CartPole-v1
+    (d = 4) one derived feature regressed a little better but played worse in teacher mode (387 against 444
+    over ten seeds); on LunarLander-v3 (d = 8) three lifted ``distill`` from 200.5 to 223.9.
+
+    >>> auto_directions(8, 4), auto_directions(6, 3), auto_directions(4, 2), auto_directions(2, 3)
+    (3, 2, 0, 0)
     """
+    if int(n_features) < AUTO_MIN_FEATURES:
+        return 0
     return max(0, min(int(n_actions) - 1, int(n_features) - 2))

@@ -29,8 +29,15 @@ def _clip(poly: list, a: float, b: float, c: float) -> list:
 
 
 def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box) -> list:
-    """(leaf, polygon) for tree t's leaves in the slice through x0 spanned by features i (u) and j (v)."""
+    """(leaf, polygon) for tree t's leaves in the slice through x0 spanned by features i (u) and j (v).
+
+    A cut reading features other than i and j is a line in the slice with those features held at x0; a cut on
+    a derived feature is taken in its dense form over the raw state (:meth:`FlatForest.cut_weights`), so it
+    becomes the line ``W[i] u + W[j] v < b - sum of W[f] x0[f] over the other features``.
+    """
     (u0, u1), (v0, v1) = box
+    d = flat.n_features
+    W = flat.cut_weights()[0] if flat.n_directions else None
     polys = []
     stack = [(int(flat.tree_offset[t]), [(u0, v0), (u1, v0), (u1, v1), (u0, v1)])]
     while stack:
@@ -42,13 +49,17 @@ def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box
             continue
         a = b = 0.0
         c = float(flat.b[k])
-        for w, f in ((flat.w1[k], flat.f1[k]), (flat.w2[k], flat.f2[k])):
-            if f == i:
-                a += w
-            elif f == j:
-                b += w
-            else:
-                c -= w * x0[f]
+        if W is not None and (flat.f1[k] >= d or flat.f2[k] >= d):
+            a, b = float(W[k, i]), float(W[k, j])
+            c -= sum(float(W[k, f] * x0[f]) for f in range(d) if f != i and f != j and W[k, f] != 0.0)
+        else:
+            for w, f in ((flat.w1[k], flat.f1[k]), (flat.w2[k], flat.f2[k])):
+                if f == i:
+                    a += w
+                elif f == j:
+                    b += w
+                else:
+                    c -= w * x0[f]
         lft = int(flat.left[k])
         if a == 0.0 and b == 0.0:  # the cut does not vary in this slice: one side takes everything
             stack.append((lft if c > 0 else lft + 1, poly))
@@ -62,7 +73,7 @@ def _slice(flat: FlatForest, i: int, j: int, fixed, bounds):
     """(x0, box) of a 2-D slice: the fixed state (default the centre of the training range) and the
     ranges of features i and j (default their training ranges)."""
     d = flat.n_features
-    x0 = flat.lo + flat.scale / 2.0
+    x0 = flat.lo[:d] + flat.scale[:d] / 2.0  # lo and scale go on with the derived features' ranges
     if isinstance(fixed, dict):
         x0 = x0.copy()
         for f, v in fixed.items():
@@ -110,7 +121,9 @@ def plot_partition(
     The slice varies features ``dims = (i, j)`` and holds every other feature at ``fixed``. The
     background colour is the greedy action (``forest.act`` on a ``resolution`` x ``resolution``
     grid of cell centres); the outlines are every tree's leaf cells in the slice, clipped exactly
-    from the cut lines (so overlapping trees show the overlay of their partitions).
+    from the cut lines (so overlapping trees show the overlay of their partitions). A cut on a derived
+    feature (a linear combination of raw features) is the line its dense raw form
+    (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`) draws in the slice.
 
     Parameters
     ----------

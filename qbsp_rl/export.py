@@ -4,8 +4,11 @@ Everything here reads the frozen :class:`~qbsp_rl.flat.FlatForest` (``forest.fla
 :class:`~qbsp_rl.forest.QBSPForest`); no function re-derives a cut. A cut of node ``k`` is printed
 as the raw-unit inequality that prediction evaluates, ``w1[k]*x[f1[k]] + w2[k]*x[f2[k]] < b[k]``
 (true: left child; false: right child), so a reader who evaluates the printed rules by hand gets
-the forest's actions. With ``precision=None`` every number is printed with Python's shortest
-round-trip ``repr``, which makes hand evaluation bit-exact.
+the forest's actions. A forest with derived features (``QBSPForest(n_directions=...)``) prints each
+of them once, before the trees, as ``z[j] = D[j, 0]*x[0] + ...`` over the raw features (zero
+coefficients dropped, summed left to right as prediction sums them); its cuts then name ``z[j]`` like
+any feature. With ``precision=None`` every number is printed with Python's shortest round-trip
+``repr``, which makes hand evaluation bit-exact.
 
 Every public function accepts a ``QBSPForest`` (anything with a ``.flat()`` method) or a
 ``FlatForest``. matplotlib is imported only by :func:`plot_partition`.
@@ -42,7 +45,10 @@ __all__ = [
 ]
 
 JSON_FORMAT = "qbsp-rl.FlatForest"
-JSON_VERSION = 1
+#: The newest format version :func:`from_json` reads. :func:`to_json` writes 2 for a forest with derived
+#: features (the ``directions`` array; a reader of version 1 would not know the cuts read them) and 1 otherwise,
+#: so files without derived features stay readable by older qbsp-rl.
+JSON_VERSION = 2
 
 #: Observation names of the environments the zoo bundles (gymnasium's documentation order).
 KNOWN_FEATURE_NAMES = {
@@ -73,8 +79,13 @@ def _check_precision(precision):
 
 
 def _cut_lhs(flat: FlatForest, k: int, fnames, precision) -> str:
-    """Left-hand side of node k's cut; a zero coefficient's term is dropped (exact: w*x + 0*y == w*x)."""
-    terms = [(flat.w1[k], fnames[flat.f1[k]]), (flat.w2[k], fnames[flat.f2[k]])]
+    """Left-hand side of node k's cut (``fnames``: the raw features' names, then the derived ones')."""
+    return _linear_text([(flat.w1[k], fnames[flat.f1[k]]), (flat.w2[k], fnames[flat.f2[k]])], precision)
+
+
+def _linear_text(terms, precision) -> str:
+    """``w0*n0 + w1*n1 ...`` from (coefficient, name) pairs; a zero coefficient's term is dropped (exact:
+    w*x + 0*y == w*x, up to the sign of a zero sum, which no comparison sees)."""
     terms = [(w, n) for w, n in terms if w != 0.0]
     if not terms:
         return "0"
@@ -87,6 +98,23 @@ def _cut_lhs(flat: FlatForest, k: int, fnames, precision) -> str:
         else:
             out += f" {'-' if neg else '+'} {mag}*{n}"
     return out
+
+
+def _derived_names(fnames, k: int) -> list:
+    """Names of the k derived features: ``z[0]``, ``z[1]``, ... (primed until none clashes with a raw name)."""
+    taken, p = set(fnames), "z"
+    while any(f"{p}[{j}]" in taken for j in range(k)):
+        p += "'"
+    return [f"{p}[{j}]" for j in range(k)]
+
+
+def _with_derived(flat: FlatForest, fnames, precision):
+    """(names of all the features cuts read, one definition line per derived feature)."""
+    k, d = flat.n_directions, flat.n_features
+    znames = _derived_names(fnames, k)
+    defs = [f"{znames[j]} = {_linear_text(list(zip(flat.directions[j], fnames[:d])), precision)}"
+            for j in range(k)]
+    return list(fnames) + znames, defs
 
 
 def _cut_text(flat, k, fnames, precision, *, true_branch: bool) -> str:
@@ -128,7 +156,8 @@ def export_text(forest, *, feature_names=None, action_names=None, precision=4, s
     adds to the Q-vector: ``Q[a] += v`` when only action ``a`` is affected (a per-action tree),
     ``Q[:] += v`` when every action gets the same amount (a value tree), ``Q += [v0, v1, ...]``
     otherwise. The Q-vector of a state is the printed bias plus what each tree's leaf adds; the
-    greedy action is its argmax, ties to the lowest index.
+    greedy action is its argmax, ties to the lowest index. Derived features, if the forest has any,
+    are defined after the bias line (``derived feature z[j] = ...``, a sum over the raw features).
 
     Parameters
     ----------
@@ -165,11 +194,13 @@ def export_text(forest, *, feature_names=None, action_names=None, precision=4, s
     """
     _check_precision(precision)
     flat, fnames, anames = named(forest, feature_names, action_names)
+    fnames, defs = _with_derived(flat, fnames, precision)
     lines = [
         f"Q-BSP forest: {flat.n_trees} trees, {flat.n_features} features, {flat.n_actions} actions. "
         "Q(x) = bias + the rows the leaves below add; action = argmax (ties: lowest).",
         "bias: Q = [" + ", ".join(_fmt(v, precision) for v in flat.bias) + "]",
     ]
+    lines += [f"derived feature {line}" for line in defs]
     for t in range(flat.n_trees):
         lines.append(_tree_title(flat, t, anames))
         # Explicit stack: trees can be deeper than Python's recursion limit allows comfortably.
@@ -229,7 +260,8 @@ def to_json(forest, path=None, *, indent=None) -> str:
     """Serialise the flat forest to versioned JSON (no pickle); optionally write it atomically.
 
     Floats are written with Python's shortest round-trip repr, so :func:`from_json` rebuilds every
-    array bit for bit and the loaded forest gives identical predictions and actions.
+    array bit for bit and the loaded forest gives identical predictions and actions. The document has
+    format version 1, or 2 when the forest has derived features (it then carries their ``directions``).
 
     Parameters
     ----------
@@ -261,7 +293,7 @@ def to_json(forest, path=None, *, indent=None) -> str:
     meta, arrays = flat.to_arrays()
     doc = {
         "format": JSON_FORMAT,
-        "version": JSON_VERSION,
+        "version": 2 if flat.n_directions else 1,  # 2: the cuts may read derived features (``directions``)
         "qbsp_rl_version": __version__,
         "meta": meta,
         "arrays": {name: _encode_array(np.asarray(a)) for name, a in arrays.items()},
@@ -339,7 +371,8 @@ def export_graphviz(forest, *, feature_names=None, action_names=None, precision=
     """The forest as a Graphviz DOT digraph, one cluster per tree.
 
     Internal nodes show their cut; the edge labelled ``true`` leads to the side where the cut holds
-    (the left child). Leaves show what they add to the Q-vector and their window count.
+    (the left child). Leaves show what they add to the Q-vector and their window count. The graph's
+    label holds the bias and the definitions of the derived features, if any.
 
     Parameters
     ----------
@@ -368,6 +401,7 @@ def export_graphviz(forest, *, feature_names=None, action_names=None, precision=
     """
     _check_precision(precision)
     flat, fnames, anames = named(forest, feature_names, action_names)
+    fnames, defs = _with_derived(flat, fnames, precision)
     if trees is None:
         trees = range(flat.n_trees)
     else:
@@ -379,7 +413,8 @@ def export_graphviz(forest, *, feature_names=None, action_names=None, precision=
         "digraph QBSPForest {",
         '  node [shape=box, style="rounded,filled", fillcolor="#ffffff", fontname="Helvetica"];',
         '  edge [fontname="Helvetica"];',
-        f'  label="{_dot_escape("bias: Q = [" + ", ".join(_fmt(v, precision) for v in flat.bias) + "]")}";',
+        f'  label="{_dot_escape("bias: Q = [" + ", ".join(_fmt(v, precision) for v in flat.bias) + "]")}'
+        + "".join("\\n" + _dot_escape(line) for line in defs) + '";',
     ]
     for t in trees:
         out.append(f"  subgraph cluster_{t} {{")

@@ -133,11 +133,12 @@ class QBSPForest:
         cuts may read beside the raw features (a cut on a derived feature is an oblique cut over all the
         features it combines). The directions are the leading singular vectors of a least-squares fit of
         the first batch's advantages on the scaled state (:mod:`qbsp_rl._directions`): where a linear model
-        of the teacher's action preferences changes. ``"auto"`` is min(m - 1, d - 2) (:attr:`n_directions_`):
-        3 on LunarLander-v3, 1 on CartPole-v1, 2 on Acrobot-v1, none on MountainCar-v0 (two features: a
-        pairwise cut already takes every direction of the plane). ``0`` is the paper's raw-feature cuts.
-        Measured on LunarLander-v3 (``distill`` defaults, 100 episodes, docs/algorithm.md §7.1):
-        see the session 13 entry. The flat view, export, importance and verification express such cuts
+        of the teacher's action preferences changes. ``"auto"`` is min(m - 1, d - 2) from d = 6 features on
+        and 0 below (:attr:`n_directions_`): 3 on LunarLander-v3, 2 on Acrobot-v1, none on CartPole-v1 and
+        MountainCar-v0. ``0`` is the paper's raw-feature cuts. Measured (``distill`` defaults, 100
+        episodes, seeds 0-9, docs/algorithm.md §7.1): LunarLander-v3 223.9 with three, >= 200 on 10 of 10
+        (200.5 and 6 of 10 without); CartPole-v1 with one, teacher mode 387 against 444 without, hence
+        none below six features. The flat view, export, importance and verification express such cuts
         over the raw state (:meth:`FlatForest.cut_weights <qbsp_rl.flat.FlatForest.cut_weights>`).
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the

@@ -132,6 +132,11 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
     ``|w1 · scale[f1]|`` and ``|w2 · scale[f2]|``: a cut nearly parallel to an axis credits almost
     all of its gain to the one feature it really thresholds, a 45° cut credits both equally. The
     scaled (not raw) coefficients are used so that a feature's credit does not depend on its units.
+    A cut on a derived feature (``QBSPForest(n_directions=...)``, a linear combination of raw features)
+    credits the raw features: written over the raw state as ``W[k] · x < b[k]``
+    (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`), its coefficient on raw feature i in scaled units is
+    ``W[k, i] · scale[i]``, and its gain is shared in proportion to ``|W[k, i] · scale[i]|``, so the
+    importances stay per raw feature and still sum to the total gain.
     Gains are summed over all nodes of the selected trees (negative gains, possible only through
     rounding, count as 0).
 
@@ -160,7 +165,11 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
     """
     flat = forest.flat()  # QBSPForest and FlatForest alike
     trees = check_option(trees, "trees", "gini_importance", ("all", "policy"))
-    imp = np.zeros(flat.n_features)
+    d = flat.n_features
+    imp = np.zeros(d)
+    if flat.n_directions:  # cuts on derived features: their scaled coefficients on the raw features
+        W, _ = flat.cut_weights()
+        Ws = np.abs(W * flat.scale[:d])
     for t in range(flat.n_trees):
         sl = flat.tree_nodes(t)
         if trees == "policy":
@@ -172,6 +181,12 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
             if lft < 0:
                 continue
             gain = max(0.0, float(flat.sse[k] - flat.sse[lft] - flat.sse[lft + 1]))
+            if flat.f1[k] >= d or flat.f2[k] >= d:
+                c = Ws[k]
+                if c.sum() == 0.0 or not np.isfinite(gain):
+                    continue
+                imp += gain * c / c.sum()
+                continue
             c1 = abs(flat.w1[k] * flat.scale[flat.f1[k]])
             c2 = abs(flat.w2[k] * flat.scale[flat.f2[k]])
             if c1 + c2 == 0.0 or not np.isfinite(gain):

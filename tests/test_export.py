@@ -42,6 +42,27 @@ def hand_forest():
     )
 
 
+def derived_forest():
+    """Cuts that read derived features: z0 = x0 - 0.5 x1 + 0.25 x2 and z1 = 2 x1 - x2 (a zero coefficient), a
+    root on (z0, x0), a second level on raw features, a tree on (z0, z1) and one on z1 twice."""
+    left = [1, 3, -1, -1, -1, 6, -1, -1, 9, -1, -1]
+    f1 = [3, 1, 0, 0, 0, 3, 0, 0, 4, 0, 0]
+    f2 = [0, 2, 0, 0, 0, 4, 0, 0, 4, 0, 0]
+    w1 = [0.8, 1.0, 0, 0, 0, 0.5, 0, 0, 0.3, 0, 0]
+    w2 = [-0.3, 0.5, 0, 0, 0, -1 / 3, 0, 0, -0.1, 0, 0]
+    b = [0.1, -0.2, 0, 0, 0, 0.05, 0, 0, 1 / 7, 0, 0]
+    value = np.zeros((11, 2))
+    value[[2, 3, 4], 0] = [0.1, -0.2, 1 / 3]
+    value[[6, 7]] = [[0.5, -0.25], [-1.0, 0.75]]
+    value[[9, 10]] = [[2.0, 2.0], [-1.25, -1.25]]
+    return FlatForest(
+        n_features=3, n_actions=2, tree_offset=[0, 5, 8, 11], left=left, f1=f1, f2=f2, w1=w1, w2=w2, b=b,
+        value=value, bias=[0.01, -0.02], n_samples=np.arange(11) + 1.0, sse=np.arange(11, 0, -1.0),
+        lo=[-1.0] * 5, scale=[2.0] * 5, tree_kind=("advantage", "shared", "value"), tree_action=[0, -1, -1],
+        directions=[[1.0, -0.5, 0.25], [0.0, 2.0, -1.0]],
+    )
+
+
 @pytest.fixture(scope="module")
 def real_forests():
     from qbsp_rl.forest import QBSPForest
@@ -92,12 +113,32 @@ def test_json_is_versioned_plain_json():
     doc = json.loads(to_json(hand_forest()))
     assert doc["format"] == "qbsp-rl.FlatForest" and doc["version"] == 1
     assert set(doc["arrays"]) >= {"left", "w1", "w2", "b", "value", "bias", "tree_offset"}
+    assert "directions" not in doc["arrays"]  # a forest without derived features: readable by version-1 readers
+
+
+def test_json_round_trip_carries_derived_features():
+    """Version 2 (an old reader refuses it instead of misreading the cuts); directions, predictions, actions
+    and leaves come back bit for bit."""
+    flat = derived_forest()
+    doc = json.loads(to_json(flat))
+    assert doc["version"] == 2 and doc["arrays"]["directions"]["shape"] == [2, 3]
+    back = from_json(json.dumps(doc))
+    assert back.n_directions == 2
+    np.testing.assert_array_equal(back.directions, flat.directions)
+    np.testing.assert_array_equal(back.lo, flat.lo)
+    X = states(3000, 3, seed=5)
+    np.testing.assert_array_equal(back.predict(X), flat.predict(X))
+    np.testing.assert_array_equal(back.act(X), flat.act(X))
+    np.testing.assert_array_equal(back.apply(X), flat.apply(X))
+    assert len(set(map(tuple, flat.apply(X)))) > 4  # the states reach many leaf combinations
+    # a version-1 document that carries directions (written by hand) is read all the same
+    np.testing.assert_array_equal(from_json(json.dumps({**doc, "version": 1})).predict(X), flat.predict(X))
 
 
 def test_json_rejects_newer_wrong_and_corrupted_documents():
     doc = json.loads(to_json(hand_forest()))
-    with pytest.raises(ValueError, match="format version 2, newer than the supported 1"):
-        from_json(json.dumps({**doc, "version": 2}))
+    with pytest.raises(ValueError, match="format version 3, newer than the supported 2"):
+        from_json(json.dumps({**doc, "version": 3}))
     with pytest.raises(ValueError, match="Expected a JSON document with format"):
         from_json(json.dumps({**doc, "format": "something-else"}))
     broken = json.loads(json.dumps(doc))
@@ -147,11 +188,21 @@ def parse_lhs(text, names):
 
 
 def parse_rules(text, names, anames):
-    """An independent reading of export_text's output: bias and one nested tree per 'tree' header."""
+    """An independent reading of export_text's output: bias and one nested tree per 'tree' header.
+
+    ``names`` are the raw features'; the derived features defined after the bias line are appended to them
+    (their definitions in ``parse_rules.derived``, raw-feature terms)."""
     lines = text.splitlines()
     bias = [float(v) for v in re.match(r"bias: Q = \[(.*)\]", lines[1]).group(1).split(", ")]
     trees, cur = [], None
+    derived = []
+    raw = list(names)
     for line in lines[2:]:
+        m = re.match(r"derived feature (\S+) = (.*)$", line)
+        if m and cur is None:
+            derived.append(parse_lhs(m.group(2), raw))
+            names = names + [m.group(1)]
+            continue
         if line.startswith("tree "):
             cur = []
             trees.append(cur)
@@ -179,7 +230,16 @@ def parse_rules(text, names, anames):
         node, end = build(items, 0, 0)
         assert end == len(items)
         parsed.append(node)
+    parse_rules.derived = derived
     return np.array(bias), parsed
+
+
+def linear_value(terms, x):
+    """Left to right, as the printed text reads: the first term, then + each next one."""
+    v = 0.0
+    for i, (w, f) in enumerate(terms):
+        v = w * x[f] if i == 0 else v + w * x[f]
+    return v
 
 
 def parse_leaf(body, anames):
@@ -197,30 +257,29 @@ def parse_leaf(body, anames):
     return row
 
 
-def evaluate_rules(bias, trees, x):
+def evaluate_rules(bias, trees, x, derived=()):
+    x = list(x) + [linear_value(terms, x) for terms in derived]
     q = bias.copy()
     for node in trees:
         while node[0] == "cut":
             _, terms, b, t_node, f_node = node
-            lhs = 0.0
-            for i, (w, f) in enumerate(terms):
-                lhs = w * x[f] if i == 0 else lhs + w * x[f]
-            node = t_node if lhs < b else f_node
+            node = t_node if linear_value(terms, x) < b else f_node
         q = q + node[1]
     return q
 
 
-@pytest.mark.parametrize("which", ["hand", "advantage", "shared", "q"])
+@pytest.mark.parametrize("which", ["hand", "derived", "advantage", "shared", "q"])
 def test_text_rules_evaluated_by_hand_reproduce_the_forest(which, real_forests):
-    forest = hand_forest() if which == "hand" else real_forests[which]
-    flat = forest if which == "hand" else forest.flat()
+    forest = {"hand": hand_forest, "derived": derived_forest}[which]() if which in ("hand", "derived") \
+        else real_forests[which]
+    flat = forest.flat()
     names = [f"feat_{j}" for j in range(flat.n_features)]
     anames = ["left", "stay", "right"][: flat.n_actions] if flat.n_actions == 3 else ["L", "R"]
     text = export_text(forest, feature_names=names, action_names=anames, precision=None)
     bias, trees = parse_rules(text, names, anames)
-    assert len(trees) == flat.n_trees
+    assert len(trees) == flat.n_trees and len(parse_rules.derived) == flat.n_directions
     X = states(1500, flat.n_features, seed=3)
-    Q = np.array([evaluate_rules(bias, trees, x) for x in X])
+    Q = np.array([evaluate_rules(bias, trees, x, parse_rules.derived) for x in X])
     np.testing.assert_array_equal(Q, flat.predict(X))  # the same float operations in the same order
     np.testing.assert_array_equal(np.argmax(Q, axis=1), flat.act(X))
 
@@ -246,6 +305,23 @@ def test_text_rules_show_every_node_once_and_the_tree_kinds():
         export_text(np.zeros(3))
 
 
+def test_text_rules_define_derived_features_once():
+    flat = derived_forest()
+    text = export_text(flat, feature_names=["p", "v", "z[0]"])  # a raw name that clashes with the default
+    lines = text.splitlines()
+    assert lines[2:4] == ["derived feature z'[0] = 1*p - 0.5*v + 0.25*z[0]",
+                          "derived feature z'[1] = 2*v - 1*z[0]"]  # the zero coefficient on p is dropped
+    assert lines[4].startswith("tree 0 ")
+    assert "|--- 0.8*z'[0] - 0.3*p < 0.1" in text and "|--- 0.3*z'[1] - 0.1*z'[1] < 0.1429" in text
+    assert "0.5*z'[0] - 0.3333*z'[1] >= 0.05" in text
+    plain = export_text(flat)
+    assert "derived feature z[0] = 1*x[0] - 0.5*x[1] + 0.25*x[2]" in plain and text.count("derived feature") == 2
+    assert "derived" not in export_text(hand_forest())
+    dot = export_graphviz(flat)
+    assert "\\nz[0] = 1*x[0] - 0.5*x[1] + 0.25*x[2]\\nz[1] = 2*x[1] - 1*x[2]\";" in dot
+    assert "0.8*z[0] - 0.3*x[0] < 0.1" in dot
+
+
 # ------------------------------------------------------------------------------------------ DOT
 def test_graphviz_has_every_node_and_edge():
     flat = hand_forest()
@@ -268,23 +344,38 @@ def polygon_area(poly):
     return 0.5 * abs(np.dot(xs, np.roll(ys, -1)) - np.dot(ys, np.roll(xs, -1)))
 
 
-@pytest.mark.parametrize("which", ["hand", "advantage"])
-def test_leaf_polygons_tile_the_slice_and_match_routing(which, real_forests):
-    flat = hand_forest() if which == "hand" else real_forests["advantage"].flat()
+@pytest.mark.parametrize("which,dims", [("hand", (0, 1)), ("advantage", (0, 1)), ("derived", (0, 1)),
+                                        ("derived", (2, 0)), ("derived", (1, 2))])
+def test_leaf_polygons_tile_the_slice_and_match_routing(which, dims, real_forests):
+    flat = {"hand": hand_forest, "derived": derived_forest}[which]() if which != "advantage" \
+        else real_forests["advantage"].flat()
     d = flat.n_features
+    i, j = dims
     x0 = np.full(d, 0.2)
     box = ((-1.5, 1.5), (-1.0, 1.2))
     area = 3.0 * 2.2
+    n_pieces = 0
     for t in range(flat.n_trees):
-        pieces = _leaf_polygons(flat, t, 0, 1 if d > 1 else 0, x0, box)
+        pieces = _leaf_polygons(flat, t, i, j, x0, box)
         assert abs(sum(polygon_area(p) for _, p in pieces) - area) < 1e-9
         for leaf, poly in pieces:
             if polygon_area(poly) < 1e-6:
                 continue
+            n_pieces += 1
             c = np.mean(poly, axis=0)  # a convex polygon's vertex mean is inside it
             x = x0.copy()
-            x[0], x[1] = c
+            x[i], x[j] = c
             assert flat.apply(x[None, :])[0, t] + flat.tree_offset[t] == leaf
+    assert n_pieces > flat.n_trees  # some cut crosses the slice
+
+
+def test_plot_partition_of_derived_features(tmp_path):
+    pytest.importorskip("matplotlib")
+    flat = derived_forest()
+    fig = plot_partition(flat, dims=(1, 2), resolution=30, path=tmp_path / "d.png")
+    ax = fig.axes[0]
+    assert ax.get_title() == "greedy action at x[0]=0"  # the default slice: the raw features' centre
+    assert (tmp_path / "d.png").read_bytes()[:4] == b"\x89PNG" and len(ax.lines) > flat.n_trees
 
 
 def test_plot_partition_writes_a_png(tmp_path):

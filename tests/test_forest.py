@@ -164,8 +164,11 @@ def test_auto_candidates_spend_about_96_per_leaf(tmp_path):
         X, Q = toy(300, d=d)
         resolved[d] = QBSPForest(2, seed=0, n_directions=0, **SMALL).partial_fit(X, Q).n_candidates_
     assert resolved == {2: 16, 3: 16, 4: 16, 5: 9, 6: 6, 7: 4, 8: 4}
-    X, Q = toy(300, d=4)  # two actions: "auto" adds one derived feature, so 5 features, 10 pairs
+    X, Q = toy(300, d=5)  # "auto" adds no derived feature below six features
     assert QBSPForest(2, seed=0, **SMALL).partial_fit(X, Q).n_candidates_ == 9
+    X, Q = toy(300, d=6)  # two actions: one derived feature, so 7 features, 21 pairs
+    f = QBSPForest(2, seed=0, **SMALL).partial_fit(X, Q)
+    assert f.n_directions_ == 1 and f.n_candidates_ == 4
     X, Q = toy(400, d=2)
     auto = QBSPForest(2, seed=3, **SMALL).partial_fit(X, Q)
     same = QBSPForest(2, seed=3, n_candidates=16, **SMALL).partial_fit(X, Q)
@@ -550,33 +553,34 @@ def test_auto_max_leaves_grows_with_the_features_and_caps_the_trees():
         QBSPForest(2).max_leaves_
 
 
-def linear_policy(n, seed=0, d=5):
+def linear_policy(n, seed=0, d=6):
     """Advantages that switch on one linear form of every feature (as LunarLander's teacher steers)."""
     rng = np.random.default_rng(seed)
     X = rng.uniform(-1, 1, size=(n, d))
-    w = np.array([1.0, -2.0, 0.5, 1.5, -1.0])[:d]
+    w = np.array([1.0, -2.0, 0.5, 1.5, -1.0, 0.75])[:d]
     z = X @ w
     V = 1.0 + 0.5 * X[:, 0]
     return X, np.stack([V + z, V - z, V + 0.2 * X[:, 1]], axis=1), w
 
 
 def test_derived_features_follow_the_linear_advantages_and_are_saved(tmp_path):
-    """``n_directions="auto"`` (min(m - 1, d - 2)) appends derived features fitted at the first batch: here the
+    """``n_directions="auto"`` (min(m - 1, d - 2) from six features on) appends derived features fitted at the
+    first batch: here the
     advantages vary along w (actions 0 / 1) and along x_1 (action 2), so the two directions span those two
     vectors; the flat view computes them, batch and single-state ``act`` agree, and a save keeps them."""
     X, Q, w = linear_policy(1500)
     f = QBSPForest(3, seed=0, **{**SMALL, "window": 1500}).partial_fit(X[:800], Q[:800])
     D = f._directions
-    assert D.shape == (2, 5) and f.flat().n_directions == 2
-    assert f._lo.shape == (7,) and f._pairs.shape == (21, 2)
+    assert D.shape == (2, 6) and f.flat().n_directions == 2 and f.n_directions_ == 2
+    assert f._lo.shape == (8,) and f._pairs.shape == (28, 2)
     # w and e_1 lie in the span of the rows of D (in raw units): the least-squares residual is ~0
-    for target in (w, np.eye(5)[1]):
+    for target in (w, np.eye(6)[1]):
         coef, *_ = np.linalg.lstsq(D.T, target, rcond=None)
         assert np.linalg.norm(D.T @ coef - target) < 1e-8 * np.linalg.norm(target)
     f.partial_fit(X[800:], Q[800:])
     flat = f.flat()
-    np.testing.assert_array_equal(flat.cut_features(X)[:, :5], X)
-    np.testing.assert_allclose(flat.cut_features(X)[:, 5:], X @ D.T, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(flat.cut_features(X)[:, :6], X)
+    np.testing.assert_allclose(flat.cut_features(X)[:, 6:], X @ D.T, rtol=1e-12, atol=1e-12)
     batch = f.act(X[:400])
     assert [f.act(x) for x in X[:400]] == batch.tolist()
     assert [flat.act(x) for x in X[:400]] == batch.tolist()
@@ -611,13 +615,15 @@ def test_n_directions_is_validated_and_structural():
     with pytest.raises(TypeError, match="n_directions"):
         QBSPForest(3, n_directions=1.5).partial_fit(X, Q)
     f = QBSPForest(3, seed=0, n_directions=1, **SMALL).partial_fit(X, Q)
-    assert f._directions.shape == (1, 5)
+    assert f._directions.shape == (1, 6)
     f.n_directions = 2
     with pytest.raises(ValueError, match="'n_directions' parameter of QBSPForest cannot change"):
         f.partial_fit(X, Q)
     # more directions asked than the fit has rank for: the rank decides (three actions: at most two)
     g = QBSPForest(3, seed=0, n_directions=4, **SMALL).partial_fit(X, Q)
-    assert g._directions.shape == (2, 5)
+    assert g._directions.shape == (2, 6)
+    X4, Q4 = toy(300, d=4)
+    assert QBSPForest(2, seed=0, **SMALL).partial_fit(X4, Q4).n_directions_ == 0  # "auto": none below six
 
 
 def test_format_3_files_without_derived_features_load_with_none(tmp_path):

@@ -106,6 +106,67 @@ def test_gini_clips_negative_gains_and_handles_one_feature_cuts():
     np.testing.assert_allclose(gini_importance(flat, normalize=False), [0.0, 2.0, 0.0])
 
 
+def derived_forest(scale=(1.0, 2.0, 4.0, 0.5)):
+    """Three raw features and one derived, z = x0 - 0.5 x1 + 0.25 x2: a root cutting on z alone (gain 7), a
+    second level on (x1, z) (gain 2), and a tree on raw features (gain 3)."""
+    left = [1, 3, -1, -1, -1, 6, -1, -1]
+    f1 = [3, 1, 0, 0, 0, 0, 0, 0]
+    f2 = [3, 3, 0, 0, 0, 2, 0, 0]
+    w1 = [2.0, 1.0, 0, 0, 0, 1.0, 0, 0]
+    w2 = [0.0, 1.0, 0, 0, 0, 0.25, 0, 0]
+    sse = [10.0, 2.0, 1.0, 0.0, 0.0, 5.0, 1.0, 1.0]
+    value = np.zeros((8, 2))
+    value[[2, 3, 4]] = [[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]
+    value[[6, 7]] = [[0.2, 0.0], [0.0, 0.2]]
+    return FlatForest(n_features=3, n_actions=2, tree_offset=[0, 5, 8], left=left, f1=f1, f2=f2, w1=w1, w2=w2,
+                      b=np.zeros(8), value=value, bias=[0.0, 0.0], n_samples=np.full(8, 5.0), sse=sse,
+                      lo=np.zeros(4), scale=np.asarray(scale), tree_kind=("shared", "shared"), tree_action=[-1, -1],
+                      directions=[[1.0, -0.5, 0.25]])
+
+
+def test_gini_credits_derived_cuts_to_their_raw_features():
+    flat = derived_forest()
+    raw = gini_importance(flat, normalize=False)
+    # root: W = 2 z = [2, -1, 0.5], scaled |W * scale| = [2, 2, 2]: gain 10 - 2 - 1 = 7 shared equally.
+    # node 1: W = x1 + z = [1, 0.5, 0.25], scaled [1, 1, 1]: gain 2 - 0 - 0 = 2 shared equally.
+    # tree 1: the raw pair rule, |1 * 1| and |0.25 * 4|: gain 3 shared equally by x0 and x2.
+    np.testing.assert_allclose(raw, [7 / 3 + 2 / 3 + 1.5, 7 / 3 + 2 / 3, 7 / 3 + 2 / 3 + 1.5])
+    assert raw.shape == (3,) and raw.sum() == pytest.approx(7 + 2 + 3)
+    # units do not matter: feature 1 in units 10 times larger (D[:, 1] and node 1's w1 on it / 10, scale * 10)
+    flat10 = derived_forest(scale=(1.0, 20.0, 4.0, 0.5))
+    d10, w10 = flat10.directions.copy(), flat10.w1.copy()
+    d10[0, 1] /= 10
+    w10[1] /= 10
+    flat10 = FlatForest(**{**{f: getattr(flat10, f) for f in flat10.__dataclass_fields__}, "directions": d10,
+                           "w1": w10})
+    np.testing.assert_allclose(gini_importance(flat10), gini_importance(flat))
+    # a derived feature that ignores x1: nothing is credited to x1 by the derived cuts
+    d0 = flat.directions.copy()
+    d0[0, 1] = 0.0
+    flat0 = FlatForest(**{**{f: getattr(flat, f) for f in flat.__dataclass_fields__}, "directions": d0})
+    raw0 = gini_importance(flat0, normalize=False)
+    assert raw0[1] == pytest.approx(2 * 1 / 2)  # only node 1's own x1 term: [1, 0, 0.25] scaled [1, 0, 1]
+    assert raw0.sum() == pytest.approx(12.0)
+    np.testing.assert_allclose(gini_importance(flat, trees="policy"), raw / raw.sum())
+
+
+def test_permutation_importance_of_derived_cuts_sees_their_raw_features():
+    """A policy that acts on z = x0 - x2 alone: permuting x0 or x2 matters, permuting x1 does not."""
+    flat = FlatForest(n_features=3, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[3, 0, 0], f2=[3, 0, 0],
+                      w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0], value=[[0, 0], [1.0, 0.0], [0.0, 1.0]],
+                      bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0], lo=np.zeros(4), scale=np.ones(4),
+                      tree_kind=("shared",), tree_action=[-1], directions=[[1.0, 0.0, -1.0]])
+    X = np.random.default_rng(1).uniform(-1, 1, (400, 3))
+    z = X[:, 0] - X[:, 2]
+    Q = np.stack([-z, z], axis=1)
+    pi = permutation_importance(flat, X, Q, n_repeats=4, seed=0)
+    assert pi.baseline_agreement == 1.0
+    assert pi.agreement_drop[0] > 0.1 and pi.agreement_drop[2] > 0.1 and pi.agreement_drop[1] == 0.0
+    np.testing.assert_allclose(gini_importance(flat), [0.0, 0.0, 0.0])  # sse all zero: no gain
+    flat_g = FlatForest(**{**{f: getattr(flat, f) for f in flat.__dataclass_fields__}, "sse": [4.0, 1.0, 1.0]})
+    np.testing.assert_allclose(gini_importance(flat_g), [0.5, 0.0, 0.5])
+
+
 # ------------------------------------------------------------------------------------------ MDA
 def test_permutation_importance_sees_only_used_features():
     flat = forest_of(one_cut(0, 1, 1.0, 0.0))  # acts on the sign of x0 only

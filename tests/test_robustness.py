@@ -6,9 +6,12 @@ from qbsp_rl.flat import FlatForest
 from qbsp_rl.verify import certify_ball, pgd_attack, robustness
 
 
-def random_forest(seed, d=2, m=2, depth=3, n_trees=2, value_scale=1.0):
-    """Complete trees of random oblique cuts; per-action trees when m == n_trees, shared rows otherwise."""
+def random_forest(seed, d=2, m=2, depth=3, n_trees=2, value_scale=1.0, n_dir=0):
+    """Complete trees of random oblique cuts; per-action trees when m == n_trees, shared rows otherwise; with
+    ``n_dir`` derived features (random directions) the cuts range over the raw and the derived features."""
     rng = np.random.default_rng(seed)
+    directions = rng.normal(0, 1, (n_dir, d)) if n_dir else None
+    nf = d + n_dir
     parts = {k: [] for k in ("left", "f1", "f2", "w1", "w2", "b", "value")}
     off, kinds, tacts = [0], [], []
     for t in range(n_trees):
@@ -16,8 +19,8 @@ def random_forest(seed, d=2, m=2, depth=3, n_trees=2, value_scale=1.0):
         n = 2 * n_int + 1
         left = np.full(n, -1)
         left[:n_int] = 2 * np.arange(n_int) + 1 + off[-1]
-        f1 = rng.integers(0, d, n)
-        f2 = (f1 + rng.integers(1, d, n)) % d
+        f1 = rng.integers(0, nf, n)
+        f2 = (f1 + rng.integers(1, nf, n)) % nf
         th = rng.uniform(0, np.pi, n)
         value = np.zeros((n, m))
         leaves = left < 0
@@ -35,8 +38,8 @@ def random_forest(seed, d=2, m=2, depth=3, n_trees=2, value_scale=1.0):
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     N = off[-1]
     return FlatForest(n_features=d, n_actions=m, tree_offset=off, bias=np.zeros(m), n_samples=np.ones(N),
-                      sse=np.zeros(N), lo=np.full(d, -1.0), scale=np.full(d, 2.0), tree_kind=tuple(kinds),
-                      tree_action=tacts, **cat)
+                      sse=np.zeros(N), lo=np.full(nf, -1.0), scale=np.full(nf, 2.0), tree_kind=tuple(kinds),
+                      tree_action=tacts, directions=directions, **cat)
 
 
 def ball_samples(rng, x, r, n):
@@ -45,10 +48,12 @@ def ball_samples(rng, x, r, n):
     return x + r * np.vstack([corners, rng.uniform(-1, 1, (n, d))])
 
 
-@pytest.mark.parametrize("seed,m,n_trees", [(0, 2, 2), (1, 2, 2), (2, 3, 3), (3, 3, 2)])
-def test_verdicts_agree_with_brute_force(seed, m, n_trees):
-    """A certified ball has no flipping sample among 1e5; every flip replays and lies in the ball."""
-    forest = random_forest(seed, m=m, n_trees=n_trees)
+@pytest.mark.parametrize("seed,m,n_trees,n_dir", [(0, 2, 2, 0), (1, 2, 2, 0), (2, 3, 3, 0), (3, 3, 2, 0),
+                                                  (4, 2, 2, 1), (5, 3, 3, 2)])
+def test_verdicts_agree_with_brute_force(seed, m, n_trees, n_dir):
+    """A certified ball has no flipping sample among 1e5; every flip replays and lies in the ball (also with
+    cuts on derived features)."""
+    forest = random_forest(seed, m=m, n_trees=n_trees, n_dir=n_dir)
     rng = np.random.default_rng(seed)
     X = rng.uniform(-0.8, 0.8, (10, 2))
     eps = 0.2

@@ -158,6 +158,32 @@ def test_refresh_copies_and_state_dict(cartpole_forest):
     assert actor.flat().n_trees == forest.flat().n_trees
 
 
+def test_actor_plays_and_synchronises_forests_with_derived_features():
+    """Trees that cut derived features (``n_directions``): the actor's buffers carry the directions, so its
+    actions and Q-values are the forest's, a worker copy follows a refresh through ``load_state_dict``, and a
+    forest with another number of derived features is refused."""
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-1, 1, size=(600, 6))
+    z = X @ np.array([1.0, -2.0, 0.5, 1.5, -1.0, 0.75])
+    Q = np.stack([z, -z, 0.3 * X[:, 1]], axis=1)
+    forest = QBSPForest(3, seed=0, n_directions=2, **TINY).partial_fit(X[:300], Q[:300])
+    assert forest.flat().n_directions == 2
+    actor = QBSPActor(forest, Categorical(3))
+    copy = pickle.loads(pickle.dumps(actor))
+    td = lambda: TensorDict(observation=torch.as_tensor(X[300:]), batch_size=[300])  # noqa: E731
+    out = actor(td())
+    np.testing.assert_array_equal(out["action"].numpy(), forest.act(X[300:]))
+    np.testing.assert_allclose(out["action_value"].numpy(), forest.predict(X[300:]), atol=1e-5)
+    np.testing.assert_array_equal(actor.flat().directions, forest.flat().directions)
+    forest.partial_fit(X[300:], Q[300:] * -1.0)
+    actor.refresh()
+    copy.load_state_dict(actor.state_dict())
+    np.testing.assert_array_equal(copy(td())["action"].numpy(), forest.act(X[300:]))
+    other = QBSPForest(3, seed=0, n_directions=1, **TINY).partial_fit(X[:300], Q[:300])
+    with pytest.raises(ValueError, match="reads 2 derived features|read 2 derived features"):
+        actor.refresh(other)
+
+
 def test_actor_rejects_bad_input(cartpole_forest):
     forest, X = cartpole_forest
     with pytest.raises(NotFittedError):

@@ -61,7 +61,7 @@ def random_tree(rng, d, m, depth, kind, action, scale, value_scale=1.0):
     return dict(left=left, f1=f1, f2=f2, w1=w1, w2=w2, b=b, value=value, kind=kind, action=action)
 
 
-def concat(trees, d, m, scale, bias=None):
+def concat(trees, d, m, scale, bias=None, directions=None):
     off, parts = [0], {k: [] for k in ("left", "f1", "f2", "w1", "w2", "b", "value")}
     for t in trees:
         left = np.where(t["left"] >= 0, t["left"] + off[-1], -1)
@@ -74,7 +74,7 @@ def concat(trees, d, m, scale, bias=None):
     return FlatForest(
         n_features=d, n_actions=m, tree_offset=off, bias=np.zeros(m) if bias is None else bias, n_samples=np.ones(n),
         sse=np.zeros(n), lo=-scale / 2, scale=scale, tree_kind=tuple(t["kind"] for t in trees),
-        tree_action=[t["action"] for t in trees], **cat,
+        tree_action=[t["action"] for t in trees], directions=directions, **cat,
     )
 
 
@@ -227,6 +227,52 @@ def test_brute_force_cases_cover_every_verdict_kind():
     assert {("verified", "smt"), ("verified", "interval"), ("counterexample", "smt")} <= kinds
 
 
+def derived_case(seed):
+    """A random two-tree forest whose cuts range over a 3-D state and two derived features of it, on a random
+    contracting 3-D plant."""
+    rng = np.random.default_rng(500 + seed)
+    d, k, m = 3, 2, 2
+    D = rng.normal(0, 0.7, (k, d))
+    scale = np.full(d + k, 2.0)
+    forest = concat([random_tree(rng, d + k, m, 2, "advantage", a, scale) for a in range(m)], d, m, scale,
+                    directions=D)
+    R, _ = np.linalg.qr(rng.normal(size=(d, d)))
+    A = 0.9 * R
+    B = rng.normal(0, 0.15, (d, m))
+    box = (np.full(d, -0.3), np.full(d, 0.3))
+    C = np.vstack([np.eye(d), -np.eye(d)[:1]])
+    dd = np.full(4, 0.5)
+    return rng, forest, A, B, box, C, dd
+
+
+@pytest.mark.parametrize("strategy", ["smt", "auto", "reach"])
+@pytest.mark.parametrize("seed", range(4))
+def test_derived_feature_forests_agree_with_brute_force(seed, strategy):
+    """Cuts on derived features (linear forms of the raw state): every strategy's verdict agrees with dense
+    simulation through forest.act, and every counterexample replays in float64."""
+    rng, forest, A, B, (lo, hi), C, dd = derived_case(seed)
+    assert np.any(forest.f1[forest.left >= 0] >= 3)  # some cut reads a derived feature
+    res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=3, strategy=strategy,
+                        n_samples=0 if strategy == "reach" else 2000)
+    if res.status == "unknown":
+        assert strategy == "reach"
+        return
+    found = simulated_violation(forest, A, B, C, dd, sample_box(rng, lo, hi, 4000), 3)
+    if res.verified:
+        assert found is None
+    else:
+        check_counterexample(res, forest, A, B, C, dd)
+
+
+def test_derived_feature_cases_cover_both_verdicts():
+    kinds = set()
+    for seed in range(4):
+        _, forest, A, B, (lo, hi), C, dd = derived_case(seed)
+        res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=3, strategy="smt")
+        kinds.add(res.status)
+    assert kinds == {"verified", "counterexample"}
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_three_actions_many_trees_real_encoding(seed):
     """Three actions, four varying trees (so the Real If-chain encoding of the argmax runs) and a bias."""
@@ -257,13 +303,13 @@ def action_probe(forest, lo, hi, action):
     exactly where the greedy action is ``action``.
     """
     d, m = forest.n_features, forest.n_actions
-    dirs = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[:m]
+    dirs = np.vstack([np.eye(d), -np.eye(d)])[:m]  # in 2-D: +e_0, +e_1, -e_0, -e_1
     B = 10.0 * dirs.T
     return verify_linear(forest, np.zeros((d, d)), B, init_low=lo, init_high=hi, safe_C=dirs[action][None, :],
                          safe_d=[5.0], horizon=1, strategy="smt")
 
 
-@pytest.mark.parametrize("case", ["two-trees", "one-tree", "three-actions"])
+@pytest.mark.parametrize("case", ["two-trees", "one-tree", "three-actions", "derived"])
 def test_encoding_reproduces_act_on_small_boxes(case):
     """On many small boxes the solver finds the action iff dense sampling of forest.act does (the
     sampled states are a subset, so 'sampled but not found' is a bug; 'found' is replayed). Leaf values
@@ -275,13 +321,18 @@ def test_encoding_reproduces_act_on_small_boxes(case):
         forest = concat([random_tree(rng, 2, 2, 3, "advantage", a, scale, 0.05) for a in range(2)], 2, 2, scale)
     elif case == "one-tree":  # the argmax read off one shared tree's leaves
         forest = concat([random_tree(rng, 2, 2, 3, "shared", -1, scale, 0.05)], 2, 2, scale, bias=np.array([0.01, 0.0]))
-    else:  # three actions, three varying trees: Real If-chain sums
+    elif case == "three-actions":  # three actions, three varying trees: Real If-chain sums
         trees = [random_tree(rng, 2, 3, 2, "shared", -1, scale, 0.05) for _ in range(3)]
         forest = concat(trees, 2, 3, scale, bias=np.array([0.0, 0.02, -0.01]))
+    else:  # cuts over a 3-D state and two derived features of it
+        scale = np.full(5, 2.0)
+        trees = [random_tree(rng, 5, 3, 3, "shared", -1, scale, 0.05) for _ in range(2)]
+        forest = concat(trees, 3, 3, scale, bias=np.array([0.0, 0.01, -0.01]), directions=rng.normal(0, 0.7, (2, 3)))
+    d = forest.n_features
     n_found = n_missing = 0
     for _ in range(60):
-        centre = rng.uniform(-0.8, 0.8, 2)
-        half = np.exp(rng.uniform(np.log(0.02), np.log(0.5), 2))
+        centre = rng.uniform(-0.8, 0.8, d)
+        half = np.exp(rng.uniform(np.log(0.02), np.log(0.5), d))
         lo, hi = centre - half, centre + half
         acts = forest.act(sample_box(rng, lo, hi, 400))
         for action in range(forest.n_actions):
@@ -343,6 +394,30 @@ def test_boundary_counterexample_that_float64_cannot_reproduce(strategy):
     assert res.status == "counterexample" and not res.verified
     assert res.margin == float("inf") and "exact arithmetic only" in res.reason
     assert res.actions.tolist() == [1]
+
+
+@pytest.mark.parametrize("strategy", ["smt", "auto"])
+def test_boundary_counterexample_of_a_derived_feature(strategy):
+    """The kernel rounds a derived feature before the cut: z = 0.1 * 1 + 0.2 * 1 is 0.3000000000000000166...
+    exactly but 0.30000000000000004 (= b) in float64, so at s = (1, 1) the exact policy goes left (action 1)
+    and float64 right (action 0). The verifier reads z exactly and says the counterexample is exact-only."""
+    b = 0.1 + 0.2
+    forest = FlatForest(
+        n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[2, 0, 0], f2=[2, 0, 0],
+        w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[b, 0, 0], value=[[0, 0], [0.0, 1.0], [1.0, 0.0]], bias=[0.0, 0.0],
+        n_samples=[2, 1, 1], sse=[0, 0, 0], lo=[0.0, 0.0, 0.0], scale=[4.0, 4.0, 4.0], tree_kind=("shared",),
+        tree_action=[-1], directions=[[0.1, 0.2]],
+    )
+    assert forest.act([1.0, 1.0]) == 0 and forest.act([1.0, 1.0 - 1e-15]) == 1
+    A, B = np.eye(2), [[0.0, 1.0], [0.0, 0.0]]  # action 1 moves x0 by +1
+    res = verify_linear(forest, A, B, init_low=[1.0, 1.0], init_high=[1.0, 1.0], safe_C=[[1.0, 0.0]],
+                        safe_d=[1.5], horizon=1, strategy=strategy)
+    assert res.status == "counterexample" and res.margin == float("inf") and "exact arithmetic only" in res.reason
+    assert res.actions.tolist() == [1]
+    # a box around it: the float64 policy takes action 1 just below the boundary, a real counterexample
+    res = verify_linear(forest, A, B, init_low=[0.9, 0.9], init_high=[1.0, 1.0], safe_C=[[1.0, 0.0]],
+                        safe_d=[1.5], horizon=1, strategy=strategy)
+    check_counterexample(res, forest, A, np.array(B), np.array([[1.0, 0.0]]), np.array([1.5]))
 
 
 def test_accepts_a_forest_object_with_flat():

@@ -26,6 +26,16 @@ def balancer(w=(1.0, 0.3)):
     )
 
 
+def derived_balancer(D=(0.05, 0.1, 1.0, 0.3)):
+    """Push right iff z >= 0 for the derived feature z = D . s (every raw feature in it)."""
+    return FlatForest(
+        n_features=4, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[4, 0, 0], f2=[4, 0, 0],
+        w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0], value=[[0, 0], [1.0, 0.0], [0.0, 1.0]], bias=[0.0, 0.0],
+        n_samples=[2, 1, 1], sse=[0, 0, 0], lo=np.full(5, -0.2), scale=np.full(5, 0.4), tree_kind=("shared",),
+        tree_action=[-1], directions=[list(D)],
+    )
+
+
 def cert_for(forest, horizon, deg=10.0):
     import math
     from fractions import Fraction
@@ -205,3 +215,30 @@ def test_reach_smt_evidence_leaves_only_its_sub_boxes_to_z3():
     seg["box"][1] = [float(0.0).hex()] * 4
     chk = check_certificate(bad, forest)
     assert not chk.ok and "not inside the box" in chk.message, chk.message
+
+
+def test_evidence_of_a_derived_feature_proof_is_checked_exactly(monkeypatch):
+    """A reach proof for a cut on a derived feature: its evidence is checked in exact arithmetic (the derived
+    feature expanded over the raw state), and it does not hold for a forest whose direction moved."""
+    forest = derived_balancer()
+    res, cert = cert_for(forest, 12)
+    assert res.verified and res.method == "reach" and "evidence" in cert
+    import qbsp_rl.verify._linear as lin
+    import qbsp_rl.verify._reach as reach
+
+    def boom(*a, **k):
+        raise AssertionError("the check must not prove again")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(lin, "verify_linear", boom)
+        mp.setattr(reach.Reach, "advance", boom)
+        chk = check_certificate(cert, forest)
+    assert chk.ok and "evidence checked in exact arithmetic" in chk.message, chk.message
+    assert forest_hash(derived_balancer((0.05, 0.1, 1.0, 0.31))) != cert["forest_sha256"]
+    # the same cut through another direction (it leans on the cart's velocity against the pole), named by its own
+    # hash: the evidence is for the other forest and fails
+    other = derived_balancer((0.0, 0.0, 1.0, -0.05))
+    chk = check_certificate(dict(cert, forest_sha256=forest_hash(other)), other)
+    assert not chk.ok, chk.message
+    _, cert8 = cert_for(forest, 8)
+    assert check_certificate(cert8, forest, rerun=True, strategy="smt").ok  # Z3 alone agrees (a shorter horizon)

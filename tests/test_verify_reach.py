@@ -20,6 +20,16 @@ def balancer(w=(1.0, 0.3), b=0.0):
     )
 
 
+def derived_balancer(D, w=(1.0, 0.0), feats=(4, 4), b=0.0):
+    """The one-cut balancer through a derived feature z = D . s: push right iff w0 x[f0] + w1 x[f1] >= b."""
+    return FlatForest(
+        n_features=4, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[feats[0], 0, 0], f2=[feats[1], 0, 0],
+        w1=[w[0], 0, 0], w2=[w[1], 0, 0], b=[b, 0, 0], value=[[0, 0], [1.0, 0.0], [0.0, 1.0]], bias=[0.0, 0.0],
+        n_samples=[2, 1, 1], sse=[0, 0, 0], lo=np.full(5, -0.2), scale=np.full(5, 0.4), tree_kind=("shared",),
+        tree_action=[-1], directions=[list(D)],
+    )
+
+
 def first_violations(forest, lo, hi, horizon, rad, n=20_000, seed=0):
     """Batch float64 simulation of n uniform starts plus the box corners: first violating step (-1: none)."""
     A, B = cartpole_linearization()
@@ -115,6 +125,62 @@ def test_reach_and_smt_agree_on_a_distilled_forest():
         a = verify_cartpole(forest, horizon=6, max_angle_deg=deg, strategy="reach", init_low=-0.02, init_high=0.02)
         b = verify_cartpole(forest, horizon=6, max_angle_deg=deg, strategy="smt", init_low=-0.02, init_high=0.02)
         assert a.status == b.status
+
+
+@pytest.mark.parametrize("w,horizon", [((1.0, 0.3), 16), ((1.0, -0.05), 30)])
+def test_a_cut_through_a_derived_feature_verifies_as_its_raw_twin(w, horizon):
+    """theta + w1 theta_dot < 0 as a raw pair and as 0.5 z for z = 2 theta + 2 w1 theta_dot: the same policy
+    (bit for bit in float64, equal in exact arithmetic), so every strategy returns the same verdict and the same
+    counterexample."""
+    raw = balancer(w=w)
+    twin = derived_balancer([0.0, 0.0, 2.0, 2.0 * w[1]], w=(0.5, 0.0))
+    X = np.random.default_rng(0).uniform(-0.2, 0.2, (5000, 4))
+    np.testing.assert_array_equal(raw.act(X), twin.act(X))
+    for strategy in ("reach", "smt", "auto"):
+        h = min(horizon, 8) if strategy == "smt" else horizon
+        a = verify_cartpole(raw, horizon=h, max_angle_deg=10, strategy=strategy)
+        b = verify_cartpole(twin, horizon=h, max_angle_deg=10, strategy=strategy)
+        assert (a.status, a.method, a.violation_step) == (b.status, b.method, b.violation_step)
+        if a.status == "counterexample":
+            np.testing.assert_array_equal(a.counterexample, b.counterexample)
+        if a.method == "reach":  # the same cells
+            assert a.stats["nodes"] == b.stats["nodes"]
+
+
+@pytest.mark.parametrize("D", [(0.05, 0.1, 1.0, 0.3), (0.5, 0.5, 1.0, -0.3), (0.2, -0.3, 1.0, 0.1)])
+def test_derived_balancers_agree_with_simulation(D):
+    """A cut on a derived feature that reads every raw feature: the reach verdict matches dense simulation."""
+    forest = derived_balancer(D, w=(1.0, 0.2), feats=(4, 3))  # z + 0.2 theta_dot: a pair of derived and raw
+    res = verify_cartpole(forest, horizon=12, max_angle_deg=10, strategy="reach")
+    first = first_violations(forest, -0.05, 0.05, 12, np.radians(10))
+    if res.verified:
+        assert np.all(first < 0)
+    else:
+        assert res.status == "counterexample" and np.any(first >= 0)
+        A, B = cartpole_linearization()
+        states, _ = simulate_linear(forest, A, B, res.counterexample[0], 12)
+        np.testing.assert_array_equal(states, res.counterexample)
+
+
+def test_a_reach_proof_covers_the_kernels_rounding_of_a_derived_feature():
+    """x0 - z < 0 with z = x0 + 1e-20 x1: exactly -1e-20 x1 < 0 (left, action 0, safe, for x1 > 0), but float64
+    rounds z to x0 and goes right (action 1, which pushes x1 out of the safe set). The dense row W = [0, -1e-20]
+    alone would decide the cut; its tolerance is relative to the un-cancelled |x0| + |z|, so set propagation
+    does not claim a proof the float64 simulation contradicts. Z3 proves the exact system safe."""
+    forest = FlatForest(
+        n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[0, 0, 0], f2=[2, 0, 0],
+        w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0], value=[[0, 0], [1.0, 0.0], [0.0, 1.0]], bias=[0.0, 0.0],
+        n_samples=[2, 1, 1], sse=[0, 0, 0], lo=np.zeros(3), scale=np.ones(3), tree_kind=("shared",),
+        tree_action=[-1], directions=[[1.0, 1e-20]],
+    )
+    X = np.random.default_rng(0).uniform(0.4, 0.6, (1000, 2))
+    assert np.all(forest.act(X) == 1)
+    kw = dict(init_low=[0.4, 0.4], init_high=[0.6, 0.6], safe_C=[[0.0, 1.0]], safe_d=[1.0], horizon=1)
+    A, B = np.eye(2), np.array([[0.0, 0.0], [0.0, 1.0]])
+    res = verify_linear(forest, A, B, strategy="reach", **kw)
+    assert res.status == "unknown" and not res.verified
+    res = verify_linear(forest, A, B, strategy="smt", **kw)
+    assert res.verified
 
 
 def test_strategy_and_samples_are_validated():

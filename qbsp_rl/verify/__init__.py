@@ -3,9 +3,10 @@
 certificates (and a PGD attack for the teacher), the policy as exact regions, and linearisation of
 gymnasium environments.
 
-A Q-BSP cut is a linear inequality in two raw features, so the forest's greedy policy is piecewise
-constant over polyhedra; with linear dynamics ``s' = A s + B[:, a]`` the closed loop is a formula of
-linear real arithmetic (paper Sec. V-D). See ``docs/verification.md``.
+A Q-BSP cut is a linear inequality in two features (raw ones, or derived ones that are linear in the raw
+state), so the forest's greedy policy is piecewise constant over polyhedra; with linear dynamics
+``s' = A s + B[:, a]`` the closed loop is a formula of linear real arithmetic (paper Sec. V-D). See
+``docs/verification.md``.
 
 z3, torch and gymnasium are imported only inside the functions that need them
 (``pip install "qbsp-rl[verify]"``).

@@ -217,12 +217,48 @@ class _System:
         self.horizon = _check_horizon(horizon)
 
 
+def _exact_directions(flat: FlatForest) -> list:
+    """The derived features' coefficients as exact rationals, one sparse ``{raw feature: coefficient}`` per
+    derived feature (``flat.directions``; empty without derived features)."""
+    return [{i: Fraction(float(v)) for i, v in enumerate(row) if v != 0.0} for row in flat.directions]
+
+
+def _exact_cut(flat: FlatForest, k: int, dirs: list) -> dict:
+    """Node k's cut expression ``w1 x[f1] + w2 x[f2]`` as exact ``{raw feature: coefficient}``.
+
+    A derived feature ``x[d + j] = directions[j] . s`` is expanded exactly (``dirs`` from
+    :func:`_exact_directions`), so the dict is the cut's dense raw form with no rounding. With raw features only
+    it is ``{f1: w1, f2: w2}`` (summed when f1 == f2), in that order.
+    """
+    d = flat.n_features
+    coef = {}
+    for w, f in ((flat.w1[k], int(flat.f1[k])), (flat.w2[k], int(flat.f2[k]))):
+        w = Fraction(float(w))
+        if f < d:
+            coef[f] = coef.get(f, Fraction(0)) + w
+        else:
+            for i, c in dirs[f - d].items():
+                coef[i] = coef.get(i, Fraction(0)) + w * c
+    return coef
+
+
+def _reads_derived(flat: FlatForest, k: int) -> bool:
+    """Whether node k's cut reads a derived feature (then its dense raw form has more than two terms)."""
+    return int(flat.f1[k]) >= flat.n_features or int(flat.f2[k]) >= flat.n_features
+
+
 class _ExactForest:
-    """The forest with exact rational constants: the semantics Z3 decides, replayable in Python."""
+    """The forest with exact rational constants: the semantics Z3 decides, replayable in Python.
+
+    Derived features are exact too: ``z_j = directions[j] . s`` in rational arithmetic, so a cut is the exact
+    linear form :func:`_exact_cut` of the raw state (``coef[k]``).
+    """
 
     def __init__(self, flat: FlatForest):
         F = Fraction
         self.flat = flat
+        self.dirs = _exact_directions(flat)
+        self.coef = {k: _exact_cut(flat, k, self.dirs) for k in np.flatnonzero(flat.left >= 0).tolist()}
         self.w1 = [F(float(v)) for v in flat.w1]
         self.w2 = [F(float(v)) for v in flat.w2]
         self.b = [F(float(v)) for v in flat.b]
@@ -238,6 +274,8 @@ class _ExactForest:
 
     def act(self, x) -> int:
         fl = self.flat
+        if self.dirs:  # the derived features, exactly
+            x = list(x) + [sum((c * x[i] for i, c in row.items()), Fraction(0)) for row in self.dirs]
         q = list(self.bias)
         for t in range(fl.n_trees):
             k = int(fl.tree_offset[t])
@@ -248,13 +286,9 @@ class _ExactForest:
         return _argmax(q)
 
     def cut_range(self, k: int, lo, hi):
-        """Exact min and max of node k's cut expression over the box [lo, hi]."""
-        fl = self.flat
-        coef = {}
-        for w, f in ((self.w1[k], int(fl.f1[k])), (self.w2[k], int(fl.f2[k]))):
-            coef[f] = coef.get(f, Fraction(0)) + w
+        """Exact min and max of node k's cut expression over the box [lo, hi] (of the raw state)."""
         mn = mx = Fraction(0)
-        for f, w in coef.items():
+        for f, w in self.coef[k].items():
             a, b = w * lo[f], w * hi[f]
             mn += min(a, b)
             mx += max(a, b)

@@ -135,7 +135,7 @@ def build_evidence(flat, sy, tree) -> dict | None:
                         todo.append(lk if left else lk + 1)
                         continue
                     e = X @ pol.W[k]
-                    tol = _HINT_TOL * (pol.absW[k] @ np.abs(X).max(axis=0) + pol.absb[k])
+                    tol = _HINT_TOL * (pol.absWt[k] @ np.abs(X).max(axis=0) + pol.absb[k])
                     g = pol.W[k] @ M
                     if e.max() < pol.b[k] - tol:
                         cuts.append([t, k, "L", _hint(cell, box_normals, g, int(np.argmax(e)))])

@@ -22,7 +22,10 @@ Soundness in floating point. The rounding of ``M``, ``v`` and the states is boun
 vector propagated with the dynamics (a relative 1e-15 per step, several times float64's rounding of
 the few operations per entry) and added to every range; a cut counts as decided only if the range
 clears it by a relative 1e-9, an action as certain only if it wins every reachable combination of
-leaves by a relative 1e-9, and the two halves of a split overlap by that margin. A proof therefore
+leaves by a relative 1e-9, and the two halves of a split overlap by that margin. A cut on a derived
+feature is the dense row ``W[k]`` over the raw state (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`), and
+its 1e-9 is relative to ``|w1| |e_f1| + |w2| |e_f2|`` (before cancellation), which bounds both the rounding of
+``W[k]`` and the kernel's (the derived feature summed first, then the pair). A proof therefore
 covers the exact rational system and its float64 simulation alike. Vertices are computed in
 float64; a vertex misplaced by rounding moves a range by far less than the 1e-9 margins.
 """
@@ -53,16 +56,27 @@ def _inward(v: Fraction, up: bool) -> float:
 
 
 class FloatPolicy:
-    """The forest's policy trees as dense arrays, for set-based reasoning."""
+    """The forest's policy trees as dense arrays, for set-based reasoning.
+
+    ``W`` holds every cut over the raw state (:meth:`FlatForest.cut_weights`, derived features expanded).
+    ``absWt`` is the magnitude the rounding tolerances scale with: ``|W|`` for a cut on raw features, and
+    for a cut on a derived feature the un-cancelled ``|w1| |e_f1| + |w2| |e_f2|`` (``e_f`` the feature as a
+    raw-state vector, ``|directions[j]|`` for derived feature j), which bounds the float64 kernel's rounding
+    when it computes z_j first and then the pairwise cut, whatever cancels in W.
+    """
 
     def __init__(self, flat):
         self.flat = flat
-        n, d = flat.left.shape[0], flat.n_features
-        W = np.zeros((n, d))
-        idx = np.flatnonzero(flat.left >= 0)
-        np.add.at(W, (idx, flat.f1[idx]), flat.w1[idx])
-        np.add.at(W, (idx, flat.f2[idx]), flat.w2[idx])
+        d = flat.n_features
+        W = flat.cut_weights()[0] + 0.0  # + 0.0: no negative zeros (entries no cut touches)
         self.W, self.absW = W, np.abs(W)
+        self.absWt = self.absW
+        idx = np.flatnonzero((flat.left >= 0) & ((flat.f1 >= d) | (flat.f2 >= d)))
+        if idx.size:
+            basis = np.abs(np.vstack([np.eye(d), flat.directions]))
+            self.absWt = self.absW.copy()
+            self.absWt[idx] = (np.abs(flat.w1[idx])[:, None] * basis[flat.f1[idx]]
+                               + np.abs(flat.w2[idx])[:, None] * basis[flat.f2[idx]])
         self.b, self.absb = flat.b, np.abs(flat.b)
         self.left = flat.left
         self.value, self.bias = flat.value, flat.bias
@@ -79,7 +93,7 @@ class FloatPolicy:
 
     def sides(self, centre, radius, mag):
         """Per node: (can go left, can go right) for a set whose cut values lie in centre +- radius."""
-        tol = _CUT_TOL * (self.absW @ mag + self.absb)
+        tol = _CUT_TOL * (self.absWt @ mag + self.absb)
         return centre - radius < self.b + tol, centre + radius >= self.b - tol
 
     def leaves(self, go_left, go_right):
@@ -370,7 +384,7 @@ class Reach:
             gl[k], gr[k] = left, not left
         leaves, undecided = pol.leaves(gl, gr)
         acts = pol.actions(leaves)
-        tol = _CUT_TOL * (pol.absW @ mag + pol.absb)
+        tol = _CUT_TOL * (pol.absWt @ mag + pol.absb)
         if len(acts) == 1:
             return acts[0], None, tol
         if not undecided:

@@ -1,8 +1,10 @@
 """The Z3 path of bounded safety verification (``strategy="smt"``, and what ``"auto"`` leaves open).
 
-A Q-BSP cut is a linear inequality in two raw features, so the forest's greedy policy is piecewise
-constant over polyhedra, and a closed loop with linear dynamics ``s' = A s + B[:, a]`` is a
-formula of linear real arithmetic: exactly what an SMT solver decides (paper Sec. V-D).
+A Q-BSP cut is a linear inequality in two features, raw ones or derived ones (``z_j = directions[j] . s``,
+themselves linear in the raw state), so the forest's greedy policy is piecewise constant over polyhedra,
+and a closed loop with linear dynamics ``s' = A s + B[:, a]`` is a formula of linear real arithmetic:
+exactly what an SMT solver decides (paper Sec. V-D). A cut on a derived feature enters Z3 as its exact
+dense form over the raw state.
 
 :func:`smt_decide` asks Z3 for an initial state in a box whose closed-loop trajectory leaves the
 safe set ``safe_C @ s <= safe_d`` at some step ``t = 0..horizon``. ``unsat`` proves the property;
@@ -45,6 +47,7 @@ from ._common import (
     _first_violation,
     _matmul,
     _matvec,
+    _reads_derived,
     simulate_linear,
 )
 
@@ -166,6 +169,19 @@ def _encode(ef: _ExactForest, sy: _System, steps: list, margin: float):
         (max(abs(v) for k in range(fl.tree_nodes(t).start, fl.tree_nodes(t).stop) for v in ef.value[k])
          for t in ef.policy_trees), Fraction(0))
     M = Fraction(margin)
+    # Cuts on derived features z_j = D[j] . s are linear forms in the raw state (ef.coef, exact). The float64
+    # kernel rounds twice on the way: z_j = fl(sum_i D[j, i] s[i]) (d products, d sums), then
+    # w1 x[f1] + w2 x[f2]. With |s[i]| <= mag[i], |z_j| <= magx[d + j] = sum_i |D[j, i]| mag[i], and by the
+    # standard bound on a float dot product (Higham, gamma_n = n u / (1 - n u), u = 2^-53) z_j is off by at
+    # most gamma_d magx[d + j], which the cut multiplies by |w|; its last two products and one sum add
+    # gamma_2 (|w1| magx[f1] + |w2| magx[f2]). So the kernel's value is within gamma_(d+2) of that magnitude of
+    # the exact one (magx[f] = mag[f] for a raw feature), and a relative margin of max(M, gamma_(d+2)) on it
+    # keeps the float64 replay on the model's side of every such cut (M >= 1e-9 exceeds gamma_(d+2) for any
+    # d below 4e6). The magnitude is taken before cancellation in W on purpose: the kernel does not cancel
+    # exactly. Cuts on raw features only keep their formula (the same margins as before).
+    derived = {k for k in ef.coef if _reads_derived(fl, k)}
+    gamma = Fraction(d + 2, 2**53 - (d + 2))
+    magx = mag + [sum((abs(c) * mag[i] for i, c in row.items()), Fraction(0)) for row in ef.dirs]
 
     S = [[z3.Real(f"s_{t}_{j}") for j in range(d)] for t in range(T + 1)]
     cons = []
@@ -187,9 +203,16 @@ def _encode(ef: _ExactForest, sy: _System, steps: list, margin: float):
                     if fl.left[k] < 0:
                         continue
                     lft = int(fl.left[k])
-                    e = q(ef.w1[k]) * s[fl.f1[k]] + q(ef.w2[k]) * s[fl.f2[k]]
+                    if k in derived:
+                        e = z3.Sum([q(c) * s[i] for i, c in ef.coef[k].items() if c != 0] + [q(0)])
+                    else:
+                        e = q(ef.w1[k]) * s[fl.f1[k]] + q(ef.w2[k]) * s[fl.f2[k]]
                     if margin > 0:
-                        eps = M * (abs(ef.w1[k]) * mag[fl.f1[k]] + abs(ef.w2[k]) * mag[fl.f2[k]] + abs(ef.b[k]))
+                        if k in derived:
+                            eps = max(M, gamma) * (abs(ef.w1[k]) * magx[fl.f1[k]] + abs(ef.w2[k]) * magx[fl.f2[k]]
+                                                   + abs(ef.b[k]))
+                        else:
+                            eps = M * (abs(ef.w1[k]) * mag[fl.f1[k]] + abs(ef.w2[k]) * mag[fl.f2[k]] + abs(ef.b[k]))
                         cons.append(z3.Or(e <= q(ef.b[k] - eps), e >= q(ef.b[k] + eps)))
                     if k in st.decided:
                         child = lft if st.decided[k] else lft + 1

@@ -27,7 +27,7 @@ import numpy as np
 
 from .. import __version__
 from .._reading import _as_flat
-from ._common import _exact, _first_violation, simulate_linear
+from ._common import _exact, _exact_cut, _exact_directions, _first_violation, simulate_linear
 
 __all__ = ["forest_hash", "make_certificate", "check_certificate", "CertificateCheck"]
 
@@ -246,15 +246,14 @@ def _check_split_tree(ev, flat, A, B, lo, hi, C, dd, T, *, timeout=None):
     segs = ev["segments"]
     if not isinstance(segs, list) or not segs:
         raise _EvidenceError("no segments")
-    # The forest, exactly. Trees whose leaves add the same to every action never change the argmax.
+    # The forest, exactly: every cut as a linear form of the raw state (a derived feature expanded in rationals).
+    # Trees whose leaves add the same to every action never change the argmax.
     left = [int(x) for x in flat.left]
+    dirs = _exact_directions(flat)
     coef = {}
     for k in range(len(left)):
         if left[k] >= 0:
-            c = {}
-            for w, f in ((flat.w1[k], int(flat.f1[k])), (flat.w2[k], int(flat.f2[k]))):
-                c[f] = c.get(f, F(0)) + F(float(w))
-            coef[k] = (c, F(float(flat.b[k])))
+            coef[k] = (_exact_cut(flat, k, dirs), F(float(flat.b[k])))
     val = [[F(float(x)) for x in row] for row in flat.value]
     bias = [F(float(x)) for x in flat.bias]
     roots = []

@@ -29,7 +29,9 @@ class PolicyRegion:
     action : int
     constraints : list of (dict, float, str)
         Facets as ``({feature: coefficient}, bound, op)`` with op ``"<"`` (a cut's true side),
-        ``">="`` (its false side), or a box bound (``"<="`` / ``">="`` on one feature).
+        ``">="`` (its false side), or a box bound (``"<="`` / ``">="`` on one feature). Features are raw
+        ones: a cut on a derived feature is given by its dense form over the raw state
+        (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`, zero coefficients dropped).
     vertices : ndarray (k, d)
     """
 
@@ -48,9 +50,9 @@ class PolicyRegion:
 
 def _box(flat, bounds):
     d = flat.n_features
-    if bounds is None:
-        lo = np.asarray(flat.lo, dtype=np.float64)
-        return lo, lo + np.asarray(flat.scale, dtype=np.float64)
+    if bounds is None:  # the raw features' training range (lo and scale continue with the derived features')
+        lo = np.asarray(flat.lo[:d], dtype=np.float64)
+        return lo, lo + np.asarray(flat.scale[:d], dtype=np.float64)
     b = np.asarray(bounds, dtype=np.float64)
     if b.shape != (d, 2) or not np.all(b[:, 0] < b[:, 1]):
         raise ValueError(f"'bounds' must have shape ({d}, 2) with low < high per feature. Got {b.tolist()} instead.")
@@ -64,7 +66,8 @@ def policy_regions(forest, bounds=None, *, max_regions: int = 100_000) -> list:
     ----------
     forest : QBSPForest or FlatForest
     bounds : (d, 2) array, optional
-        The box to describe; default ``[lo, lo + scale]``, the range the forest was trained on.
+        The box of raw states to describe; default ``[lo, lo + scale]`` over the raw features, the range the
+        forest was trained on.
     max_regions : int
 
     Returns
@@ -116,6 +119,9 @@ def policy_regions(forest, bounds=None, *, max_regions: int = 100_000) -> list:
             for kind, k, op in facets:
                 if kind == "box":
                     cons.append(({k: 1.0}, float(lo[k] if op == ">=" else hi[k]), op))
+                elif int(flat.f1[k]) >= d or int(flat.f2[k]) >= d:
+                    # a cut on a derived feature: its dense form over the raw state, zero coefficients dropped
+                    cons.append(({int(f): float(pol.W[k, f]) for f in np.flatnonzero(pol.W[k])}, float(flat.b[k]), op))
                 else:
                     coef = {}
                     for f, w in ((int(flat.f1[k]), float(flat.w1[k])), (int(flat.f2[k]), float(flat.w2[k]))):
@@ -126,7 +132,7 @@ def policy_regions(forest, bounds=None, *, max_regions: int = 100_000) -> list:
                 raise ValueError(f"More than max_regions={max_regions} regions; pass a smaller 'bounds' or a larger limit.")
             continue
         k = min(undecided, key=depth.__getitem__)
-        tol = 1e-9 * (pol.absW[k] @ mag + pol.absb[k])
+        tol = 1e-9 * (pol.absWt[k] @ mag + pol.absb[k])
         labels_k = len(labels)
         labels += [("cut", k, "<"), ("cut", k, ">=")]
         for g, beta, left, lab in ((pol.W[k], pol.b[k] + tol, True, labels_k),

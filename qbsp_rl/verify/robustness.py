@@ -143,7 +143,7 @@ class _Ball:
                     return False, x
                 continue
             k = min(undecided, key=self._depth.__getitem__)
-            tol = 1e-9 * (pol.absW[k] @ mag + pol.absb[k])
+            tol = 1e-9 * (pol.absWt[k] @ mag + pol.absb[k])
             for g, beta, left in ((pol.W[k], pol.b[k] + tol, True), (-pol.W[k], -pol.b[k] + tol, False)):
                 cut = _clip(V, act, g, beta)
                 if cut is not None:

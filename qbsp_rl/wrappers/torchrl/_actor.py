@@ -88,6 +88,7 @@ class QBSPActor(TensorDictModuleBase):
         self.in_keys = [self.observation_key] + ([self.action_mask_key] if self.action_mask_key is not None else [])
         self.out_keys = [action_key, action_value_key, chosen_action_value_key]
         self.n_features = int(flat.n_features)
+        self.n_directions = int(flat.n_directions)  # derived features (fixed at the forest's first fit)
         self.n_actions = int(flat.n_actions)
         self.n_trees = int(flat.n_trees)
         self.tree_kind = flat.tree_kind
@@ -111,8 +112,10 @@ class QBSPActor(TensorDictModuleBase):
         self.register_buffer("flat_tree_offset", torch.zeros(t + 1, dtype=torch.int32))
         self.register_buffer("flat_tree_action", torch.zeros(t, dtype=torch.int32))
         self.register_buffer("flat_bias", torch.zeros(m, dtype=torch.float64))
-        self.register_buffer("flat_lo", torch.zeros(d, dtype=torch.float64))
-        self.register_buffer("flat_scale", torch.ones(d, dtype=torch.float64))
+        k = self.n_directions
+        self.register_buffer("flat_lo", torch.zeros(d + k, dtype=torch.float64))
+        self.register_buffer("flat_scale", torch.ones(d + k, dtype=torch.float64))
+        self.register_buffer("flat_directions", torch.zeros(k, d, dtype=torch.float64))
         # bumped on every load; part of the synchronised weights, so a worker notices new trees
         self.register_buffer("flat_version", torch.zeros((), dtype=torch.int64))
         self.forest = forest
@@ -126,6 +129,11 @@ class QBSPActor(TensorDictModuleBase):
                 f"This QBSPActor holds {self.n_trees} trees over {self.n_features} features and {self.n_actions} "
                 f"actions. Got a forest with {flat.n_trees}, {flat.n_features} and {flat.n_actions} instead."
             )
+        if flat.n_directions != self.n_directions:
+            raise ValueError(
+                f"This QBSPActor holds trees that read {self.n_directions} derived features. Got a forest with "
+                f"{flat.n_directions} instead."
+            )
         n = int(flat.left.shape[0])
         if n > self.node_capacity:
             raise ValueError(
@@ -137,7 +145,7 @@ class QBSPActor(TensorDictModuleBase):
                 buf = getattr(self, f"flat_{name}")
                 buf[:n].copy_(torch.from_numpy(getattr(flat, name)))
                 buf[n:] = -1 if name == "left" else 0  # stale rows become unreachable leaves
-            for name in ("tree_offset", "tree_action", "bias", "lo", "scale"):
+            for name in ("tree_offset", "tree_action", "bias", "lo", "scale", "directions"):
                 getattr(self, f"flat_{name}").copy_(torch.from_numpy(getattr(flat, name)))
             self.flat_version += 1
         self.tree_kind = flat.tree_kind
@@ -163,7 +171,8 @@ class QBSPActor(TensorDictModuleBase):
         if self._flat_cache[0] != key:
             n = int(self.flat_tree_offset[-1])
             arr = {name: getattr(self, f"flat_{name}").detach().cpu().numpy() for name in
-                   _NODE_INT + _NODE_FLOAT + ("value", "tree_offset", "tree_action", "bias", "lo", "scale")}
+                   _NODE_INT + _NODE_FLOAT + ("value", "tree_offset", "tree_action", "bias", "lo", "scale",
+                                              "directions")}
             for name in _NODE_INT + _NODE_FLOAT + ("value",):
                 arr[name] = arr[name][:n]
             flat = FlatForest(n_features=self.n_features, n_actions=self.n_actions, tree_kind=self.tree_kind, **arr)
