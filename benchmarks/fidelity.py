@@ -41,9 +41,9 @@ __all__ = ["run_job", "SYSTEMS", "make_system"]
 #: name -> (label, online, needs teacher at training time)
 SYSTEMS = {
     "qbsp-tree": ("Q-BSP tree (defaults: advantage, 1 tree/action)", True, False),
-    "qbsp-tree-q": ('Q-BSP tree, paper reading (target="q")', True, False),
+    "qbsp-tree-q": ('Q-BSP tree, paper reading (target="q", raw-feature cuts)', True, False),
     "qbsp-forest": ("Q-BSP forest (3 trees/action)", True, False),
-    "qbsp-prior": ("Q-BSP tree, the paper's prior proposal (R = 20, S = 10)", True, False),
+    "qbsp-prior": ("Q-BSP tree, the paper's prior proposal (R = 20, S = 10, raw-feature cuts)", True, False),
     "qbsp-dagger": ("Q-BSP tree, qbsp-rl DAgger mode", True, True),
     "qbsp-dagger-best": ("Q-BSP tree, DAgger + best-iterate selection", True, True),
     "hoeffding": ("river HoeffdingTreeRegressor, model leaves (FIMT-DD stand-in)", True, False),
@@ -53,8 +53,11 @@ SYSTEMS = {
     "viper": ("VIPER-style: Q-gap CART classifier + DAgger (ours)", False, True),
 }
 
-_QBSP_KWARGS = {"qbsp-tree": {}, "qbsp-tree-q": {"target": "q"}, "qbsp-forest": {"trees_per_action": 3},
-                "qbsp-prior": {"proposal": "prior", "n_particles": 20, "n_stages": 10},
+# the paper's readings cut the raw features only (n_directions=0; the defaults add derived features from six
+# features on, docs/algorithm.md §6)
+_QBSP_KWARGS = {"qbsp-tree": {}, "qbsp-tree-q": {"target": "q", "n_directions": 0},
+                "qbsp-forest": {"trees_per_action": 3},
+                "qbsp-prior": {"proposal": "prior", "n_particles": 20, "n_stages": 10, "n_directions": 0},
                 "qbsp-dagger": {}, "qbsp-dagger-best": {}}
 
 

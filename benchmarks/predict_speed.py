@@ -6,7 +6,7 @@ the previous traversal kernel measured in the same process.
 
 States: ``--states`` (an .npz with ``S`` states and ``Q`` q-values), else the stream of
 :func:`benchmarks.core_speed._stream` (the bundled zoo teacher's play, or a synthetic stream of the same
-shape). A forest with the defaults (and ``--target``) is trained on the fly on 10 batches of 1000 of
+shape). With derived features the old kernels read them as extra columns, computed first. A forest with the defaults (and ``--target``) is trained on the fly on 10 batches of 1000 of
 those transitions (~20 s) when ``--forest`` does not exist yet, and saved there. The load average is printed beside every figure: the machine may be
 shared. Targets (issue 9): >= 20 M states/s on one core for CartPole, act <= 3 µs.
 """
@@ -77,6 +77,7 @@ def _old_predict_flat(flat, X):
     X = np.ascontiguousarray(X, dtype=np.float64)
     if not np.all(np.isfinite(X)):
         raise ValueError("States must be finite.")
+    X = flat.cut_features(X)  # (the old kernel reads derived features as extra columns)
     out = np.empty((X.shape[0], flat.n_actions))
     _old_predict(X, flat._node_i, flat._node_f, flat.value, flat._tinfo, flat.bias, out)
     return out
@@ -163,14 +164,15 @@ def main(argv=None):
         print(f"{name:<44}{n / to / 1e6:>10.2f}{n / tn / 1e6:>10.2f}{to / tn:>8.2f}   {_la()}")
 
     x = np.ascontiguousarray(S[123])
-    assert forest.act(x) == _old_act_one(x, flat._node_i, flat._node_f, flat.value, flat._tinfo_act, flat.bias)
+    xc = np.ascontiguousarray(flat.cut_features(x))  # the old one-state kernel reads derived features as columns
+    assert forest.act(x) == _old_act_one(xc, flat._node_i, flat._node_f, flat.value, flat._tinfo_act, flat.bias)
     node_i, node_f, value, tinfo, bias = flat._node_i, flat._node_f, flat.value, flat._tinfo_act, flat.bias
     act1, buf = flat._act1, flat._act_buf
     n_call = 2000
 
     def old_kernel():
         for _ in range(n_call):
-            _old_act_one(x, node_i, node_f, value, tinfo, bias)
+            _old_act_one(xc, node_i, node_f, value, tinfo, bias)
 
     def new_kernel():
         for _ in range(n_call):
