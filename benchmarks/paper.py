@@ -137,9 +137,9 @@ def n_seeds(cfg, system, env) -> int:
 #: Why a system has fewer runs than the others (printed under the tables).
 NOTES = {
     "seeds": "Fewer seeds where the cost demanded it: the 3-tree forest costs 3x a tree (3 seeds); LunarLander-v3 "
-             "(8 features, so 28 cut planes per node, and 4 actions + a value tree) costs about 4x CartPole per "
-             "Q-BSP fit, so it runs 3 seeds (1 for the 3-tree forest and for target=\"q\"); the peers whose leaf "
-             "count is matched to the Q-BSP tree's (CART, the classifiers, VIPER) follow the Q-BSP tree's seeds.",
+             "(8 features and 3 derived ones, so 55 cut planes per node, and 4 actions + a value tree) costs about "
+             "7x CartPole per Q-BSP fit, so it runs 3 seeds (1 for the 3-tree forest and for target=\"q\"); the peers "
+             "whose leaf count is matched to the Q-BSP tree's (CART, the classifiers, VIPER) follow the Q-BSP tree's seeds.",
     "amf": "AMF trains on the first {amf_train:,} transitions of each stream only and runs on 2 seeds, "
            "none on LunarLander-v3: its Mondrian trees grow a leaf per sample (≈ 1.3 GB and ~10 min for 30,000 "
            "CartPole transitions, 2 actions x 10 trees, measured on this machine) and its prediction cost grows "

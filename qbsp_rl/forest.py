@@ -95,13 +95,14 @@ class QBSPForest:
         equal leaves on the CartPole-v1 stream (window 30,000) against 1.4-2.3 x for the prior.
     n_candidates : int or "auto", default "auto"
         K: candidate angles per dimension pair for each leaf (``proposal="posterior"``); M = K P in all,
-        for P = d (d - 1) / 2 pairs. ``"auto"`` spends about 96 candidates per leaf: K = floor(96 / P)
-        clipped to [4, 16] (:attr:`n_candidates_`): 16 up to d = 4 (MountainCar-v0 16 candidates per leaf,
-        CartPole-v1 96), 6 on Acrobot-v1 (90), 4 on LunarLander-v3 (112). Measured against the previous 4 per
-        pair: MountainCar-v0 Q-RMSE 0.97x CART's instead of 1.05x; CartPole-v1 0.66x instead of 0.81x,
-        ``distill(mode="teacher")`` >= 400 on 9 of 10 seeds instead of 5 (its best-iterate selection finds
-        the good iterates; the last one plays no better) and agreement 0.843 instead of 0.853, at 1.2x the
-        CartPole stream's time (docs/algorithm.md §7.1).
+        for the P = c (c - 1) / 2 pairs of the c features the cuts read (d raw, plus the derived ones of
+        ``n_directions``). ``"auto"`` spends about 96 candidates per leaf: K = floor(96 / P) clipped to
+        [4, 16] (:attr:`n_candidates_`): 16 up to c = 4 (MountainCar-v0 16 candidates per leaf, CartPole-v1
+        96), 4 on Acrobot-v1 (8 cut features: 112) and LunarLander-v3 (11 cut features: 220). Measured
+        against the previous 4 per pair: MountainCar-v0 Q-RMSE 0.97x CART's instead of 1.05x; CartPole-v1
+        0.66x instead of 0.81x, ``distill(mode="teacher")`` >= 400 on 9 of 10 seeds instead of 5 (its
+        best-iterate selection finds the good iterates; the last one plays no better) and agreement 0.843
+        instead of 0.853, at 1.2x the CartPole stream's time (docs/algorithm.md §7.1).
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
@@ -139,7 +140,10 @@ class QBSPForest:
         episodes, seeds 0-9, docs/algorithm.md §7.1): LunarLander-v3 223.9 with three, >= 200 on 10 of 10
         (200.5 and 6 of 10 without); CartPole-v1 with one, teacher mode 387 against 444 without, hence
         none below six features. The flat view, export, importance and verification express such cuts
-        over the raw state (:meth:`FlatForest.cut_weights <qbsp_rl.flat.FlatForest.cut_weights>`).
+        over the raw state (:meth:`FlatForest.cut_weights <qbsp_rl.flat.FlatForest.cut_weights>`). The
+        directions never change after the first batch: distilling a DQN that is still learning (the SB3
+        callback on a fresh model) fits them to its early Q-values, so there pass ``n_directions=0`` or
+        attach the callback once the teacher plays well.
     window : int, default 30000
         FIFO window of (state, Q-vector) rows that SMC re-cuts each batch. ``window`` equal to the
         batch size reproduces the paper's literal "the buffer is cleared" reading. The cost per batch grows
@@ -283,7 +287,7 @@ class QBSPForest:
     @property
     def n_candidates_(self) -> int:
         """Candidate angles per dimension pair in use: ``n_candidates``, or what ``"auto"`` resolved to for
-        this forest's features (16 up to four features, 9 for five, 6 for six, 4 from seven up)."""
+        this forest's cut features, raw and derived (16 up to four, 9 for five, 6 for six, 4 from seven up)."""
         self._check_fitted()
         return self._resolve_candidates(self._lo.shape[0])
 

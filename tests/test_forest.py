@@ -247,7 +247,8 @@ def test_not_fitted():
 
 
 @pytest.mark.parametrize("n_particles, extra", [("auto", {}), (4, {}), ("auto", {"trees_per_action": 2}),
-                                                ("auto", {"target": "shared", "n_sweeps": 2})])
+                                                ("auto", {"target": "shared", "n_sweeps": 2}),
+                                                ("auto", {"n_directions": 1})])
 def test_same_seed_same_forest_whatever_n_jobs(n_particles, extra):
     """Threads grow the calibration's prior trees (beside the fits from the second batch on, for the
     third), the value trees beside the action trees, particles beside the reference's truncation, and
