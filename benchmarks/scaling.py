@@ -5,7 +5,9 @@ Run:  python -m benchmarks.scaling [--windows 1000 3000 10000 30000] [--dims 4 8
 
 Data: states uniform in [-1, 1]^d, two actions, Q(s, 0) = sin(3 s_0) + s_1^2 + s_2 s_3, Q(s, 1) = -Q(s, 0)
 + s_0 (only the first four features matter; the others are distractors). The window sweep uses d = 4, the
-feature sweep a window of 3,000 (d = 16 has 120 dimension pairs). Each point is the median of 3 timed batches
+feature sweep a window of 3,000 (d = 16 has 120 dimension pairs). The forests cut the raw features only
+(``n_directions=0``): the sweep measures the cost of d raw features; the defaults add one derived feature for
+two actions from six features on, i.e. the cost of d + 1 here. Each point is the median of 3 timed batches
 after the window has been filled.
 """
 from __future__ import annotations
@@ -29,7 +31,7 @@ def cost_per_batch(window: int, d: int, repeats: int = 3) -> float:
     from qbsp_rl import QBSPForest
 
     X, Q = _data(window + 1000 * repeats, d)
-    f = QBSPForest(2, window=window, seed=0)
+    f = QBSPForest(2, window=window, seed=0, n_directions=0)
     f.partial_fit(X[:window], Q[:window])
     times = []
     for r in range(repeats):
