@@ -204,13 +204,19 @@ def random_case(seed):
 @pytest.mark.parametrize("seed", range(6))
 def test_random_forests_agree_with_brute_force(seed, strategy):
     """Random oblique forests on random 2-D plants: every strategy's verdict agrees with dense simulation."""
-    rng, forest, A, B, (lo, hi), C, dd = random_case(seed)
-    res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=4, strategy=strategy,
-                        n_samples=0 if strategy == "reach" else 2000)
-    if res.status == "unknown":  # only "reach" may stop short of a decision (no Z3)
+    agrees_with_simulation(random_case(seed), strategy, horizon=4)
+
+
+def agrees_with_simulation(case, strategy, horizon):
+    """``verify_linear``'s verdict on ``case`` agrees with dense simulation through forest.act, and every
+    counterexample replays in float64 (only "reach" may stop short of a decision: it has no Z3)."""
+    rng, forest, A, B, (lo, hi), C, dd = case
+    res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=horizon,
+                        strategy=strategy, n_samples=0 if strategy == "reach" else 2000)
+    if res.status == "unknown":
         assert strategy == "reach"
         return
-    found = simulated_violation(forest, A, B, C, dd, sample_box(rng, lo, hi, 4000), 4)
+    found = simulated_violation(forest, A, B, C, dd, sample_box(rng, lo, hi, 4000), horizon)
     if res.verified:
         assert found is None
     else:
@@ -250,18 +256,10 @@ def derived_case(seed):
 def test_derived_feature_forests_agree_with_brute_force(seed, strategy):
     """Cuts on derived features (linear forms of the raw state): every strategy's verdict agrees with dense
     simulation through forest.act, and every counterexample replays in float64."""
-    rng, forest, A, B, (lo, hi), C, dd = derived_case(seed)
+    case = derived_case(seed)
+    forest = case[1]
     assert np.any(forest.f1[forest.left >= 0] >= 3)  # some cut reads a derived feature
-    res = verify_linear(forest, A, B, init_low=lo, init_high=hi, safe_C=C, safe_d=dd, horizon=3, strategy=strategy,
-                        n_samples=0 if strategy == "reach" else 2000)
-    if res.status == "unknown":
-        assert strategy == "reach"
-        return
-    found = simulated_violation(forest, A, B, C, dd, sample_box(rng, lo, hi, 4000), 3)
-    if res.verified:
-        assert found is None
-    else:
-        check_counterexample(res, forest, A, B, C, dd)
+    agrees_with_simulation(case, strategy, horizon=3)
 
 
 def test_derived_feature_cases_cover_both_verdicts():
