@@ -38,6 +38,7 @@ def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box
     (u0, u1), (v0, v1) = box
     d = flat.n_features
     W = flat.cut_weights()[0] if flat.n_directions else None
+    derived = flat.derived_cuts()
     polys = []
     stack = [(int(flat.tree_offset[t]), [(u0, v0), (u1, v0), (u1, v1), (u0, v1)])]
     while stack:
@@ -49,7 +50,7 @@ def _leaf_polygons(flat: FlatForest, t: int, i: int, j: int, x0: np.ndarray, box
             continue
         a = b = 0.0
         c = float(flat.b[k])
-        if W is not None and (flat.f1[k] >= d or flat.f2[k] >= d):
+        if derived[k]:
             a, b = float(W[k, i]), float(W[k, j])
             c -= sum(float(W[k, f] * x0[f]) for f in range(d) if f != i and f != j and W[k, f] != 0.0)
         else:

@@ -2,8 +2,9 @@
 atomically. :meth:`QBSPForest.save` / :meth:`QBSPForest.load` are the public entry points.
 
 Versions: 4 adds the derived features (``n_directions``, the ``directions`` array); 3 adds ``env_info``; 2 the
-posterior proposal's parameters and fixed-size hull slots; 1 kept every hull in one vertex pool. Every version up to :data:`FORMAT_VERSION` is read (older ones converted on load); a
-newer one is refused with a message that says so.
+posterior proposal's parameters and fixed-size hull slots; 1 kept every hull in one vertex pool. Every version
+up to :data:`FORMAT_VERSION` is read (older ones converted on load); a newer one is refused with a message that
+says so.
 """
 from __future__ import annotations
 

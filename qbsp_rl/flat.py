@@ -273,11 +273,17 @@ class FlatForest:
         return out[0] if single else out
 
     def _cut_x(self, X):
-        if self.directions.shape[0] == 0:
-            return X
-        out = np.empty((X.shape[0], X.shape[1] + self.directions.shape[0]))
-        _pk.cut_features(X, self.directions, out)
-        return out
+        return _pk.with_derived(X, self.directions)
+
+    def feature_basis(self) -> np.ndarray:
+        """(n_features + k, n_features): row f is cut feature f as a vector over the raw state (the identity's
+        rows, then ``directions``)."""
+        return np.vstack([np.eye(int(self.n_features)), self.directions])
+
+    def derived_cuts(self) -> np.ndarray:
+        """(N,) bool: the internal nodes whose cut reads a derived feature."""
+        d = int(self.n_features)
+        return (self.left >= 0) & ((self.f1 >= d) | (self.f2 >= d))
 
     def cut_weights(self) -> tuple[np.ndarray, np.ndarray]:
         """Every cut as one inequality over the raw state: ``(W, b)`` with W (N, n_features), b (N,), such
@@ -297,7 +303,7 @@ class FlatForest:
         """
         d = int(self.n_features)
         n = self.left.shape[0]
-        basis = np.vstack([np.eye(d), self.directions])  # row f: feature f as a raw-state vector
+        basis = self.feature_basis()
         internal = self.left >= 0
         W = np.zeros((n, d))
         W[internal] = (self.w1[internal, None] * basis[self.f1[internal]]

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import _directions, _fitting, _flatten, _persist, _ranking, _smc
-from ._kernels.predict import cut_features as _cut_features
+from ._kernels.predict import with_derived as _with_derived
 from ._persist import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (re-exported)
 from ._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
 from .buffer import TransitionBuffer
@@ -408,10 +408,7 @@ class QBSPForest:
         lo, scale = self._init_scaling(X)
         D = _directions.fit_directions(X, Q, lo, scale, self._resolve_directions(X.shape[1]))
         if D.shape[0]:
-            Xa = np.empty((X.shape[0], X.shape[1] + D.shape[0]))
-            _cut_features(X, D, Xa)
-            Z = Xa[:, X.shape[1]:]
-            zlo, zscale = self._init_scaling(Z, bounds=False)
+            zlo, zscale = self._init_scaling(_with_derived(X, D)[:, X.shape[1]:], bounds=False)
             lo, scale = np.concatenate([lo, zlo]), np.concatenate([scale, zscale])
         self._lo, self._scale, self._directions = lo, scale, D
 
@@ -467,9 +464,9 @@ class QBSPForest:
             entropy = self.seed if self.seed is not None else int(np.random.SeedSequence().entropy)
             self._entropy = entropy
             self._init_features(X, Q)
-            d = self._lo.shape[0]  # raw and derived features: the cuts' dimension pairs range over both
-            self._pairs = (np.array([(i, j) for i in range(d) for j in range(i + 1, d)], dtype=np.int64)
-                           if d >= 2 else np.zeros((1, 2), np.int64))
+            c = self._lo.shape[0]  # raw and derived features: the cuts' dimension pairs range over both
+            self._pairs = (np.array([(i, j) for i in range(c) for j in range(i + 1, c)], dtype=np.int64)
+                           if c >= 2 else np.zeros((1, 2), np.int64))
             d = X.shape[1]
             self._slots = self._make_slots()
             self._window = TransitionBuffer(self.window, d, self.n_actions)
@@ -508,12 +505,7 @@ class QBSPForest:
 
     def _scale_x(self, X):
         """Raw states (n, d) → the scaled features the trees cut: raw then derived, (n, d + k)."""
-        D = self._directions
-        if D.shape[0]:
-            Xa = np.empty((X.shape[0], X.shape[1] + D.shape[0]))
-            _cut_features(np.ascontiguousarray(X, dtype=np.float64), D, Xa)
-            X = Xa
-        return np.ascontiguousarray((X - self._lo) / self._scale)
+        return np.ascontiguousarray((_with_derived(X, self._directions) - self._lo) / self._scale)
 
     def _fit_batch(self, X, Q, slots, window, first, max_leaves_cap):
         """One batch on ``slots`` / ``window`` (copies): :func:`qbsp_rl._fitting.fit_batch`."""

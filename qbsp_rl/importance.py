@@ -167,6 +167,7 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
     trees = check_option(trees, "trees", "gini_importance", ("all", "policy"))
     d = flat.n_features
     imp = np.zeros(d)
+    derived = flat.derived_cuts()
     if flat.n_directions:  # cuts on derived features: their scaled coefficients on the raw features
         W, _ = flat.cut_weights()
         Ws = np.abs(W * flat.scale[:d])
@@ -181,7 +182,7 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
             if lft < 0:
                 continue
             gain = max(0.0, float(flat.sse[k] - flat.sse[lft] - flat.sse[lft + 1]))
-            if flat.f1[k] >= d or flat.f2[k] >= d:
+            if derived[k]:
                 c = Ws[k]
                 if c.sum() == 0.0 or not np.isfinite(gain):
                     continue

@@ -340,6 +340,15 @@ def _augment_row(x, dflat, d, k, out):
         out[d + i] = z
 
 
+def with_derived(X, D):
+    """``[X, X D^T]`` (n, d + k) through :func:`cut_features`, or X itself when D has no rows."""
+    if D.shape[0] == 0:
+        return X
+    out = np.empty((X.shape[0], X.shape[1] + D.shape[0]))
+    cut_features(np.ascontiguousarray(X, dtype=np.float64), D, out)
+    return out
+
+
 @njit(cache=True, nogil=True)
 def cut_features(X, D, out):
     """``out[i] = [X[i], D X[i]]`` (n, d + k): the features the cuts read, summed as :func:`act_one` sums them."""

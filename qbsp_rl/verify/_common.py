@@ -242,11 +242,6 @@ def _exact_cut(flat: FlatForest, k: int, dirs: list) -> dict:
     return coef
 
 
-def _reads_derived(flat: FlatForest, k: int) -> bool:
-    """Whether node k's cut reads a derived feature (then its dense raw form has more than two terms)."""
-    return int(flat.f1[k]) >= flat.n_features or int(flat.f2[k]) >= flat.n_features
-
-
 class _ExactForest:
     """The forest with exact rational constants: the semantics Z3 decides, replayable in Python.
 

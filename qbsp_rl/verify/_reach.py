@@ -67,13 +67,12 @@ class FloatPolicy:
 
     def __init__(self, flat):
         self.flat = flat
-        d = flat.n_features
         W = flat.cut_weights()[0] + 0.0  # + 0.0: no negative zeros (entries no cut touches)
         self.W, self.absW = W, np.abs(W)
         self.absWt = self.absW
-        idx = np.flatnonzero((flat.left >= 0) & ((flat.f1 >= d) | (flat.f2 >= d)))
+        idx = np.flatnonzero(flat.derived_cuts())
         if idx.size:
-            basis = np.abs(np.vstack([np.eye(d), flat.directions]))
+            basis = np.abs(flat.feature_basis())
             self.absWt = self.absW.copy()
             self.absWt[idx] = (np.abs(flat.w1[idx])[:, None] * basis[flat.f1[idx]]
                                + np.abs(flat.w2[idx])[:, None] * basis[flat.f2[idx]])

@@ -47,7 +47,6 @@ from ._common import (
     _first_violation,
     _matmul,
     _matvec,
-    _reads_derived,
     simulate_linear,
 )
 
@@ -179,7 +178,7 @@ def _encode(ef: _ExactForest, sy: _System, steps: list, margin: float):
     # keeps the float64 replay on the model's side of every such cut (M >= 1e-9 exceeds gamma_(d+2) for any
     # d below 4e6). The magnitude is taken before cancellation in W on purpose: the kernel does not cancel
     # exactly. Cuts on raw features only keep their formula (the same margins as before).
-    derived = {k for k in ef.coef if _reads_derived(fl, k)}
+    derived = set(np.flatnonzero(fl.derived_cuts()).tolist())
     gamma = Fraction(d + 2, 2**53 - (d + 2))
     magx = mag + [sum((abs(c) * mag[i] for i, c in row.items()), Fraction(0)) for row in ef.dirs]
 
