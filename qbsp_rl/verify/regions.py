@@ -90,6 +90,7 @@ def policy_regions(forest, bounds=None, *, max_regions: int = 100_000) -> list:
     lo, hi = _box(flat, bounds)
     pol = FloatPolicy(flat)
     d = flat.n_features
+    derived = flat.derived_cuts()
     depth = {}
     for t in range(flat.n_trees):
         stack = [(int(flat.tree_offset[t]), 0)]
@@ -119,7 +120,7 @@ def policy_regions(forest, bounds=None, *, max_regions: int = 100_000) -> list:
             for kind, k, op in facets:
                 if kind == "box":
                     cons.append(({k: 1.0}, float(lo[k] if op == ">=" else hi[k]), op))
-                elif int(flat.f1[k]) >= d or int(flat.f2[k]) >= d:
+                elif derived[k]:
                     # a cut on a derived feature: its dense form over the raw state, zero coefficients dropped
                     cons.append(({int(f): float(pol.W[k, f]) for f in np.flatnonzero(pol.W[k])}, float(flat.b[k]), op))
                 else:
