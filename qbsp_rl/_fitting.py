@@ -29,9 +29,10 @@ _WEIGHTING = "realised"
 # share of a ranked tree's particles given prior cuts (docs/algorithm.md §7.1: 0.5 raised CartPole agreement
 # on teacher states from 0.55 to 0.70 at an RMSE of 0.90x CART instead of 0.72x); not the default
 _PRIOR_SHARE = 0.0
-# weight of the rank loss in the posterior proposal's interval scores, in units of the selection's
-# η / m (docs/algorithm.md §3.6); 0 = likelihood-only cuts
-_RANK_TILT = 1.0
+# weight of the rank loss in the posterior proposal's interval scores: κ = _RANK_TILT η / (the largest term one
+# state can carry), so a state whose actions the tree puts in reverse order costs e^(-_RANK_TILT η) whatever m
+# (docs/algorithm.md §3.6; 1 with κ = η / m before session 14); 0 = likelihood-only cuts
+_RANK_TILT = 30.0
 _LEAF_TILT_PASSES = 2    # coordinate passes over the ranked trees' leaf values (docs/algorithm.md §3.7)
 _BART_K = 2.0            # τ = range / (2k)          (docs/bsp-process.md §2.4)
 _SIGMA_SHAPE = 1.5       # σ² ~ IG(ν/2 = 1.5, b0)
@@ -167,7 +168,8 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
             min_leaf=int(forest.min_leaf_samples), max_leaves=max_leaves, use_rank=use_rank,
             base=base, amapw=np.ascontiguousarray(s.weight * s.amap), trank=trank,
             n_candidates=n_cand, min_child=int(forest.min_child_samples),
-            rank_tilt=_RANK_TILT * float(forest.ranking_temperature) / m if use_rank else 0.0,
+            rank_tilt=(_RANK_TILT * float(forest.ranking_temperature) / _ranking.worst_term(forest.ranking_loss, m)
+                       if use_rank else 0.0),
             rank_mode=rank_mode)
         winner = _smc.ordered_smc(
             data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,

@@ -37,6 +37,16 @@ def ranking_table(DQ: np.ndarray, loss: str) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(m * regret / scale), 1
 
 
+def worst_term(loss: str, m: int) -> float:
+    """The largest ranking term one state can carry, the unit of the posterior proposal's tilt κ: under
+    ``"rank"`` the squared rank differences of the reversed order, Σ_a (m + 1 - 2a)² = m (m² - 1) / 3 (2, 8, 20
+    for 2, 3, 4 actions); under ``"top1"`` a wrong argmax, m (``"regret"``'s table is normalised to the same
+    scale). With two actions every loss gives 2."""
+    if m < 2:
+        return 1.0
+    return m * (m * m - 1) / 3.0 if loss == "rank" else float(m)
+
+
 def point_steps(base, amapw, trank, mode=0):
     """Every point's ranking term as a step function of the output v of a tree with one output feeding one
     action a with a positive weight (Q̂_a = base_a + w v): (c, t0, dlt), c and dlt (N, B) the breakpoints and

@@ -101,10 +101,11 @@ def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(
     sc = data.scratch(8)
     # perimeters, independently of the kernels
     pe = np.array([stats_hull_perimeter(X[:, list(pr)]) for pr in data.pairs])
-    np.testing.assert_allclose(p.pe[0], pe, rtol=1e-12)
+    assert p.rate[0] < 0  # the root's rate is left to its candidates, which compute the perimeters with their hulls
     state = make_state(np.random.SeedSequence(4))
     pair, c, s, u, lzh, lz, tot = pk.choose_direction(data.win, data.cfg, p.perm, 0, n, p.S[0], p.logm[0],
-                                                      p.pe[0], False, -1, 0.0, 0.0, state, sc)
+                                                      p.pe[0], True, -1, 0.0, 0.0, state, sc)
+    np.testing.assert_allclose(p.pe[0], pe, rtol=1e-12)
     assert tot == pytest.approx(pe.sum(), rel=1e-12)
     P = data.pairs.shape[0]
     M = K * P
@@ -124,6 +125,7 @@ def test_particle_weight_equals_a_brute_force_sum_over_candidates_and_intervals(
     assert lzh == pytest.approx(log_a[k] + np.log(z_k) - np.log(M) - log_pi[k], rel=1e-9)
     # the particle's incremental weight for that cut is the same number (same stream)
     p2 = _smc.Particle.root(data, 8)
+    p2.a.pe[0] = p.pe[0]  # posterior_cut reads the leaf's perimeters
     _, c2, s2, u2, lzh2 = pk.posterior_cut(data.win, data.cfg, p2.a, 0, make_state(np.random.SeedSequence(4)),
                                            data.scratch(8))
     assert (lzh2, u2) == (pytest.approx(lzh, rel=1e-12), u)
@@ -528,9 +530,10 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
     X = rng.uniform(-1, 1, size=(3000, 2))
     adv = 0.05 * np.sign(X[:, 1] - 0.3 * X[:, 0]) + 8.0 * (X[:, 0] > 0.9) * X[:, 0]
     Q = np.stack([adv, -adv], axis=1)
-    agree = {0.0: [], 1.0: []}
+    default = fitting._RANK_TILT
+    agree = {0.0: [], default: []}
     for seed in range(20):
-        for tilt in (0.0, 1.0):
+        for tilt in (0.0, default):
             old = fitting._RANK_TILT
             fitting._RANK_TILT = tilt
             try:
@@ -542,14 +545,13 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
             finally:
                 fitting._RANK_TILT = old
             agree[tilt].append(np.mean(f.act(X) == Q.argmax(1)))
-    # measured (every leaf's candidates on their own stream): tilted mean 0.954 over the 20 seeds, untilted
-    # 0.780; per seed the tilted forest was as good within 0.02 on 18 of 20 (seed 1: 0.528 against 0.973, an
-    # 8-leaf tree that missed the sign change; seed 9: 0.965 against 0.993). An untilted tree finds the
+    # measured (session 14): the default tilt (a reversed state costs e^-30) mean 0.987 over the 20 seeds, no
+    # seed below 0.957; the earlier κ = η / m (_RANK_TILT = 1) 0.969; untilted 0.732. An untilted tree finds the
     # sign change on some seeds too and a tilted one can miss it, so per seed this is a lottery with good
     # odds; over twenty seeds the tilt must be far better on average and win or tie on most of them
-    as_good = np.array(agree[1.0]) >= np.array(agree[0.0]) - 0.02
+    as_good = np.array(agree[default]) >= np.array(agree[0.0]) - 0.02
     assert as_good.mean() >= 0.75, (agree, as_good)
-    assert np.mean(agree[1.0]) > 0.9 and np.mean(agree[1.0]) > np.mean(agree[0.0]) + 0.1
+    assert np.mean(agree[default]) > 0.9 and np.mean(agree[default]) > np.mean(agree[0.0]) + 0.1
 
 
 def test_value_groups_partition_the_sorted_breakpoints_by_value():
@@ -570,3 +572,25 @@ def test_value_groups_partition_the_sorted_breakpoints_by_value():
     for v in (-1.0, 0.0, 0.3, 0.75, 1.5, 9.0):
         g = rk.count_below(sc.g_val[:G], G, v, G // 2)
         assert sc.g_start[g] == np.searchsorted(vals, v)
+
+
+@pytest.mark.parametrize("m", [2, 3, 4, 5])
+def test_the_tilt_unit_is_the_largest_ranking_term_of_one_state(m):
+    """worst_term (the unit of κ) is the largest value a state's ranking term takes over every order the forest
+    can give its actions (brute force over the permutations, distinct teacher values): the reversed order under
+    "rank", a wrong argmax under "top1"; with two actions both are 2."""
+    import itertools
+
+    q = np.arange(m, dtype=np.float64)[None, ::-1].copy()  # teacher Q-values, action 0 best
+    for loss in ("rank", "top1"):
+        table, mode = ranking_table(q, loss)
+        worst = 0.0
+        for order in itertools.permutations(range(m)):
+            forest_q = np.array(order, dtype=np.float64)[None, :]
+            if mode == 0:
+                ranks = ranking_table(forest_q, "rank")[0]
+                worst = max(worst, float(np.sum((table - ranks) ** 2)))
+            else:
+                worst = max(worst, float(table[0, int(np.argmax(forest_q))]))
+        assert _ranking.worst_term(loss, m) == worst
+    assert _ranking.worst_term("rank", 2) == _ranking.worst_term("top1", 2) == 2.0

@@ -231,7 +231,9 @@ def rank_total(w, p, sc):
 
 @njit(cache=True, nogil=True)
 def init_root(w, cfg, p, sc):
-    """A one-leaf particle holding every point (clock 0)."""
+    """A one-leaf particle holding every point (clock 0). Under the posterior proposal the root's rate is left
+    to its candidates (rate < 0: they draw their angles from the same hulls that give the perimeters), so the
+    window's P hulls are computed once per tree, not twice."""
     N = w.X.shape[0]
     for i in range(N):
         p.perm[i] = i
@@ -242,8 +244,12 @@ def init_root(w, cfg, p, sc):
     p.start[0] = 0
     p.end[0] = N
     set_leaf(0, w, p)
-    tot = node_perimeters(w.X, p.perm, 0, N, w.pairs, p.pe[0], sc)
-    p.rate[0] = tot if N >= cfg.min_leaf else 0.0
+    if N < cfg.min_leaf:
+        p.rate[0] = 0.0
+    elif cfg.n_candidates > 0:
+        p.rate[0] = -1.0
+    else:
+        p.rate[0] = node_perimeters(w.X, p.perm, 0, N, w.pairs, p.pe[0], sc)
     p.zhat[0] = np.nan
     p.st[0] = 0.0
     p.st[1] = window_constant(w) + p.logm[0]
