@@ -16,8 +16,9 @@ def ranking_table(DQ: np.ndarray, loss: str) -> tuple[np.ndarray, int]:
 
     ``"rank"`` (mode 0): the teacher's action ranks (average ranks on ties, 1 = best); a state's loss is
     Σ_a (rank_teacher - rank_forest)². ``"top1"`` and ``"regret"`` (mode 1): the cost of each action as the
-    forest's argmax, scaled by m so that κ = η / m and the selection's η N ρ / m keep their meaning (with two
-    actions every loss is 2 per state whose argmax is wrong). ``"top1"``: m · [a is not a teacher argmax].
+    forest's argmax, scaled by m so that the selection's η N ρ / m keeps its meaning and a wrong argmax is the
+    largest term, m, as :func:`worst_term` counts it for the tilt (with two actions every loss is 2 per state
+    whose argmax is wrong). ``"top1"``: m · [a is not a teacher argmax].
     ``"regret"``: m · (max_b Q_b - Q_a) / s, with s chosen so that a uniformly random action has the same mean
     cost over the window as under ``"top1"`` ((m - 1) / m before the factor m): states where the teacher's
     Q-values are far apart count more, as in VIPER's weighting and AggreVaTe's cost-sensitive loss.

@@ -102,7 +102,8 @@ class QBSPForest:
         against the previous 4 per pair: MountainCar-v0 Q-RMSE 0.97x CART's instead of 1.05x; CartPole-v1
         0.66x instead of 0.81x, ``distill(mode="teacher")`` >= 400 on 9 of 10 seeds instead of 5 (its
         best-iterate selection finds the good iterates; the last one plays no better) and agreement 0.843
-        instead of 0.853, at 1.2x the CartPole stream's time (docs/algorithm.md §7.1).
+        instead of 0.853, at 1.2x the CartPole stream's time (docs/algorithm.md §7.1, session 11; with the
+        session-14 ranking tilt, agreement 0.880 and teacher mode >= 400 on 10 of 10).
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
@@ -116,7 +117,10 @@ class QBSPForest:
         is the ranking loss over all actions (docs/bsp-process.md §3.3). 0 is pure regression; the default 0.9 played
         best on CartPole-v1 under DAgger (docs/algorithm.md, "How the defaults were chosen").
     ranking_temperature : float > 0, default 1.0
-        η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight.
+        η: each mis-ordered state (m = 2) costs a factor e^{-η} in the ranking weight. The posterior
+        proposal's cuts are drawn from the tilted posterior p(T | y) exp(-κ R(T)), κ = 30 η / R_max, where a
+        state whose actions a tree puts in reverse order (R_max: 2, 8, 20 for 2, 3, 4 actions) costs
+        e^{-30 η} (docs/algorithm.md §3.6; measured in §7.1, session 14).
     ranking_loss : {"rank", "top1", "regret"}, default "rank"
         What the ranking term counts per state (:func:`qbsp_rl._ranking.ranking_table`): ``"rank"`` the squared differences
         between the teacher's and the forest's action ranks (paper §3.3's rank loss), ``"top1"`` whether the
