@@ -6,9 +6,10 @@ the previous traversal kernel measured in the same process.
 
 States: ``--states`` (an .npz with ``S`` states and ``Q`` q-values), else the stream of
 :func:`benchmarks.core_speed._stream` (the bundled zoo teacher's play, or a synthetic stream of the same
-shape). With derived features the old kernels read them as extra columns, computed first. A forest with the defaults (and ``--target``) is trained on the fly on 10 batches of 1000 of
-those transitions (~20 s) when ``--forest`` does not exist yet, and saved there. The load average is printed beside every figure: the machine may be
-shared. Targets (issue 9): >= 20 M states/s on one core for CartPole, act <= 3 µs.
+shape). With derived features the old kernels read them as extra columns, computed first. A forest with the
+defaults (and ``--target``) is trained on the fly on 10 batches of 1000 of those transitions (~20 s) when
+``--forest`` does not exist yet, and saved there. The load average is printed beside every figure: the machine
+may be shared. Targets (issue 9): >= 20 M states/s on one core for CartPole, act <= 3 µs.
 """
 from __future__ import annotations
 

@@ -39,12 +39,11 @@ def ranking_table(DQ: np.ndarray, loss: str) -> tuple[np.ndarray, int]:
 
 
 def worst_term(loss: str, m: int) -> float:
-    """The largest ranking term one state can carry, the unit of the posterior proposal's tilt κ: under
-    ``"rank"`` the squared rank differences of the reversed order, Σ_a (m + 1 - 2a)² = m (m² - 1) / 3 (2, 8, 20
-    for 2, 3, 4 actions); under ``"top1"`` a wrong argmax, m (``"regret"``'s table is normalised to the same
-    scale). With two actions every loss gives 2."""
-    if m < 2:
-        return 1.0
+    """The largest ranking term one state can carry (m >= 2 actions), the unit of the posterior proposal's tilt
+    κ: under ``"rank"`` the squared rank differences of the reversed order, Σ_a (m + 1 - 2a)² = m (m² - 1) / 3
+    (2, 8, 20 for 2, 3, 4 actions); under ``"top1"`` a wrong argmax, m. ``"regret"`` takes top1's unit (its
+    table has top1's mean cost for a random action; one state's regret can exceed it). With two actions the rank
+    and top1 losses both give 2."""
     return m * (m * m - 1) / 3.0 if loss == "rank" else float(m)
 
 
