@@ -35,6 +35,64 @@ def test_min_leaf_samples_stops_small_leaves():
         assert sizes.max() < 10 and len(sizes) >= 6
 
 
+def _reference_cut_pairs(X, budget, rng, pick_by_parent=False):
+    """The pairs of every cut of one tree of the prior BSP process, node by node with every rate exact (no
+    thinning): a node born at t0 splits at t0 + Exp(Σ_p PE_p) if that is within the budget, on a pair ∝ PE_p
+    with θ ∝ l(θ) and u uniform. ``pick_by_parent`` is a wrong variant for the test's power: the pair drawn
+    ∝ the parent's perimeters (thinning without its accept step)."""
+    pairs = [(i, j) for i in range(X.shape[1]) for j in range(i + 1, X.shape[1])]
+    used = []
+    todo = [(np.arange(X.shape[0]), 0.0, None)]
+    while todo:
+        idx, t0, parent_pe = todo.pop()
+        hulls = [process.convex_hull(X[idx][:, list(pr)]) for pr in pairs]
+        pe = np.array([process.perimeter(h) for h in hulls])
+        t = t0 + rng.exponential(1.0 / pe.sum()) if pe.sum() > 0 else np.inf
+        if t > budget:
+            continue
+        w = parent_pe * (pe > 0) if pick_by_parent and parent_pe is not None else pe
+        q = rng.choice(len(pairs), p=w / w.sum())
+        used.append(q)
+        theta, u = process.sample_cut(hulls[q], rng)
+        left = np.cos(theta) * X[idx, pairs[q][0]] + np.sin(theta) * X[idx, pairs[q][1]] < u
+        todo += [(idx[left], t, pe), (idx[~left], t, pe)]
+    return used
+
+
+def _pair_shares(trees, n_pairs):
+    counts = np.bincount(np.concatenate([np.asarray(t, np.int64) for t in trees]), minlength=n_pairs)
+    return counts / counts.sum(), counts.sum()
+
+
+def test_pairwise_thinning_is_the_prior_in_law():
+    """The kernel bounds a child's perimeters by its parent's and computes a pair's hull only when an event
+    picks it (docs/algorithm.md §7.1, session 15). With 6 pairs whose perimeters shrink unequally below the
+    root (two outliers in one feature), its trees cut as often and on the same pairs as the exact process."""
+    rng = np.random.default_rng(5)
+    X = rng.uniform(size=(10, 4)) * np.array([1.0, 0.2, 0.3, 0.5])
+    X[:2, 1] += [3.0, -3.0]
+    budget, reps = 0.1, 4000
+    kernel = []
+    for s in range(reps):
+        t = process.sample_tree(X, budget, seed=s)._tree
+        nn = t.n_nodes
+        kernel.append(t.pair[:nn][t.left[:nn] >= 0])
+    ref_rng = np.random.default_rng(123)
+    exact = [_reference_cut_pairs(X, budget, ref_rng) for _ in range(reps)]
+    nk = np.array([len(c) for c in kernel])
+    ne = np.array([len(c) for c in exact])
+    assert 1.5 < ne.mean() < X.shape[0] - 3  # some cuts below the root, not every point alone
+    se = np.sqrt(nk.var() / reps + ne.var() / reps)
+    assert abs(nk.mean() - ne.mean()) < 4 * se, (nk.mean(), ne.mean(), se)
+    pk, n_k = _pair_shares(kernel, 6)
+    pe, n_e = _pair_shares(exact, 6)
+    tol = 4 * np.sqrt(pe * (1 - pe) * (1 / n_k + 1 / n_e)) + 1e-12
+    assert np.all(np.abs(pk - pe) < tol), (pk, pe, tol)
+    # and the test has power: picking the pair by the parent's perimeters is detectably different
+    pw, _ = _pair_shares([_reference_cut_pairs(X, budget, ref_rng, pick_by_parent=True) for _ in range(reps)], 6)
+    assert np.any(np.abs(pw - pe) > tol), (pw, pe, tol)
+
+
 def _co_membership(labels_list):
     L = np.array(labels_list)
     n = L.shape[1]

@@ -17,36 +17,37 @@ def _cross(ox, oy, ax, ay, bx, by):
     return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _keep_outside(px, py, n, polyi, npoly, work, subset):
-    """Write to work[:k] the points outside the closed convex CCW polygon ``polyi[:npoly]`` (point ids),
-    then the polygon's own vertices; returns k. The points are 0..n-1, or the ids in work[:n] when
-    ``subset`` (compacted in place). A point inside or on the boundary that is not a vertex is a convex
-    combination of vertices, so it is never a hull vertex."""
-    ax = np.empty(npoly)
-    ay = np.empty(npoly)
-    ex = np.empty(npoly)
-    ey = np.empty(npoly)
+_FILTER_BLOCK = 256  # points per block of _keep_outside's flag pass
+
+
+@njit(cache=True, nogil=True)
+def _keep_outside_many(px, py, n, polyi, npoly, work):
+    """:func:`_keep_outside` for a polygon of more than 8 vertices (the edges in an array)."""
+    E = np.empty((4, npoly))
     for j in range(npoly):
         jn = (j + 1) % npoly
-        ax[j] = px[polyi[j]]
-        ay[j] = py[polyi[j]]
-        ex[j] = px[polyi[jn]] - ax[j]
-        ey[j] = py[polyi[jn]] - ay[j]
+        E[0, j] = px[polyi[j]]
+        E[1, j] = py[polyi[j]]
+        E[2, j] = px[polyi[jn]] - E[0, j]
+        E[3, j] = py[polyi[jn]] - E[1, j]
     k = 0
-    for t in range(n):
-        i = work[t] if subset else t
-        x = px[i]
-        y = py[i]
-        for j in range(npoly):
-            if ex[j] * (y - ay[j]) - ey[j] * (x - ax[j]) < 0.0:
+    for s in range(0, n, _FILTER_BLOCK):
+        e = min(n, s + _FILTER_BLOCK)
+        for i in range(s, e):
+            x = px[i]
+            y = py[i]
+            o = False
+            for j in range(npoly):
+                o |= E[2, j] * (y - E[1, j]) - E[3, j] * (x - E[0, j]) < 0.0
+            work[i] = o
+        for i in range(s, e):
+            if work[i] != 0:
                 vert = False
                 for q in range(npoly):
-                    vert = vert or polyi[q] == i  # a vertex (rounding on a thin polygon): added below
+                    vert = vert or polyi[q] == i
                 if not vert:
                     work[k] = i
                     k += 1
-                break
     for j in range(npoly):
         work[k] = polyi[j]
         k += 1
@@ -54,42 +55,65 @@ def _keep_outside(px, py, n, polyi, npoly, work, subset):
 
 
 @njit(cache=True, nogil=True)
-def _refine(px, py, work, k, D):
-    """Filter the candidates work[:k] again with the polygon of their extreme points in D directions
-    (k θ steps of 2π / D, CCW); returns the new count (the polygon's vertices are kept)."""
-    polyi = np.empty(D, np.int64)
-    best = np.full(D, -np.inf)
-    cs = np.empty(D)
-    sn = np.empty(D)
-    for j in range(D):
-        cs[j] = np.cos(2.0 * np.pi * j / D)
-        sn[j] = np.sin(2.0 * np.pi * j / D)
-    for t in range(k):
-        i = work[t]
-        x = px[i]
-        y = py[i]
-        for j in range(D):
-            v = cs[j] * x + sn[j] * y
-            if v > best[j]:
-                best[j] = v
-                polyi[j] = i
-    npoly = 0
-    for j in range(D):
-        e = polyi[j]
-        if npoly == 0 or (px[e] != px[polyi[npoly - 1]] or py[e] != py[polyi[npoly - 1]]):
-            polyi[npoly] = e
-            npoly += 1
-    while npoly > 1 and px[polyi[npoly - 1]] == px[polyi[0]] and py[polyi[npoly - 1]] == py[polyi[0]]:
-        npoly -= 1
-    if npoly < 3:
-        return k
-    area2 = 0.0
+def _keep_outside(px, py, n, polyi, npoly, work):
+    """Write to work[:k] the points 0..n-1 outside the closed convex CCW polygon ``polyi[:npoly]``
+    (point ids), then the polygon's own vertices; returns k. A point inside or on the boundary
+    that is not a vertex is a convex combination of vertices, so it is never a hull vertex.
+
+    Block by block, a branch-free pass writes each point's flag (outside some edge) into ``work`` at the
+    point's own position, then a second pass compacts the flagged ids to the front (the write position
+    never passes the read position). The edges are scalars, padded to 8 with null edges (a null edge
+    has every point on it: never outside)."""
+    if npoly > 8:
+        return _keep_outside_many(px, py, n, polyi, npoly, work)
+    ax0 = ax1 = ax2 = ax3 = ax4 = ax5 = ax6 = ax7 = 0.0
+    ay0 = ay1 = ay2 = ay3 = ay4 = ay5 = ay6 = ay7 = 0.0
+    ex0 = ex1 = ex2 = ex3 = ex4 = ex5 = ex6 = ex7 = 0.0
+    ey0 = ey1 = ey2 = ey3 = ey4 = ey5 = ey6 = ey7 = 0.0
     for j in range(npoly):
         jn = (j + 1) % npoly
-        area2 += px[polyi[j]] * py[polyi[jn]] - px[polyi[jn]] * py[polyi[j]]
-    if not area2 > 0.0:
-        return k
-    return _keep_outside(px, py, k, polyi, npoly, work, True)
+        x0 = px[polyi[j]]
+        y0 = py[polyi[j]]
+        dx = px[polyi[jn]] - x0
+        dy = py[polyi[jn]] - y0
+        if j == 0:
+            ax0, ay0, ex0, ey0 = x0, y0, dx, dy
+        elif j == 1:
+            ax1, ay1, ex1, ey1 = x0, y0, dx, dy
+        elif j == 2:
+            ax2, ay2, ex2, ey2 = x0, y0, dx, dy
+        elif j == 3:
+            ax3, ay3, ex3, ey3 = x0, y0, dx, dy
+        elif j == 4:
+            ax4, ay4, ex4, ey4 = x0, y0, dx, dy
+        elif j == 5:
+            ax5, ay5, ex5, ey5 = x0, y0, dx, dy
+        elif j == 6:
+            ax6, ay6, ex6, ey6 = x0, y0, dx, dy
+        else:
+            ax7, ay7, ex7, ey7 = x0, y0, dx, dy
+    k = 0
+    for s in range(0, n, _FILTER_BLOCK):
+        e = min(n, s + _FILTER_BLOCK)
+        for i in range(s, e):
+            x = px[i]
+            y = py[i]
+            work[i] = ((ex0 * (y - ay0) - ey0 * (x - ax0) < 0.0) | (ex1 * (y - ay1) - ey1 * (x - ax1) < 0.0)
+                       | (ex2 * (y - ay2) - ey2 * (x - ax2) < 0.0) | (ex3 * (y - ay3) - ey3 * (x - ax3) < 0.0)
+                       | (ex4 * (y - ay4) - ey4 * (x - ax4) < 0.0) | (ex5 * (y - ay5) - ey5 * (x - ax5) < 0.0)
+                       | (ex6 * (y - ay6) - ey6 * (x - ax6) < 0.0) | (ex7 * (y - ay7) - ey7 * (x - ax7) < 0.0))
+        for i in range(s, e):
+            if work[i] != 0:
+                vert = False
+                for q in range(npoly):
+                    vert = vert or polyi[q] == i  # a vertex (rounding on a thin polygon): added below
+                if not vert:
+                    work[k] = i
+                    k += 1
+    for j in range(npoly):
+        work[k] = polyi[j]
+        k += 1
+    return k
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -98,56 +122,229 @@ def _lex_less(px, py, i, j):
 
 
 @njit(cache=True, nogil=True)
+def _quickhull(px, py, work, k):
+    """Reduce the candidates work[:k] to the hull's vertices (distinct points, in no particular order);
+    returns their count.
+
+    Quickhull with an explicit stack: the chord between the lexicographic extremes L and R splits the
+    candidates into those right of L→R and right of R→L (the two chains of the CCW hull); a chord's
+    farthest candidate C is a vertex, and only the candidates right of A→C or of C→B can be vertices
+    beyond it (a candidate right of both would be farther than C). Each step is a 3-way partition of the
+    chord's segment of ``work`` in place. Unlike a filter with fixed directions, the chords follow the
+    data: a far outlier that takes several compass extremes (LunarLander-v3's angle, its leg contacts)
+    no longer leaves most points outside the filter polygon (docs/algorithm.md §7.1, session 15).
+    """
+    lo = 0
+    hi = 0
+    for t in range(1, k):
+        i = work[t]
+        if _lex_less(px, py, i, work[lo]):
+            lo = t
+        if _lex_less(px, py, work[hi], i):
+            hi = t
+    L = work[lo]
+    R = work[hi]
+    if px[L] == px[R] and py[L] == py[R]:
+        work[0] = L
+        return 1
+    cap = 2 * k + 2
+    stack = np.empty((cap, 4), np.int64)
+    verts = np.empty(k + 2, np.int64)
+    verts[0] = L
+    verts[1] = R
+    nv = 2
+    # [right of L→R | right of R→L | neither]
+    a = 0
+    mid = 0
+    b = k
+    ax = px[L]
+    ay = py[L]
+    bx = px[R]
+    by = py[R]
+    while mid < b:
+        i = work[mid]
+        cr = _cross(ax, ay, bx, by, px[i], py[i])
+        if cr < 0.0:
+            work[mid] = work[a]
+            work[a] = i
+            a += 1
+            mid += 1
+        elif cr > 0.0:
+            mid += 1
+        else:
+            b -= 1
+            work[mid] = work[b]
+            work[b] = i
+    stack[0, 0] = L
+    stack[0, 1] = R
+    stack[0, 2] = 0
+    stack[0, 3] = a
+    stack[1, 0] = R
+    stack[1, 1] = L
+    stack[1, 2] = a
+    stack[1, 3] = mid
+    top = 2
+    while top > 0:
+        top -= 1
+        A = stack[top, 0]
+        B = stack[top, 1]
+        s = stack[top, 2]
+        e = stack[top, 3]
+        if e <= s:
+            continue
+        ax = px[A]
+        ay = py[A]
+        bx = px[B]
+        by = py[B]
+        C = work[s]
+        best = _cross(ax, ay, bx, by, px[C], py[C])
+        for t in range(s + 1, e):
+            i = work[t]
+            cr = _cross(ax, ay, bx, by, px[i], py[i])
+            if cr < best:
+                best = cr
+                C = i
+        verts[nv] = C
+        nv += 1
+        cx = px[C]
+        cy = py[C]
+        # [right of A→C | right of C→B | neither] (C itself and points inside the triangle are neither)
+        a = s
+        mid = s
+        b = e
+        while mid < b:
+            i = work[mid]
+            x = px[i]
+            y = py[i]
+            if _cross(ax, ay, cx, cy, x, y) < 0.0:
+                work[mid] = work[a]
+                work[a] = i
+                a += 1
+                mid += 1
+            elif _cross(cx, cy, bx, by, x, y) < 0.0:
+                mid += 1
+            else:
+                b -= 1
+                work[mid] = work[b]
+                work[b] = i
+        stack[top, 0] = A
+        stack[top, 1] = C
+        stack[top, 2] = s
+        stack[top, 3] = a
+        stack[top + 1, 0] = C
+        stack[top + 1, 1] = B
+        stack[top + 1, 2] = a
+        stack[top + 1, 3] = mid
+        top += 2
+    for t in range(nv):
+        work[t] = verts[t]
+    return nv
+
+
+@njit(cache=True, nogil=True)
 def convex_hull(px, py, n, out_x, out_y, work):
     """Convex hull of points ``(px[:n], py[:n])``; writes CCW vertices to ``out_x/out_y``, returns h.
 
     Andrew's monotone chain with collinear points dropped; duplicates removed. For n > 16 an
     Akl-Toussaint pre-filter (O(n)) keeps only the points outside the closed polygon of the extreme
-    points in 8 compass directions, so the O(k log k) sort sees the few candidates that can be
-    vertices (§5). When those extremes are collinear (a feature constant in the leaf, binary
+    points in 8 compass directions (both ends of a tie in an axis direction), so the O(k log k) sort
+    sees the few candidates that can be vertices (§5); when more than 64 are left, quickhull reduces
+    them to the vertices. When those
+    extremes are collinear (a feature constant in the leaf, binary
     features), the polygon is rebuilt from the two ends of the line and the farthest point on each side,
     and a set that is exactly collinear returns its segment at once. ``work`` is an int64 scratch
     array of length >= n. h = 1 for a single distinct point, h = 2 for collinear points (a segment,
     whose cyclic perimeter is 2 * length).
     """
+    return _hull(px, py, n, 0, 0, 0, 0, False, out_x, out_y, work)
+
+
+@njit(cache=True, nogil=True)
+def convex_hull_axes(px, py, n, ix_hi, ix_lo, iy_hi, iy_lo, out_x, out_y, work):
+    """:func:`convex_hull` given the first index of the largest and smallest x and y (shared by all the
+    pairs of a gathered node: :func:`qbsp_rl._kernels.grow.gather_node`); the same hull."""
+    return _hull(px, py, n, ix_hi, iy_hi, ix_lo, iy_lo, True, out_x, out_y, work)
+
+
+@njit(cache=True, nogil=True)
+def _hull(px, py, n, e0, e2, e4, e6, have_axes, out_x, out_y, work):
     if n == 0:
         return 0
     if n > 16:
         # support points in the 8 compass directions (explicit scalars: indexing a tuple by a loop
-        # variable is slow in numba), in CCW angular order
-        b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = -np.inf
-        e0 = e1 = e2 = e3 = e4 = e5 = e6 = e7 = 0
+        # variable is slow in numba), in CCW angular order; the first index of each maximum, and for the
+        # axis directions both ends of a tie (a binary or discrete feature puts many points on a face of
+        # the hull: its two ends are vertices, whichever point came first)
+        b1 = b3 = b5 = b7 = -np.inf
+        e1 = e3 = e5 = e7 = 0
+        if have_axes:
+            xhi = px[e0]
+            yhi = py[e2]
+            xlo = px[e4]
+            ylo = py[e6]
+        else:
+            xhi = yhi = -np.inf
+            xlo = ylo = np.inf
+            for i in range(n):
+                x = px[i]
+                y = py[i]
+                xhi = max(xhi, x)
+                yhi = max(yhi, y)
+                xlo = min(xlo, x)
+                ylo = min(ylo, y)
+        # the tie ends' other coordinate, tracked by value (no reloads)
+        v0s = v4s = np.inf
+        v0n = v4n = -np.inf
+        v2w = v6w = np.inf
+        v2e = v6e = -np.inf
+        e0s = e0n = e2e = e2w = e4n = e4s = e6w = e6e = 0
         for i in range(n):
             x = px[i]
             y = py[i]
-            if x > b0:
-                b0 = x
-                e0 = i
             if x + y > b1:
                 b1 = x + y
                 e1 = i
-            if y > b2:
-                b2 = y
-                e2 = i
             if y - x > b3:
                 b3 = y - x
                 e3 = i
-            if -x > b4:
-                b4 = -x
-                e4 = i
             if -x - y > b5:
                 b5 = -x - y
                 e5 = i
-            if -y > b6:
-                b6 = -y
-                e6 = i
             if x - y > b7:
                 b7 = x - y
                 e7 = i
-        ext = (e0, e1, e2, e3, e4, e5, e6, e7)
-        polyi = np.empty(8, np.int64)
+            if x == xhi:
+                if y < v0s:
+                    v0s = y
+                    e0s = i
+                if y > v0n:
+                    v0n = y
+                    e0n = i
+            if y == yhi:
+                if x > v2e:
+                    v2e = x
+                    e2e = i
+                if x < v2w:
+                    v2w = x
+                    e2w = i
+            if x == xlo:
+                if y > v4n:
+                    v4n = y
+                    e4n = i
+                if y < v4s:
+                    v4s = y
+                    e4s = i
+            if y == ylo:
+                if x < v6w:
+                    v6w = x
+                    e6w = i
+                if x > v6e:
+                    v6e = x
+                    e6e = i
+        ext = (e0s, e0n, e1, e2e, e2w, e3, e4n, e4s, e5, e6w, e6e, e7)
+        polyi = np.empty(12, np.int64)
         npoly = 0
-        for d in range(8):
+        for d in range(12):
             e = ext[d]
             if npoly == 0 or (px[e] != px[polyi[npoly - 1]] or py[e] != py[polyi[npoly - 1]]):
                 polyi[npoly] = e
@@ -163,7 +360,7 @@ def convex_hull(px, py, n, out_x, out_y, work):
             jn = (j + 1) % npoly
             area2 += px[polyi[j]] * py[polyi[jn]] - px[polyi[jn]] * py[polyi[j]]
         if npoly >= 3 and area2 > 0.0:
-            k = _keep_outside(px, py, n, polyi, npoly, work, False)
+            k = _keep_outside(px, py, n, polyi, npoly, work)
         else:
             # the extremes are collinear: the line through the first support and the one farthest from it
             ia = polyi[0]
@@ -199,6 +396,8 @@ def convex_hull(px, py, n, out_x, out_y, work):
                     tmin = t
                     it_lo = i
             if cmax == 0.0 and cmin == 0.0:
+                if _lex_less(px, py, it_hi, it_lo):  # the segment from its lexicographically smaller end
+                    it_lo, it_hi = it_hi, it_lo
                 out_x[0] = px[it_lo]
                 out_y[0] = py[it_lo]
                 out_x[1] = px[it_hi]
@@ -216,16 +415,15 @@ def convex_hull(px, py, n, out_x, out_y, work):
             if cmin < 0.0:
                 polyi[npoly] = im
                 npoly += 1
-            k = _keep_outside(px, py, n, polyi, npoly, work, False)
+            k = _keep_outside(px, py, n, polyi, npoly, work)
     else:
         for i in range(n):
             work[i] = i
         k = n
-    # many candidates left (heavy tails, curved boundaries): filter them again with finer polygons
-    D = 16
-    while k > 64 and D <= 64:
-        k = _refine(px, py, work, k, D)
-        D *= 2
+    # many candidates left (heavy tails, an outlier holding several compass extremes): quickhull keeps
+    # only the vertices
+    if k > 64:
+        k = _quickhull(px, py, work, k)
     # lexicographic order (x, then y) of the candidates
     if k <= 32:
         for i in range(1, k):
@@ -317,12 +515,19 @@ def width(vx, vy, h, theta):
 
 
 @njit(cache=True, nogil=True)
-def sample_theta(vx, vy, h, rng):
-    """θ ∈ (0, π] with density l(θ)/perimeter, exactly (§1.4: an edge-length mixture of ½|cos|)."""
-    lengths = np.empty(h)
+def edge_lengths(vx, vy, h, out):
+    """The polygon's cyclic edge lengths into out[:h]; returns their sum, :func:`perimeter` to the bit."""
+    total = 0.0
     for i in range(h):
         j = (i + 1) % h
-        lengths[i] = np.hypot(vx[j] - vx[i], vy[j] - vy[i])
+        out[i] = np.hypot(vx[j] - vx[i], vy[j] - vy[i])
+        total += out[i]
+    return total if h >= 2 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def sample_theta_lengths(vx, vy, h, lengths, rng):
+    """:func:`sample_theta` given the polygon's :func:`edge_lengths` (the same draw, no allocation)."""
     i = categorical(rng, lengths, h)
     j = (i + 1) % h
     phi = np.arctan2(vy[j] - vy[i], vx[j] - vx[i])
@@ -330,6 +535,14 @@ def sample_theta(vx, vy, h, rng):
     if theta <= 0.0:
         theta = _PI
     return theta
+
+
+@njit(cache=True, nogil=True)
+def sample_theta(vx, vy, h, rng):
+    """θ ∈ (0, π] with density l(θ)/perimeter, exactly (§1.4: an edge-length mixture of ½|cos|)."""
+    lengths = np.empty(h)
+    edge_lengths(vx, vy, h, lengths)
+    return sample_theta_lengths(vx, vy, h, lengths, rng)
 
 
 @njit(cache=True, nogil=True)

@@ -16,7 +16,7 @@ of the window). Particles store g per leaf (``logm``) and the exact total in ``s
 import numpy as np
 from numba import njit
 
-from .geometry import convex_hull, perimeter, sample_cut
+from .geometry import convex_hull, convex_hull_axes, perimeter, sample_cut
 from .rng import categorical, exponential, uniform
 
 _LOG2PI = np.log(2.0 * np.pi)
@@ -154,22 +154,34 @@ def pair_hull(X, perm, a, b, d1, d2, sc):
 
 @njit(cache=True, nogil=True)
 def gather_node(X, perm, a, b, sc):
-    """The points perm[a:b] into sc.xt feature by feature (one pass over their rows of X)."""
+    """The points perm[a:b] into sc.xt feature by feature (one pass over their rows of X), with the first
+    local index of each feature's largest and smallest value in sc.ext_hi / sc.ext_lo."""
     d = X.shape[1]
     xt = sc.xt
     if xt.shape[0] < d or xt.shape[1] < b - a:  # numba does not check bounds: never write past the buffer
         raise ValueError("gather_node: the scratch buffer is smaller than the node")
+    hi = sc.ext_hi
+    lo = sc.ext_lo
+    for f in range(d):
+        hi[f] = 0
+        lo[f] = 0
     for i in range(b - a):
         q = perm[a + i]
         for f in range(d):
-            xt[f, i] = X[q, f]
+            v = X[q, f]
+            xt[f, i] = v
+            if v > xt[f, hi[f]]:
+                hi[f] = i
+            if v < xt[f, lo[f]]:
+                lo[f] = i
 
 
 @njit(cache=True, nogil=True, inline="always")
 def gathered_hull(n, d1, d2, sc):
     """Hull of the gathered node (:func:`gather_node`) projected on (d1, d2): :func:`pair_hull`'s points
     in the same order, so the same hull."""
-    return convex_hull(sc.xt[d1], sc.xt[d2], n, sc.hx, sc.hy, sc.work)
+    return convex_hull_axes(sc.xt[d1], sc.xt[d2], n, sc.ext_hi[d1], sc.ext_lo[d1], sc.ext_hi[d2], sc.ext_lo[d2],
+                            sc.hx, sc.hy, sc.work)
 
 
 @njit(cache=True, nogil=True)
@@ -275,10 +287,10 @@ def split_leaf(w, cfg, p, k, pp, c, s, u, t, sc):
     p.ss[k] = s
     p.uu[k] = u
     p.tsplit[k] = t
-    parent_rate = p.rate[k]
     p.rate[k] = 0.0
     g_parent = p.logm[k]
     p.st[1] -= g_parent
+    P = w.pairs.shape[0]
     for child, ca, cb in ((L, a, mid), (R, mid, b)):
         p.left[child] = -1
         p.right[child] = -1
@@ -288,7 +300,13 @@ def split_leaf(w, cfg, p, k, pp, c, s, u, t, sc):
         p.end[child] = cb
         set_leaf(child, w, p)
         p.st[1] += p.logm[child]
-        p.rate[child] = -parent_rate if (cb - ca) >= cfg.min_leaf else 0.0
+        # every pair's perimeter is bounded by the parent's (stored negated: not computed) and so is the rate
+        bound = 0.0
+        for q in range(P):
+            v = abs(p.pe[k, q])
+            p.pe[child, q] = -v
+            bound += v
+        p.rate[child] = -bound if (cb - ca) >= cfg.min_leaf else 0.0
         p.zhat[child] = np.nan
     if cfg.use_rank:
         for ii in range(a, b):
@@ -310,11 +328,14 @@ def grow_stage(w, cfg, p, t_end, rng, sc):
     are full (nothing drawn yet: the caller enlarges them and calls again), 2 when ``max_leaves`` is
     reached or no leaf can be cut.
 
-    Thinning (exact for a Poisson clock with piecewise-constant rates): a new leaf's rate is not
-    computed at its birth; its parent's rate bounds it (a child's hulls lie inside the parent's, so
-    every projection perimeter is smaller). Events are drawn with the bounds; a bounded leaf that is hit
-    gets its exact rate r and is cut with probability r / bound. Only leaves that are hit (or that
-    survive into the next stage's winner) pay for their P hulls.
+    Thinning (exact for a Poisson clock with piecewise-constant rates), pair by pair: a new leaf's
+    perimeters are not computed at its birth; its parent's bound them (a child's hulls lie inside the
+    parent's, so every projection perimeter is smaller), stored negated in its ``pe`` row, and their sum
+    bounds its rate. An event picks a leaf ∝ its rate or bound and a pair ∝ its perimeter or bound; a
+    bounded pair gets its exact perimeter from its hull (the leaf's bound tightens) and the cut is made
+    with probability exact / bound. Each (leaf, pair) is then cut at exactly its rate PE_p, and a leaf
+    pays for the hulls of the pairs its events picked, not for all P (docs/algorithm.md §7.1, session 15:
+    the budget's prior trees computed 55 hulls per node on LunarLander-v3).
     """
     cap = p.left.shape[0]
     P = w.pairs.shape[0]
@@ -338,21 +359,24 @@ def grow_stage(w, cfg, p, t_end, rng, sc):
             return 0
         p.st[0] = t
         k = categorical(rng, sc.absr, nn)                    # leaf ∝ Σ_p PE (Alg. 1 l. 7)
-        gathered = False
-        if p.rate[k] < 0.0:
-            bound = -p.rate[k]
-            exact = node_perimeters(w.X, p.perm, p.start[k], p.end[k], w.pairs, p.pe[k], sc)
-            p.rate[k] = exact
-            gathered = True                                  # sc.xt holds leaf k's points
+        for q in range(P):
+            sc.pair_w[q] = abs(p.pe[k, q])
+        pp = categorical(rng, sc.pair_w, P)                  # pair ∝ PE (l. 8), or its bound
+        h = pair_hull(w.X, p.perm, p.start[k], p.end[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
+        if p.pe[k, pp] < 0.0:
+            # a bound: the pair's exact perimeter, a tighter bound for the leaf (exact once every pair
+            # is), and the event kept with probability exact / bound
+            bound = -p.pe[k, pp]
+            exact = perimeter(sc.hx, sc.hy, h)
+            p.pe[k, pp] = exact
+            tot = 0.0
+            known = True
+            for q in range(P):
+                tot += abs(p.pe[k, q])
+                known = known and p.pe[k, q] >= 0.0
+            p.rate[k] = tot if known else -tot
             if uniform(rng) * bound >= exact:
                 continue                                     # a thinned (rejected) event
-        for q in range(P):
-            sc.pair_w[q] = p.pe[k, q]
-        pp = categorical(rng, sc.pair_w, P)                  # pair ∝ PE (l. 8)
-        if gathered:
-            h = gathered_hull(p.end[k] - p.start[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
-        else:
-            h = pair_hull(w.X, p.perm, p.start[k], p.end[k], w.pairs[pp, 0], w.pairs[pp, 1], sc)
         theta, c, s, u = sample_cut(sc.hx, sc.hy, h, rng)    # θ ∝ l(θ), u uniform (l. 9-11)
         p.st[3] += split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
 

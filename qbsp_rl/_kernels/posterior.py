@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit
 
 from .direction import direction_logz, direction_score, gather_subsample, sample_offset
-from .geometry import perimeter, sample_cut, sample_theta
+from .geometry import edge_lengths, sample_cut, sample_theta_lengths
 from .grow import gather_node, gathered_hull, leaf_g, node_perimeters, pair_hull, split_leaf
 from .rank import local_breakpoints
 from .rng import categorical, node_stream, uniform
@@ -48,8 +48,9 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
     for p in range(P):
         if need_pe or pe_row[p] > 0.0:
             h = gathered_hull(n, w.pairs[p, 0], w.pairs[p, 1], sc)
+            tot_len = edge_lengths(sc.hx, sc.hy, h, sc.hlen)  # the perimeter, and the angles' edge weights
             if need_pe:
-                pe_row[p] = perimeter(sc.hx, sc.hy, h)
+                pe_row[p] = tot_len
         for i in range(K):
             sc.cand_p[j] = p
             if pe_row[p] > 0.0:
@@ -57,7 +58,7 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
                     sc.cand_c[j] = fixed_c
                     sc.cand_s[j] = fixed_s
                 else:
-                    theta = sample_theta(sc.hx, sc.hy, h, rng)
+                    theta = sample_theta_lengths(sc.hx, sc.hy, h, sc.hlen, rng)
                     sc.cand_c[j] = np.cos(theta)
                     sc.cand_s[j] = np.sin(theta)
             j += 1

@@ -111,7 +111,13 @@ def rank_steps(base, a, wa, trank, c, t0, dlt):
             if b != a:
                 c[i, j] = (base[i, b] - base[i, a]) / wa
                 j += 1
-        c[i].sort()
+        for j in range(1, B):  # insertion sort of the row (m - 1 <= a few values; no view, no call)
+            v = c[i, j]
+            k = j
+            while k > 0 and c[i, k - 1] > v:
+                c[i, k] = c[i, k - 1]
+                k -= 1
+            c[i, k] = v
         span = 0.0
         for j in range(B):
             span = max(span, abs(c[i, j]))
