@@ -27,6 +27,31 @@ def test_hull_matches_scipy(seed, n):
     assert process.perimeter(hull) == pytest.approx(ref.area, rel=1e-12)  # 2-D "area" is the perimeter
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_hull_with_many_filter_survivors(seed):
+    """More than 64 points outside the compass polygon go to quickhull: a dense circle (every point a vertex),
+    an outlier that takes four compass extremes (the polygon collapses to a sliver), and a binary feature
+    against a heavy-tailed one. The hull is SciPy's, and the variant given each axis's first extreme
+    (:func:`convex_hull_axes`, the forest's gathered nodes) returns it bit for bit."""
+    rng = np.random.default_rng(seed)
+    a = np.sort(rng.uniform(0.0, 2.0 * np.pi, size=400))
+    circle = np.concatenate([np.c_[np.cos(a), np.sin(a)], 0.9 * rng.uniform(-0.7, 0.7, size=(2000, 2))])
+    outlier = np.concatenate([rng.normal(size=(3000, 2)) * [1.0, 0.2], [[0.0, 40.0]]])
+    tails = np.c_[rng.standard_t(1.5, size=3000), rng.integers(0, 2, size=3000).astype(float)]
+    for pts in (circle, outlier, tails):
+        pts = pts[rng.permutation(len(pts))]
+        ref = ConvexHull(pts)
+        hull = process.convex_hull(pts)
+        assert {tuple(v) for v in hull} == {tuple(pts[i]) for i in ref.vertices}
+        assert process.perimeter(hull) == pytest.approx(ref.area, rel=1e-12)
+        n = len(pts)
+        px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+        ox, oy, work = np.empty(n + 1), np.empty(n + 1), np.empty(n, np.int64)
+        h = geo.convex_hull_axes(px, py, n, int(np.argmax(px)), int(np.argmin(px)), int(np.argmax(py)),
+                                 int(np.argmin(py)), ox, oy, work)
+        assert np.array_equal(np.c_[ox[:h], oy[:h]], hull)
+
+
 def test_hull_degenerate_cases():
     assert process.convex_hull(np.array([[1.0, 2.0]] * 5)).shape == (1, 2)
     seg = process.convex_hull(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.5, 0.5], [2.0, 2.0]]))
