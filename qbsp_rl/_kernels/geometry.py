@@ -20,6 +20,30 @@ def _cross(ox, oy, ax, ay, bx, by):
 _FILTER_BLOCK = 256  # points per block of _keep_outside's flag pass
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _compact_block(s, e, k, polyi, npoly, work):
+    """Move the ids i of the block [s, e) whose flag work[i] is set to work[k:], except the polygon's own
+    vertices (flagged by rounding on a thin polygon; :func:`_append_polygon` adds them); returns the new k.
+    The write position k never passes the read position i."""
+    for i in range(s, e):
+        if work[i] != 0:
+            vert = False
+            for q in range(npoly):
+                vert = vert or polyi[q] == i
+            if not vert:
+                work[k] = i
+                k += 1
+    return k
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _append_polygon(k, polyi, npoly, work):
+    for j in range(npoly):
+        work[k] = polyi[j]
+        k += 1
+    return k
+
+
 @njit(cache=True, nogil=True)
 def _keep_outside_many(px, py, n, polyi, npoly, work):
     """:func:`_keep_outside` for a polygon of more than 8 vertices (the edges in an array)."""
@@ -40,18 +64,8 @@ def _keep_outside_many(px, py, n, polyi, npoly, work):
             for j in range(npoly):
                 o |= E[2, j] * (y - E[1, j]) - E[3, j] * (x - E[0, j]) < 0.0
             work[i] = o
-        for i in range(s, e):
-            if work[i] != 0:
-                vert = False
-                for q in range(npoly):
-                    vert = vert or polyi[q] == i
-                if not vert:
-                    work[k] = i
-                    k += 1
-    for j in range(npoly):
-        work[k] = polyi[j]
-        k += 1
-    return k
+        k = _compact_block(s, e, k, polyi, npoly, work)
+    return _append_polygon(k, polyi, npoly, work)
 
 
 @njit(cache=True, nogil=True)
@@ -66,6 +80,7 @@ def _keep_outside(px, py, n, polyi, npoly, work):
     has every point on it: never outside)."""
     if npoly > 8:
         return _keep_outside_many(px, py, n, polyi, npoly, work)
+    # unrolled on purpose: the same loop over an edge array took 108 µs against 64 at 30,000 points
     ax0 = ax1 = ax2 = ax3 = ax4 = ax5 = ax6 = ax7 = 0.0
     ay0 = ay1 = ay2 = ay3 = ay4 = ay5 = ay6 = ay7 = 0.0
     ex0 = ex1 = ex2 = ex3 = ex4 = ex5 = ex6 = ex7 = 0.0
@@ -102,18 +117,8 @@ def _keep_outside(px, py, n, polyi, npoly, work):
                        | (ex2 * (y - ay2) - ey2 * (x - ax2) < 0.0) | (ex3 * (y - ay3) - ey3 * (x - ax3) < 0.0)
                        | (ex4 * (y - ay4) - ey4 * (x - ax4) < 0.0) | (ex5 * (y - ay5) - ey5 * (x - ax5) < 0.0)
                        | (ex6 * (y - ay6) - ey6 * (x - ax6) < 0.0) | (ex7 * (y - ay7) - ey7 * (x - ax7) < 0.0))
-        for i in range(s, e):
-            if work[i] != 0:
-                vert = False
-                for q in range(npoly):
-                    vert = vert or polyi[q] == i  # a vertex (rounding on a thin polygon): added below
-                if not vert:
-                    work[k] = i
-                    k += 1
-    for j in range(npoly):
-        work[k] = polyi[j]
-        k += 1
-    return k
+        k = _compact_block(s, e, k, polyi, npoly, work)
+    return _append_polygon(k, polyi, npoly, work)
 
 
 @njit(cache=True, nogil=True, inline="always")
