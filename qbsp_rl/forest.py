@@ -103,7 +103,7 @@ class QBSPForest:
         0.66x instead of 0.81x, ``distill(mode="teacher")`` >= 400 on 9 of 10 seeds instead of 5 (its
         best-iterate selection finds the good iterates; the last one plays no better) and agreement 0.843
         instead of 0.853, at 1.2x the CartPole stream's time (docs/algorithm.md §7.1, session 11; with the
-        session-14 ranking tilt, agreement 0.880 and teacher mode >= 400 on 10 of 10).
+        session-14 ranking tilt, agreement 0.880 and teacher mode >= 400 on 17 to 20 seeds in 20: session 15).
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
