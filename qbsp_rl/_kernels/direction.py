@@ -174,7 +174,9 @@ def gather_subsample(w, sub, m, sc):
             sc.pos_dlt[r] = sc.sdlt[i, slot - i * nb]
 
 
-@njit(cache=True, nogil=True)
+# inlined into the caller's candidate loop: as a call, its Window and Scratch tuple arguments are increfed and
+# decrefed array by array (~75 atomic NRT operations each way, about 1 µs), M times per leaf
+@njit(cache=True, nogil=True, inline="always")
 def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
     """A cheap estimate of log Z(p, θ) on the subsample ``sub[:m]``, used only to select a candidate.
 

@@ -86,7 +86,7 @@ def post_mean(n, S_o, tau2_o, sigma2_o):
     return (S_o / sigma2_o) / (1.0 / tau2_o + n / sigma2_o)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def average_ranks(v, out):
     """rank(v)_a = 1 + #{b: v_b > v_a} + ½ #{b ≠ a: v_b = v_a} (1 = best)."""
     m = v.shape[0]
@@ -101,7 +101,9 @@ def average_ranks(v, out):
         out[a] = r
 
 
-@njit(cache=True, nogil=True)
+# inlined (with average_ranks) into the per-point loops of split_leaf and rank_total: as a call, its array
+# arguments are increfed and decrefed once per point
+@njit(cache=True, nogil=True, inline="always")
 def point_rank_term(i, pred, base, amapw, trank, mode, qbuf, rbuf):
     """Point i's ranking loss at the forest's Q̂ (the other trees' ``base`` plus this tree's ``pred``).
 
