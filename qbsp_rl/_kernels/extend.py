@@ -16,8 +16,8 @@ within-node squared deviations; ``tst = [n_nodes]``.
 import numpy as np
 from numba import njit
 
-from .geometry import convex_hull, exterior_pieces, point_in_hull, sample_exterior_cut
-from .grow import post_mean
+from .geometry import convex_hull, convex_hull_axes, exterior_pieces, point_in_hull, sample_exterior_cut
+from .grow import gather_rows, post_mean
 from .rng import categorical, exponential
 
 HULL_MAX = 32
@@ -70,14 +70,16 @@ def _store_hull(k, p, vx, vy, h, hx, hy, hlen):
 def persist(X, pairs, m0, tau2, sigma2, Y,
             p_left, p_right, p_pair, p_cc, p_ss, p_uu, p_tsplit, p_start, p_end, p_S, p_perm, n_nodes,
             left, right, parent, pair, cc, ss, uu, tsplit, hx, hy, hlen, mu, cnt, sse, tst, scx, scy, shx, shy,
-            swork):
+            swork, xt, ext_hi, ext_lo):
     """Copy a particle into a stored tree, with the hulls of every node's points and node statistics.
 
     ``mu`` gets every node's posterior mean in target units, ``cnt`` its point count and ``sse`` the sum
     over outputs of its within-node squared deviations. Children come after their parent in a particle,
     so a reverse sweep meets children first: a leaf's hull is built from its points, an internal node's
     from its two children's polygons (the hull of a union is the hull of the parts' hulls).
-    ``scx, scy`` (N), ``shx, shy`` (N + 1) and ``swork`` (N int64) are scratch space.
+    ``scx, scy`` (N), ``shx, shy`` (N + 1), ``swork`` (N int64), ``xt`` (d, N) and ``ext_hi, ext_lo`` (d int64)
+    are scratch space: a leaf's points are gathered once, feature by feature (:func:`.grow.gather_rows`), for
+    the hulls of all its pairs (the same hulls as from the points in their order, in a fraction of the time).
     """
     P = pairs.shape[0]
     mo = p_S.shape[1]
@@ -119,14 +121,14 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
             tot += max(Q[k, o] - p_S[k, o] * ybar, 0.0)
             mu[k, o] = m0[o] + post_mean(n, p_S[k, o], tau2[o], sigma2[o])
         sse[k] = tot
+        if p_left[k] < 0:
+            gather_rows(X, p_perm, a, b, xt, ext_hi, ext_lo)
         for p in range(P):
             if p_left[k] < 0:
                 d1 = pairs[p, 0]
                 d2 = pairs[p, 1]
-                for i in range(n):
-                    scx[i] = X[p_perm[a + i], d1]
-                    scy[i] = X[p_perm[a + i], d2]
-                h = convex_hull(scx, scy, n, shx, shy, swork)
+                h = convex_hull_axes(xt[d1], xt[d2], n, ext_hi[d1], ext_lo[d1], ext_hi[d2], ext_lo[d2], shx, shy,
+                                     swork)
             else:
                 c = 0
                 for child in (p_left[k], p_right[k]):

@@ -158,12 +158,15 @@ def pair_hull(X, perm, a, b, d1, d2, sc):
 def gather_node(X, perm, a, b, sc):
     """The points perm[a:b] into sc.xt feature by feature (one pass over their rows of X), with the first
     local index of each feature's largest and smallest value in sc.ext_hi / sc.ext_lo."""
+    gather_rows(X, perm, a, b, sc.xt, sc.ext_hi, sc.ext_lo)
+
+
+@njit(cache=True, nogil=True)
+def gather_rows(X, perm, a, b, xt, hi, lo):
+    """:func:`gather_node` on explicit buffers: xt (>= d, >= b - a), hi and lo (d,)."""
     d = X.shape[1]
-    xt = sc.xt
     if xt.shape[0] < d or xt.shape[1] < b - a:  # numba does not check bounds: never write past the buffer
         raise ValueError("gather_node: the scratch buffer is smaller than the node")
-    hi = sc.ext_hi
-    lo = sc.ext_lo
     for f in range(d):
         hi[f] = 0
         lo[f] = 0
