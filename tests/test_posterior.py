@@ -574,6 +574,19 @@ def test_value_groups_partition_the_sorted_breakpoints_by_value():
         assert sc.g_start[g] == np.searchsorted(vals, v)
 
 
+def test_count_below_is_searchsorted_left_from_any_guess():
+    """count_below(vals, L, v, h) = np.searchsorted(vals[:L], v) whatever the guess h in [0, L]: runs of equal
+    values, v on a value, between values and outside the range, and only the first L entries read."""
+    rng = np.random.default_rng(3)
+    for L in (0, 1, 2, 7, 64, 301):
+        vals = np.sort(rng.integers(0, max(L // 3, 1) + 1, size=L).astype(float))
+        padded = np.concatenate([vals, np.full(5, -1e300)])  # entries past L that a wrong search would hit
+        for v in np.concatenate([np.unique(vals), np.unique(vals) + 0.5, [-np.inf, -1.0, 1e9]]):
+            want = int(np.searchsorted(vals, v))
+            for h in range(L + 1):
+                assert rk.count_below(padded, L, v, h) == want, (L, v, h)
+
+
 @pytest.mark.parametrize("m", [2, 3, 4, 5])
 def test_the_tilt_unit_is_the_largest_ranking_term_of_one_state(m):
     """worst_term (the unit of κ) is the largest value a state's ranking term takes over every order the forest

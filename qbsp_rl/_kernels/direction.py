@@ -262,19 +262,18 @@ def direction_score(w, sub, m, d1, d2, c, s, SS, g_sub, min_child, sc):
             sc.q_sign[nq + 1] = 1.0  # − Σ_left(below v_R) enters r_r
             nq += 2
     if nq > 0:
-        # the queries in order of their breakpoint position (a counting sort), then one sweep: before
-        # passing position r, answer the queries at r with the per-bin sums of the increments below r
-        qh = sc.q_hist
-        for r in range(L + 2):
-            qh[r] = 0
+        # the queries in order of their breakpoint position (a stable insertion sort: 2 (B - 1) queries, where a
+        # counting sort passed over all L + 2 positions), then one sweep: before passing position r, answer
+        # the queries at r with the per-bin sums of the increments below r
+        q_at = sc.q_at
+        q_ord = sc.q_ord
         for q in range(nq):
-            qh[sc.q_at[q] + 1] += 1
-        for r in range(L + 1):
-            qh[r + 1] += qh[r]
-        for q in range(nq):
-            t = sc.q_at[q]
-            sc.q_ord[qh[t]] = q
-            qh[t] += 1
+            t = q_at[q]
+            i = q
+            while i > 0 and q_at[q_ord[i - 1]] > t:
+                q_ord[i] = q_ord[i - 1]
+                i -= 1
+            q_ord[i] = q
         acc_b = sc.bacc
         for k in range(B):
             acc_b[k] = 0.0

@@ -42,7 +42,7 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     extremes, found once for all pairs); hlen (N + 1,) the edge lengths of the hull in hx / hy.
     sx (d, S), sy (S, mo), sdlt (S, B): the rows of a leaf's scoring subsample (S = SUBSAMPLE),
     gathered once for its M candidates (:func:`qbsp_rl._kernels.posterior.gather_subsample`); bsum, bacc
-    (B bins) and q_* (the 2 (B - 1) rank queries of one candidate and their counting sort): the work space of
+    (B bins) and q_* (the 2 (B - 1) rank queries of one candidate and their order): the work space of
     :func:`qbsp_rl._kernels.posterior.direction_score`; pos_pt, pos_dlt (S B): the subsample's breakpoints in
     sorted order, whose slot and what increment each is.
 """
@@ -65,7 +65,7 @@ Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", 
                                  "absr", "rk1", "rk2", "ri2", "rhist", "sub", "SS", "fen_a", "bcnt", "blw",
                                  "lk_z", "lk_idx", "lk_k1", "lk_k2", "lk_i2", "lk_hist", "lk_pos", "lk_val",
                                  "xt", "sx", "sy", "sdlt", "bsum", "bacc", "q_k", "q_at", "q_sign",
-                                 "q_ord", "q_hist", "pos_pt", "pos_dlt", "g_val", "g_start", "g_of", "g_sum",
+                                 "q_ord", "pos_pt", "pos_dlt", "g_val", "g_start", "g_of", "g_sum",
                                  "ext_hi", "ext_lo", "hlen"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
@@ -106,7 +106,7 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         sdlt=np.empty((SUBSAMPLE, nb)), bsum=np.empty((SCORE_BINS, mo)),
         bacc=np.empty(SCORE_BINS), q_k=np.empty(2 * SCORE_BINS, np.int64), q_at=np.empty(2 * SCORE_BINS, np.int64),
         q_sign=np.empty(2 * SCORE_BINS), q_ord=np.empty(2 * SCORE_BINS, np.int64),
-        q_hist=np.empty(SUBSAMPLE * nb + 2, np.int64), pos_pt=np.empty(SUBSAMPLE * nb, np.int64),
+        pos_pt=np.empty(SUBSAMPLE * nb, np.int64),
         pos_dlt=np.empty(SUBSAMPLE * nb), g_val=np.empty(n_breaks), g_start=np.empty(n_breaks + 1, np.int64),
         g_of=np.empty(n_breaks, np.int64), g_sum=np.empty(n_breaks),
         ext_hi=np.zeros(d, np.int64), ext_lo=np.zeros(d, np.int64), hlen=np.empty(N + 1))

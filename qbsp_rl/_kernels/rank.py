@@ -43,7 +43,15 @@ def count_below(vals, L, v, h):
             step *= 2
     else:
         return h
-    return lo + np.searchsorted(vals[lo:hi], v)
+    # the first entry >= v in [lo, hi) (np.searchsorted's left side on the slice, without making the slice: a
+    # view and a library call per query cost more than the few steps left)
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if vals[mid] < v:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 @njit(cache=True, nogil=True)
