@@ -139,7 +139,13 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
         return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
 
     todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
-    n_inserted = int(sum(pool.map(extend, todo) if pool is not None else map(extend, todo)))
+    extending = [(pool.submit(extend, t), t) for t in todo] if pool is not None else []
+    # the window's hulls for every tree's root (the same points in the same order), here while the pool extends
+    hulls = _smc.window_hulls(DX, pairs) if forest.proposal == "posterior" else None
+    if pool is not None:
+        n_inserted = int(sum(_smc.result_or_run(f, lambda t=t: extend(t)) for f, t in extending))
+    else:
+        n_inserted = int(sum(map(extend, todo)))
 
     trank, rank_mode = _ranking.ranking_table(DQ, forest.ranking_loss)
     ols = ols_design(DX)
@@ -170,7 +176,7 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
             n_candidates=n_cand, min_child=int(forest.min_child_samples),
             rank_tilt=(_RANK_TILT * float(forest.ranking_temperature) / _ranking.worst_term(forest.ranking_loss, m)
                        if use_rank else 0.0),
-            rank_mode=rank_mode)
+            rank_mode=rank_mode, hulls=hulls)
         winner = _smc.ordered_smc(
             data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,
             n_stages=forest.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,

@@ -37,11 +37,13 @@ class TreeData:
     """What every particle of one tree's SMC reads (shared, read-only), and its configuration.
 
     ``n_candidates`` K selects the cut proposal: 0 is the paper's prior proposal, K >= 1 the posterior
-    proposal with K prior (pair, θ) candidates per cut. ``min_child`` only matters for K >= 1.
+    proposal with K prior (pair, θ) candidates per cut. ``min_child`` only matters for K >= 1. ``hulls``: the
+    window's hulls from :func:`window_hulls` (shared by the trees of a batch), read by the roots.
     """
 
     def __init__(self, X, Y, pairs, m0, tau2, sigma2, min_leaf, max_leaves, use_rank, base, amapw, trank,
-                 n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE, rank_tilt=0.0, rank_mode=0):
+                 n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE, rank_tilt=0.0, rank_mode=0,
+                 hulls=None):
         N = X.shape[0]
         base = np.ascontiguousarray(base, np.float64)
         amapw = np.ascontiguousarray(amapw, np.float64)
@@ -59,7 +61,8 @@ class TreeData:
         lgn, qcoef = _gk.count_tables(N, tau2, sigma2)
         self.win = _lay.Window(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(Y, np.float64),
                                np.ascontiguousarray(pairs, np.int64), tau2, sigma2,
-                               base, amapw, trank, lgn, qcoef, int(rank_mode), kappa, t0, pos, val, dlt)
+                               base, amapw, trank, lgn, qcoef, int(rank_mode), kappa, t0, pos, val, dlt,
+                               *(hulls if hulls is not None else (np.zeros(0), np.zeros(0), np.zeros(0, np.int64))))
         self.cfg = _lay.Config(int(min_leaf), int(min_child), int(max_leaves), bool(use_rank), int(n_candidates),
                                int(subsample))
         self._const = None
@@ -357,6 +360,23 @@ class StoredTree:
                 t.hlen[k, p] = _ek.reduce_hull(poolx[o:o + h], pooly[o:o + h], h, t.hx[k, p], t.hy[k, p])
         t.tst = np.array([np.asarray(arrays[f"{prefix}tst"])[0]], np.int64)
         return t
+
+
+def window_hulls(X: np.ndarray, pairs: np.ndarray) -> tuple:
+    """(pool_x, pool_y, off): the hull of all the rows of X for every pair (:func:`qbsp_rl._kernels.grow.window_hulls`),
+    computed once per batch for the roots of all its trees."""
+    N, d = X.shape
+    P = pairs.shape[0]
+    xt, hi, lo = np.empty((d, N)), np.zeros(d, np.int64), np.zeros(d, np.int64)
+    hx, hy, work = np.empty(N + 1), np.empty(N + 1), np.empty(N, np.int64)
+    off = np.zeros(P + 1, np.int64)
+    size = 64 * P
+    while True:
+        pool_x, pool_y = np.empty(size), np.empty(size)
+        need = _gk.window_hulls(X, pairs, pool_x, pool_y, off, xt, hi, lo, hx, hy, work)
+        if need == 0:
+            return pool_x[:off[P]].copy(), pool_y[:off[P]].copy(), off
+        size = int(need)
 
 
 def result_or_run(future, fn):

@@ -12,6 +12,7 @@ from qbsp_rl._kernels import grow as gk
 from qbsp_rl._kernels import direction as dk
 from qbsp_rl._kernels import posterior as pk
 from qbsp_rl._kernels import rank as rk
+from qbsp_rl._kernels import rng as _rng
 from qbsp_rl._kernels import layout as _lay
 from qbsp_rl._kernels.rng import make_state
 
@@ -572,6 +573,50 @@ def test_value_groups_partition_the_sorted_breakpoints_by_value():
     for v in (-1.0, 0.0, 0.3, 0.75, 1.5, 9.0):
         g = rk.count_below(sc.g_val[:G], G, v, G // 2)
         assert sc.g_start[g] == np.searchsorted(vals, v)
+
+
+def test_window_hulls_are_the_roots_own():
+    """The batch's window hulls (one per pair, shared by all the trees' roots) are the hulls a root computes from
+    its own points, vertex for vertex; a tree grown with them is the tree grown without, and the roots do read
+    them (hulls of other points change the tree)."""
+    rng = np.random.default_rng(8)
+    N = 900
+    X = rng.uniform(size=(N, 4))
+    X[:, 3] = np.round(X[:, 3])  # a binary feature: ties on the hull's faces
+    y = np.sin(4 * X[:, 0]) + X[:, 1] * X[:, 3] + 0.1 * rng.normal(size=N)
+    plain = _data(X, y, K=3, max_leaves=12)
+    pool_x, pool_y, off = _smc.window_hulls(plain.X, plain.pairs)
+    sc = plain.scratch(16)
+    gk.gather_node(plain.X, np.arange(N), 0, N, sc)
+    for p, (d1, d2) in enumerate(plain.pairs):
+        h = gk.gathered_hull(N, d1, d2, sc)
+        assert off[p + 1] - off[p] == h
+        np.testing.assert_array_equal(pool_x[off[p]:off[p + 1]], sc.hx[:h])
+        np.testing.assert_array_equal(pool_y[off[p]:off[p + 1]], sc.hy[:h])
+
+    def grown(hulls):
+        data = _data(X, y, K=3, max_leaves=12)
+        if hulls is not None:
+            data = _smc.TreeData(X=data.X, Y=data.Y, pairs=data.pairs, m0=data.m0, tau2=data.tau2,
+                                 sigma2=data.sigma2, min_leaf=2, max_leaves=12, use_rank=False, base=data.base,
+                                 amapw=data.win.amapw, trank=data.win.trank, n_candidates=3, hulls=hulls)
+        p = _smc.Particle.root(data, 32)
+        p.grow(data, 50.0, _rng.make_state(np.random.SeedSequence(4)), quota=12)
+        return p
+
+    base, shared = grown(None), grown((pool_x, pool_y, off))
+    assert base.n_leaves > 4 and shared.n_nodes == base.n_nodes
+    nn = base.n_nodes
+    internal = base.a.left[:nn] >= 0
+    for name in ("left", "right", "pair", "tsplit", "pe", "zhat"):
+        np.testing.assert_array_equal(getattr(shared.a, name)[:nn], getattr(base.a, name)[:nn], err_msg=name)
+    for name in ("cc", "ss", "uu"):  # a leaf's cut fields are not set
+        np.testing.assert_array_equal(getattr(shared.a, name)[:nn][internal], getattr(base.a, name)[:nn][internal])
+    np.testing.assert_array_equal(shared.a.perm, base.a.perm)
+    # the power check: the hulls of a quarter of the points are not the root's, and the tree sees it
+    other = _smc.window_hulls(np.ascontiguousarray(X[: N // 4]), plain.pairs)
+    wrong = grown(other)
+    assert not np.array_equal(wrong.a.pe[0], base.a.pe[0])
 
 
 def test_count_below_is_searchsorted_left_from_any_guess():

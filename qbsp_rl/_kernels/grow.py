@@ -190,6 +190,29 @@ def gathered_hull(n, d1, d2, sc):
 
 
 @njit(cache=True, nogil=True)
+def window_hulls(X, pairs, pool_x, pool_y, off, xt, hi, lo, hx, hy, work):
+    """The hull of all the rows of X, in their order, for every pair: pair p's vertices into
+    pool_x / pool_y[off[p]:off[p + 1]] (the root's hulls, as :func:`gathered_hull` computes them). Returns 0, or
+    the pool size needed when pool_x is too small (nothing usable written)."""
+    N = X.shape[0]
+    ident = np.arange(N)
+    gather_rows(X, ident, 0, N, xt, hi, lo)
+    off[0] = 0
+    for p in range(pairs.shape[0]):
+        d1 = pairs[p, 0]
+        d2 = pairs[p, 1]
+        h = convex_hull_axes(xt[d1], xt[d2], N, hi[d1], lo[d1], hi[d2], lo[d2], hx, hy, work)
+        o = off[p]
+        off[p + 1] = o + h
+        if o + h <= pool_x.shape[0]:
+            for i in range(h):
+                pool_x[o + i] = hx[i]
+                pool_y[o + i] = hy[i]
+    total = off[pairs.shape[0]]
+    return 0 if total <= pool_x.shape[0] else total
+
+
+@njit(cache=True, nogil=True)
 def node_perimeters(X, perm, a, b, pairs, pe_row, sc):
     """Perimeter of the 2-D hull of the points perm[a:b] for every pair; returns their sum."""
     total = 0.0

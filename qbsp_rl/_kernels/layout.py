@@ -16,7 +16,10 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     weight κ of the ranking loss in the interval scores; each point's ranking term as a step function of
     this tree's (single) output v: rk_t0 (N,) its value below every breakpoint, rk_pos (N, B) the global
     positions of its B breakpoints (m - 1 under rk_mode 0, 1 under rk_mode 1) in rk_val (N B,) (all
-    breakpoints, sorted), rk_dlt (N, B) the increments at them.
+    breakpoints, sorted), rk_dlt (N, B) the increments at them;
+    wh_x, wh_y, wh_off: the hull of the whole window for every pair (pair p's vertices at
+    wh_off[p]:wh_off[p + 1], :func:`qbsp_rl._kernels.grow.window_hulls`), computed once per batch for all the
+    trees, whose roots hold every point in window order (wh_off empty: each root computes its own).
 ``Config``  — scalars: min_leaf (leaves with fewer points are never cut), min_child (the posterior
     proposal gives zero likelihood to cuts leaving a child with fewer points), max_leaves, use_rank,
     n_candidates (K: 0 = the paper's prior proposal, K >= 1 = the posterior proposal with K candidate
@@ -55,7 +58,8 @@ from .sort import radix_scratch
 SCORE_BINS = 32  # bins of the candidates' selection scores (posterior.direction_score)
 
 Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "amapw", "trank", "lgn", "qcoef",
-                               "rk_mode", "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt"])
+                               "rk_mode", "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt", "wh_x", "wh_y",
+                               "wh_off"])
 Config = namedtuple("Config", ["min_leaf", "min_child", "max_leaves", "use_rank", "n_candidates", "subsample"])
 Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S",
                                    "logm", "pe", "rate", "zhat", "cand_p", "cand_c", "cand_s", "cand_u",

@@ -41,13 +41,28 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
             for p in range(P):
                 pe_row[p] = 0.0
         return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
-    # one hull per pair: its perimeter and K angles from the prior given the pair
+    # one hull per pair: its perimeter and K angles from the prior given the pair. A root holding the window in
+    # its order (a fresh particle's; a reference's root is reordered) reads the batch's window hulls instead
     tot_pe = 0.0
     j = 0
-    gather_node(w.X, perm, a, b, sc)
+    shared = n == w.X.shape[0] and w.wh_off.shape[0] == P + 1 and fixed_p < 0
+    if shared:
+        for i in range(n):
+            if perm[i] != i:
+                shared = False
+                break
+    if not shared:
+        gather_node(w.X, perm, a, b, sc)
     for p in range(P):
         if need_pe or pe_row[p] > 0.0:
-            h = gathered_hull(n, w.pairs[p, 0], w.pairs[p, 1], sc)
+            if shared:
+                o = w.wh_off[p]
+                h = w.wh_off[p + 1] - o
+                for i in range(h):
+                    sc.hx[i] = w.wh_x[o + i]
+                    sc.hy[i] = w.wh_y[o + i]
+            else:
+                h = gathered_hull(n, w.pairs[p, 0], w.pairs[p, 1], sc)
             tot_len = edge_lengths(sc.hx, sc.hy, h, sc.hlen)  # the perimeter, and the angles' edge weights
             if need_pe:
                 pe_row[p] = tot_len
