@@ -366,17 +366,8 @@ def window_hulls(X: np.ndarray, pairs: np.ndarray) -> tuple:
     """(pool_x, pool_y, off): the hull of all the rows of X for every pair (:func:`qbsp_rl._kernels.grow.window_hulls`),
     computed once per batch for the roots of all its trees."""
     N, d = X.shape
-    P = pairs.shape[0]
-    xt, hi, lo = np.empty((d, N)), np.zeros(d, np.int64), np.zeros(d, np.int64)
-    hx, hy, work = np.empty(N + 1), np.empty(N + 1), np.empty(N, np.int64)
-    off = np.zeros(P + 1, np.int64)
-    size = 64 * P
-    while True:
-        pool_x, pool_y = np.empty(size), np.empty(size)
-        need = _gk.window_hulls(X, pairs, pool_x, pool_y, off, xt, hi, lo, hx, hy, work)
-        if need == 0:
-            return pool_x[:off[P]].copy(), pool_y[:off[P]].copy(), off
-        size = int(need)
+    return _gk.window_hulls(X, pairs, np.empty((d, N)), np.zeros(d, np.int64), np.zeros(d, np.int64),
+                            np.empty(N + 1), np.empty(N + 1), np.empty(N, np.int64))
 
 
 def result_or_run(future, fn):

@@ -594,6 +594,18 @@ def test_window_hulls_are_the_roots_own():
         np.testing.assert_array_equal(pool_x[off[p]:off[p + 1]], sc.hx[:h])
         np.testing.assert_array_equal(pool_y[off[p]:off[p + 1]], sc.hy[:h])
 
+    # points on a circle put every point on the hull: more vertices than the first pool holds
+    t = rng.uniform(0, 2 * np.pi, size=300)
+    C = np.stack([np.cos(t), np.sin(t), np.cos(2 * t)], axis=1)
+    cx, cy, coff = _smc.window_hulls(C, np.array([(0, 1), (0, 2), (1, 2)], np.int64))
+    assert coff[1] - coff[0] == 300 and cx.shape[0] == coff[3]
+    sc_c = _data(C, t, K=1).scratch(16)
+    gk.gather_node(C, np.arange(300), 0, 300, sc_c)
+    for p, (d1, d2) in enumerate([(0, 1), (0, 2), (1, 2)]):
+        h = gk.gathered_hull(300, d1, d2, sc_c)
+        np.testing.assert_array_equal(cx[coff[p]:coff[p + 1]], sc_c.hx[:h])
+        np.testing.assert_array_equal(cy[coff[p]:coff[p + 1]], sc_c.hy[:h])
+
     def grown(hulls):
         data = _data(X, y, K=3, max_leaves=12)
         if hulls is not None:

@@ -166,7 +166,7 @@ def gather_rows(X, perm, a, b, xt, hi, lo):
     """:func:`gather_node` on explicit buffers: xt (>= d, >= b - a), hi and lo (d,)."""
     d = X.shape[1]
     if xt.shape[0] < d or xt.shape[1] < b - a:  # numba does not check bounds: never write past the buffer
-        raise ValueError("gather_node: the scratch buffer is smaller than the node")
+        raise ValueError("gather_rows: the buffer is smaller than the node")
     for f in range(d):
         hi[f] = 0
         lo[f] = 0
@@ -190,26 +190,35 @@ def gathered_hull(n, d1, d2, sc):
 
 
 @njit(cache=True, nogil=True)
-def window_hulls(X, pairs, pool_x, pool_y, off, xt, hi, lo, hx, hy, work):
-    """The hull of all the rows of X, in their order, for every pair: pair p's vertices into
-    pool_x / pool_y[off[p]:off[p + 1]] (the root's hulls, as :func:`gathered_hull` computes them). Returns 0, or
-    the pool size needed when pool_x is too small (nothing usable written)."""
+def window_hulls(X, pairs, xt, hi, lo, hx, hy, work):
+    """The hull of all the rows of X, in their order, for every pair (the root's hulls, as :func:`gathered_hull`
+    computes them): (pool_x, pool_y, off), pair p's vertices at pool_x / pool_y[off[p]:off[p + 1]]. ``xt, hi, lo``
+    are :func:`gather_rows`'s buffers for all N rows, ``hx, hy`` (N + 1) and ``work`` (N) the hull's."""
     N = X.shape[0]
-    ident = np.arange(N)
-    gather_rows(X, ident, 0, N, xt, hi, lo)
-    off[0] = 0
-    for p in range(pairs.shape[0]):
+    P = pairs.shape[0]
+    gather_rows(X, np.arange(N), 0, N, xt, hi, lo)
+    cap = 64 * P
+    pool_x = np.empty(cap)
+    pool_y = np.empty(cap)
+    off = np.zeros(P + 1, np.int64)
+    for p in range(P):
         d1 = pairs[p, 0]
         d2 = pairs[p, 1]
         h = convex_hull_axes(xt[d1], xt[d2], N, hi[d1], lo[d1], hi[d2], lo[d2], hx, hy, work)
         o = off[p]
+        if o + h > cap:  # many vertices (points on a circle, such as cos / sin features): a larger pool
+            cap = max(2 * cap, o + h)
+            grown_x = np.empty(cap)
+            grown_y = np.empty(cap)
+            grown_x[:o] = pool_x[:o]
+            grown_y[:o] = pool_y[:o]
+            pool_x = grown_x
+            pool_y = grown_y
+        for i in range(h):
+            pool_x[o + i] = hx[i]
+            pool_y[o + i] = hy[i]
         off[p + 1] = o + h
-        if o + h <= pool_x.shape[0]:
-            for i in range(h):
-                pool_x[o + i] = hx[i]
-                pool_y[o + i] = hy[i]
-    total = off[pairs.shape[0]]
-    return 0 if total <= pool_x.shape[0] else total
+    return pool_x[:off[P]].copy(), pool_y[:off[P]].copy(), off
 
 
 @njit(cache=True, nogil=True)
