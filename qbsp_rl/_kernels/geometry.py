@@ -584,20 +584,6 @@ def point_in_hull(vx, vy, h, x, y):
 
 
 @njit(cache=True, nogil=True)
-def hull_add_point(vx, vy, h, x, y, out_x, out_y):
-    """Hull of the polygon plus one point, written to out; returns the new h."""
-    px = np.empty(h + 1)
-    py = np.empty(h + 1)
-    for i in range(h):
-        px[i] = vx[i]
-        py[i] = vy[i]
-    px[h] = x
-    py[h] = y
-    work = np.empty(h + 1, np.int64)
-    return convex_hull(px, py, h + 1, out_x, out_y, work)
-
-
-@njit(cache=True, nogil=True)
 def _wrap_pi(a):
     """Wrap an angle into [-π, π)."""
     return (a + _PI) % _TWO_PI - _PI
