@@ -23,6 +23,7 @@ import numpy as np
 
 from . import _smc
 from ._kernels import geometry as _geo
+from ._kernels import hull as _hull
 from ._kernels.rng import make_state
 
 __all__ = ["convex_hull", "perimeter", "width", "sample_theta", "sample_cut", "sample_partition",
@@ -55,7 +56,7 @@ def convex_hull(points) -> np.ndarray:
     n = p.shape[0]
     ox = np.empty(n + 1)
     oy = np.empty(n + 1)
-    h = _geo.convex_hull(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), n, ox, oy,
+    h = _hull.convex_hull(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), n, ox, oy,
                          np.empty(max(n, 1), np.int64))
     return np.stack([ox[:h], oy[:h]], axis=1)
 

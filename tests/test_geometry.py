@@ -6,6 +6,7 @@ from scipy.spatial import ConvexHull
 
 from qbsp_rl import process
 from qbsp_rl._kernels import geometry as geo
+from qbsp_rl._kernels import hull as hk
 from qbsp_rl._kernels.rng import make_state
 
 
@@ -47,7 +48,7 @@ def test_hull_with_many_filter_survivors(seed):
         n = len(pts)
         px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
         ox, oy, work = np.empty(n + 1), np.empty(n + 1), np.empty(n, np.int64)
-        h = geo.convex_hull_axes(px, py, n, int(np.argmax(px)), int(np.argmin(px)), int(np.argmax(py)),
+        h = hk.convex_hull_axes(px, py, n, int(np.argmax(px)), int(np.argmin(px)), int(np.argmax(py)),
                                  int(np.argmin(py)), ox, oy, work)
         assert np.array_equal(np.c_[ox[:h], oy[:h]], hull)
 

@@ -16,8 +16,9 @@ within-node squared deviations; ``tst = [n_nodes]``.
 import numpy as np
 from numba import njit
 
-from .geometry import convex_hull, convex_hull_axes, exterior_pieces, point_in_hull, sample_exterior_cut
+from .geometry import exterior_pieces, point_in_hull, sample_exterior_cut
 from .grow import gather_rows, post_mean
+from .hull import convex_hull, convex_hull_axes
 from .rng import categorical, exponential
 
 HULL_MAX = 32

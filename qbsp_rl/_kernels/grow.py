@@ -16,7 +16,8 @@ of the window). Particles store g per leaf (``logm``) and the exact total in ``s
 import numpy as np
 from numba import njit
 
-from .geometry import convex_hull, convex_hull_axes, perimeter, sample_cut
+from .geometry import perimeter, sample_cut
+from .hull import convex_hull, convex_hull_axes
 from .rng import categorical, exponential, uniform
 
 _LOG2PI = np.log(2.0 * np.pi)
