@@ -302,7 +302,7 @@ class StoredTree:
         _ek.persist(data.X, data.pairs, data.m0, data.tau2, data.sigma2, data.Y,
                     p.left, p.right, p.pair, p.cc, p.ss, p.uu, p.tsplit, p.start, p.end, p.S, p.perm, nn,
                     t.left, t.right, t.parent, t.pair, t.cc, t.ss, t.uu, t.tsplit, t.hx, t.hy, t.hlen, t.mu,
-                    t.cnt, t.sse, t.tst, np.empty(N + 2 * _ek.HULL_MAX), np.empty(N + 2 * _ek.HULL_MAX),
+                    t.cnt, t.sse, t.tst, np.empty(2 * _ek.HULL_MAX), np.empty(2 * _ek.HULL_MAX),
                     np.empty(N + 2 * _ek.HULL_MAX + 1), np.empty(N + 2 * _ek.HULL_MAX + 1),
                     np.empty(N + 2 * _ek.HULL_MAX, np.int64), sc.xt, sc.ext_hi, sc.ext_lo)
         t.tsplit[t.left < 0] = np.inf  # particles keep a leaf's settled time there; stored leaves have none

@@ -78,8 +78,8 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
     over outputs of its within-node squared deviations. Children come after their parent in a particle,
     so a reverse sweep meets children first: a leaf's hull is built from its points, an internal node's
     from its two children's polygons (the hull of a union is the hull of the parts' hulls).
-    ``scx, scy`` (N), ``shx, shy`` (N + 1), ``swork`` (N int64), ``xt`` (d, N) and ``ext_hi, ext_lo`` (d int64)
-    are scratch space: a leaf's points are gathered once, feature by feature (:func:`.grow.gather_rows`), for
+    ``scx, scy`` (2 HULL_MAX: an internal node's two children's stored polygons), ``shx, shy`` (N + 1),
+    ``swork`` (N int64), ``xt`` (d, N) and ``ext_hi, ext_lo`` (d int64) are scratch space: a leaf's points are gathered once, feature by feature (:func:`.grow.gather_rows`), for
     the hulls of all its pairs (the same hulls as from the points in their order, in a fraction of the time).
     """
     P = pairs.shape[0]
@@ -184,7 +184,7 @@ def extend_batch(Xnew, order, start, budget, pairs, rng,
                 h = hlen[k, p]
                 px = x[pairs[p, 0]]
                 py = x[pairs[p, 1]]
-                if h > 0 and point_in_hull(hx[k, p], hy[k, p], h, px, py):
+                if h > 0 and point_in_hull(hx, hy, k, p, h, px, py):
                     outside[p] = False
                     dpe[p] = 0.0
                     continue

@@ -20,7 +20,7 @@ def perimeter(vx, vy, h):
         return 0.0
     total = 0.0
     for i in range(h):
-        j = (i + 1) % h
+        j = i + 1 if i + 1 < h else 0
         total += np.hypot(vx[j] - vx[i], vy[j] - vy[i])
     return total
 
@@ -51,7 +51,7 @@ def edge_lengths(vx, vy, h, out):
     """The polygon's cyclic edge lengths into out[:h]; returns their sum, :func:`perimeter` to the bit."""
     total = 0.0
     for i in range(h):
-        j = (i + 1) % h
+        j = i + 1 if i + 1 < h else 0
         out[i] = np.hypot(vx[j] - vx[i], vy[j] - vy[i])
         total += out[i]
     return total if h >= 2 else 0.0
@@ -90,22 +90,28 @@ def sample_cut(vx, vy, h, rng):
     return theta, c, s, u
 
 
-@njit(cache=True, nogil=True)
-def point_in_hull(vx, vy, h, x, y):
-    """True if (x, y) lies in the closed polygon (a point / segment for h = 1 / 2)."""
+@njit(cache=True, nogil=True, inline="always")
+def point_in_hull(hx, hy, k, p, h, x, y):
+    """True if (x, y) lies in the closed polygon ``(hx[k, p, :h], hy[k, p, :h])`` (a point / segment for
+    h = 1 / 2): a stored tree's slot, read in place (the caller runs this once per pair at every node on a
+    point's path, where making the row views cost more reference counting than the test itself)."""
     if h == 0:
         return False
     if h == 1:
-        return x == vx[0] and y == vy[0]
+        return x == hx[k, p, 0] and y == hy[k, p, 0]
     if h == 2:
-        cr = cross(vx[0], vy[0], vx[1], vy[1], x, y)
-        if cr != 0.0:
+        x0 = hx[k, p, 0]
+        y0 = hy[k, p, 0]
+        x1 = hx[k, p, 1]
+        y1 = hy[k, p, 1]
+        if cross(x0, y0, x1, y1, x, y) != 0.0:
             return False
-        return (min(vx[0], vx[1]) <= x <= max(vx[0], vx[1])) and (min(vy[0], vy[1]) <= y <= max(vy[0], vy[1]))
-    for i in range(h):
-        j = (i + 1) % h
-        if cross(vx[i], vy[i], vx[j], vy[j], x, y) < 0.0:
+        return (min(x0, x1) <= x <= max(x0, x1)) and (min(y0, y1) <= y <= max(y0, y1))
+    i = h - 1  # edges (h - 1, 0), (0, 1), ...: the same AND as in index order, no modulo in the loop
+    for j in range(h):
+        if cross(hx[k, p, i], hy[k, p, i], hx[k, p, j], hy[k, p, j], x, y) < 0.0:
             return False
+        i = j
     return True
 
 
@@ -135,8 +141,8 @@ def exterior_pieces(vx, vy, h, x, y, out_k, out_a, out_b, out_w):
             start = 0.0
             span = _TWO_PI
         else:
-            kp = (k - 1) % h
-            kn = (k + 1) % h
+            kp = k - 1 if k > 0 else h - 1
+            kn = k + 1 if k + 1 < h else 0
             # outward normal angles of the incoming and outgoing edges (CCW polygon)
             ein_x = vx[k] - vx[kp]
             ein_y = vy[k] - vy[kp]
