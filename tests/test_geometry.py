@@ -171,3 +171,72 @@ def test_exterior_cut_weights_equal_perimeter_increase(h_points):
         side_pt = c * x + s * y < u
         side_hull = c * vx + s * vy < u
         assert np.all(side_hull != side_pt)
+
+
+def _inside_exact(vx, vy, x, y):
+    """Closed convex CCW polygon membership in exact rational arithmetic (the oracle for point_in_hull)."""
+    from fractions import Fraction as F
+    h = len(vx)
+    X, Y = F(x), F(y)
+    for i in range(h):
+        j = (i + 1) % h
+        ax, ay, bx, by = F(vx[i]), F(vy[i]), F(vx[j]), F(vy[j])
+        if (bx - ax) * (Y - ay) - (by - ay) * (X - ax) < 0:
+            return False
+    return True
+
+
+def test_point_in_hull_reads_its_slot_and_agrees_with_exact_arithmetic():
+    """Online expansion's test (:func:`point_in_hull` on a stored tree's slot arrays, read in place): each
+    (node, pair) slot answers for its own polygon, and the answers are those of exact arithmetic away from
+    the boundary; vertices and points on an axis-parallel face (a binary feature) count as inside."""
+    from qbsp_rl._kernels.extend import HULL_MAX
+    rng = np.random.default_rng(5)
+    C, P = 3, 4
+    hx = np.full((C, P, HULL_MAX), np.nan)  # slots past hlen are never read: NaN would poison any read
+    hy = np.full((C, P, HULL_MAX), np.nan)
+    hlen = np.zeros((C, P), np.int64)
+    polys = {}
+    for k in range(C):
+        for p in range(P):
+            pts = _random_points(10 * k + p, 60) + rng.normal(size=2)
+            if (k, p) == (2, 3):  # half the points on y = 1, as a binary feature puts them: a flat face
+                pts[:, 1] += 1.0 - np.median(pts[:, 1])
+                pts[:, 1] = np.minimum(pts[:, 1], 1.0)
+            hull = process.convex_hull(pts)
+            h = len(hull)
+            assert h <= HULL_MAX
+            hx[k, p, :h], hy[k, p, :h], hlen[k, p] = hull[:, 0], hull[:, 1], h
+            polys[k, p] = hull
+    n_in = n_out = 0
+    for (k, p), hull in polys.items():
+        h = int(hlen[k, p])
+        lo, hi = hull.min(axis=0) - 1.0, hull.max(axis=0) + 1.0
+        for x, y in rng.uniform(lo, hi, size=(300, 2)):
+            want = _inside_exact(hull[:, 0], hull[:, 1], x, y)
+            assert geo.point_in_hull(hx, hy, k, p, h, x, y) == want, (k, p, x, y)
+            n_in += want
+            n_out += not want
+        for x, y in hull:  # every vertex is in the closed polygon
+            assert geo.point_in_hull(hx, hy, k, p, h, x, y)
+    assert n_in > 300 and n_out > 300  # both answers are exercised
+    # the flat face: points between its ends are on the boundary, just above it outside
+    face = polys[2, 3][polys[2, 3][:, 1] == 1.0, 0]
+    assert len(face) == 2
+    for x in np.linspace(face.min(), face.max(), 7):
+        assert geo.point_in_hull(hx, hy, 2, 3, int(hlen[2, 3]), x, 1.0)
+        assert not geo.point_in_hull(hx, hy, 2, 3, int(hlen[2, 3]), x, 1.0 + 1e-9)
+    # another slot's polygon does not answer for this one: a point inside (0, 0) only
+    inside00 = polys[0, 0].mean(axis=0)
+    others = [(k, p) for (k, p) in polys if (k, p) != (0, 0)
+              and not _inside_exact(polys[k, p][:, 0], polys[k, p][:, 1], *inside00)]
+    assert others
+    assert geo.point_in_hull(hx, hy, 0, 0, int(hlen[0, 0]), *inside00)
+    for k, p in others:
+        assert not geo.point_in_hull(hx, hy, k, p, int(hlen[k, p]), *inside00)
+    # degenerate slots: a point and a segment
+    hx[1, 1, :2], hy[1, 1, :2] = (0.0, 2.0), (0.0, 2.0)
+    assert geo.point_in_hull(hx, hy, 1, 1, 1, 0.0, 0.0) and not geo.point_in_hull(hx, hy, 1, 1, 1, 0.0, 1e-12)
+    assert geo.point_in_hull(hx, hy, 1, 1, 2, 1.0, 1.0) and not geo.point_in_hull(hx, hy, 1, 1, 2, 1.0, 1.1)
+    assert not geo.point_in_hull(hx, hy, 1, 1, 2, 3.0, 3.0)
+    assert not geo.point_in_hull(hx, hy, 1, 1, 0, 0.0, 0.0)
