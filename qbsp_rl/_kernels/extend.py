@@ -79,8 +79,9 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
     so a reverse sweep meets children first: a leaf's hull is built from its points, an internal node's
     from its two children's polygons (the hull of a union is the hull of the parts' hulls).
     ``scx, scy`` (2 HULL_MAX: an internal node's two children's stored polygons), ``shx, shy`` (N + 1),
-    ``swork`` (N int64), ``xt`` (d, N) and ``ext_hi, ext_lo`` (d int64) are scratch space: a leaf's points are gathered once, feature by feature (:func:`.grow.gather_rows`), for
-    the hulls of all its pairs (the same hulls as from the points in their order, in a fraction of the time).
+    ``swork`` (N int64), ``xt`` (d, N) and ``ext_hi, ext_lo`` (d int64) are scratch space: a leaf's points are
+    gathered once, feature by feature (:func:`.grow.gather_rows`), for the hulls of all its pairs (the same
+    hulls as from the points in their order, in a fraction of the time).
     """
     P = pairs.shape[0]
     mo = p_S.shape[1]
