@@ -329,3 +329,39 @@ def test_window_hulls_are_the_roots_own():
     other = _smc.window_hulls(np.ascontiguousarray(X[: N // 4]), plain.pairs)
     wrong = grown(other)
     assert not np.array_equal(wrong.a.pe[0], base.a.pe[0])
+
+
+def test_a_reordered_root_reads_the_window_hulls():
+    """A reference particle's root holds the whole window in another order (and may keep its own cut's pair):
+    the hull of a point set does not depend on the order of its points, so it reads the batch's window hulls
+    too, and its candidates, rate and weight are those it would compute from its own points; hulls of other
+    points change them (it does read them)."""
+    rng = np.random.default_rng(11)
+    N = 700
+    X = rng.uniform(size=(N, 4))
+    X[:, 2] = np.round(X[:, 2] * 2) / 2  # a three-valued feature: ties on the hulls' faces
+    y = np.cos(3 * X[:, 0]) + X[:, 1] * X[:, 2] + 0.1 * rng.normal(size=N)
+    plain = _data(X, y, K=3)
+
+    def with_hulls(hulls):
+        return _smc.TreeData(X=plain.X, Y=plain.Y, pairs=plain.pairs, m0=plain.m0, tau2=plain.tau2,
+                             sigma2=plain.sigma2, min_leaf=2, max_leaves=10_000, use_rank=False, base=plain.base,
+                             amapw=plain.win.amapw, trank=plain.win.trank, n_candidates=3, hulls=hulls)
+
+    perm = rng.permutation(N).astype(np.int64)
+    S = plain.Y[perm].sum(axis=0)
+    g = float(gk.leaf_logm(N, S, (plain.Y ** 2).sum(axis=0), plain.tau2, plain.sigma2))
+
+    def choose(data, fixed_p):
+        pe = np.zeros(data.pairs.shape[0])
+        out = pk.choose_direction(data.win, data.cfg, perm, 0, N, S, g, pe, True, fixed_p, 0.6, 0.8,
+                                  make_state(np.random.SeedSequence(5)), data.scratch(8))
+        return out, pe
+
+    shared = with_hulls(_smc.window_hulls(plain.X, plain.pairs))
+    for fixed_p in (-1, 2):  # a fresh candidate set, and a reference's with its own cut in pair 2
+        (own, pe_own), (read, pe_read) = choose(plain, fixed_p), choose(shared, fixed_p)
+        assert own == read
+        np.testing.assert_array_equal(pe_read, pe_own)
+    wrong = with_hulls(_smc.window_hulls(np.ascontiguousarray(X[: N // 3]), plain.pairs))
+    assert choose(wrong, 2)[1].sum() < pe_own.sum()

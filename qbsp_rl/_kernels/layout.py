@@ -19,7 +19,7 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     breakpoints, sorted), rk_dlt (N, B) the increments at them;
     wh_x, wh_y, wh_off: the hull of the whole window for every pair (pair p's vertices at
     wh_off[p]:wh_off[p + 1], :func:`qbsp_rl._kernels.grow.window_hulls`), computed once per batch for all the
-    trees, whose roots hold every point in window order (wh_off empty: each root computes its own).
+    trees, whose roots hold every point of the window (wh_off empty: each root computes its own).
 ``Config``  — scalars: min_leaf (leaves with fewer points are never cut), min_child (the posterior
     proposal gives zero likelihood to cuts leaving a child with fewer points), max_leaves, use_rank,
     n_candidates (K: 0 = the paper's prior proposal, K >= 1 = the posterior proposal with K candidate

@@ -41,16 +41,12 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
             for p in range(P):
                 pe_row[p] = 0.0
         return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
-    # one hull per pair: its perimeter and K angles from the prior given the pair. A root holding the window in
-    # its order (a fresh particle's; a reference's root is reordered) reads the batch's window hulls instead
+    # one hull per pair: its perimeter and K angles from the prior given the pair. A root (it holds the whole
+    # window: a fresh particle's in window order, a reference's in its own) reads the batch's window hulls instead:
+    # the hull of a point set does not depend on the order of its points
     tot_pe = 0.0
     j = 0
-    shared = n == w.X.shape[0] and w.wh_off.shape[0] == P + 1 and fixed_p < 0
-    if shared:
-        for i in range(n):
-            if perm[i] != i:
-                shared = False
-                break
+    shared = n == w.X.shape[0] and w.wh_off.shape[0] == P + 1
     if not shared:
         gather_node(w.X, perm, a, b, sc)
     for p in range(P):
