@@ -1,7 +1,7 @@
 """QBSPForest fitting: learning the teacher, the window, the same forest whatever n_jobs (the calibration
 beside the fits, leaves prepared side by side, node streams), SMC against prior trees, the ranking losses,
 the tilted leaf values and the derived features. Its interface (shapes, validation, parameters, save/load
-and file formats) is tested in test_forest_interface.py, which shares SMALL and toy from here."""
+and file formats) is tested in test_forest_interface.py; both use SMALL and toy from _support.py."""
 import os
 
 import numpy as np
@@ -10,18 +10,7 @@ import pytest
 from qbsp_rl import QBSPForest
 from qbsp_rl import _smc
 from qbsp_rl._kernels.rng import make_state
-
-
-SMALL = dict(max_leaves=12, n_particles=4, n_stages=3, window=600)
-
-
-def toy(n, seed=0, d=3):
-    rng = np.random.default_rng(seed)
-    X = rng.uniform(-1, 1, size=(n, d))
-    V = 2.0 + X[:, 0] - X[:, 1] ** 2
-    A = 0.3 * np.sign(X[:, 0] + 0.5 * X[:, 1])
-    Q = np.stack([V + A, V - A], axis=1)
-    return X, Q
+from tests._support import SMALL, toy
 
 
 @pytest.mark.parametrize("target", ["advantage", "q", "shared"])

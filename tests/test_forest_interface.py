@@ -1,11 +1,11 @@
 """QBSPForest's interface: prediction shapes and the flat view, batch and parameter validation, the "auto"
 settings resolved at the first batch, environment information, save/load and the older file formats. How the
-forest fits is tested in test_forest.py (whose SMALL settings and toy problem these tests use)."""
+forest fits is tested in test_forest.py; both use SMALL and toy from _support.py."""
 import numpy as np
 import pytest
 
 from qbsp_rl import NotFittedError, QBSPForest
-from tests.test_forest import SMALL, toy
+from tests._support import SMALL, toy
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ from qbsp_rl._kernels import posterior as pk
 from qbsp_rl._kernels import rng as _rng
 from qbsp_rl._kernels import layout as _lay
 from qbsp_rl._kernels.rng import make_state
+from tests._support import _closed_form_logm
 
 
 TINY_TAU2 = 1e-300  # τ² → 0: every leaf's g(n, S) is 0 to machine precision, so every ρ is exactly 1
@@ -27,13 +28,6 @@ def _data(X, y, *, K, tau2=0.5, sigma2=0.2, min_leaf=2, min_child=1, max_leaves=
                          max_leaves=max_leaves, use_rank=False, base=np.zeros((N, 2)),
                          amapw=np.array([[1.0, 0.0]]), trank=np.ones((N, 2)), n_candidates=K,
                          min_child=min_child)
-
-
-def _closed_form_logm(y, tau2, sigma2):
-    """log N(y; 0, σ² I + τ² 11ᵀ): the leaf's marginal likelihood with μ integrated out."""
-    n = y.shape[0]
-    cov = sigma2 * np.eye(n) + tau2 * np.ones((n, n))
-    return stats.multivariate_normal(np.zeros(n), cov).logpdf(y)
 
 
 def test_leaf_logm_matches_the_closed_form_normal_marginal():

@@ -11,7 +11,7 @@ from qbsp_rl._kernels import grow as gk
 from qbsp_rl._kernels import layout as _lay
 from qbsp_rl._kernels import rank as rk
 from qbsp_rl._ranking import ranking_table
-from tests.test_posterior import _closed_form_logm
+from tests._support import _closed_form_logm
 
 
 def _ranked(X, y, base, trank, action, *, kappa, K=2, tau2=0.5, sigma2=0.2):
