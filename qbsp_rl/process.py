@@ -57,7 +57,7 @@ def convex_hull(points) -> np.ndarray:
     ox = np.empty(n + 1)
     oy = np.empty(n + 1)
     h = _hull.convex_hull(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), n, ox, oy,
-                         np.empty(max(n, 1), np.int64))
+                          np.empty(max(n, 1), np.int64))
     return np.stack([ox[:h], oy[:h]], axis=1)
 
 
