@@ -193,7 +193,7 @@ def test_point_in_hull_reads_its_slot_and_agrees_with_exact_arithmetic():
     from qbsp_rl._kernels.extend import HULL_MAX
     rng = np.random.default_rng(5)
     C, P = 3, 4
-    hx = np.full((C, P, HULL_MAX), np.nan)  # slots past hlen are never read: NaN would poison any read
+    hx = np.full((C, P, HULL_MAX), np.nan)  # slots past hlen hold NaN, as unwritten memory would hold garbage
     hy = np.full((C, P, HULL_MAX), np.nan)
     hlen = np.zeros((C, P), np.int64)
     polys = {}
