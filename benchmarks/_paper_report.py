@@ -379,7 +379,7 @@ def render(cfg, summary, figs, meta, md_path: Path) -> str:
         w(f"![partition {s}]({rel(png)})\n")
     if summary["partition"]:
         w("CartPole partition plots: greedy action over (pole angle, pole angular velocity) with cart position and "
-          "velocity at 0, and every tree's leaf cells in that slice (`qbsp_rl.export.plot_partition`).\n")
+          "velocity at 0, and every tree's leaf cells in that slice (`qbsp_rl.explain.export.plot_partition`).\n")
     # ---- cost
     w("## Cost of each distiller: wall time and memory\n")
     w("Wall and CPU seconds of training only (warm: numba kernels loaded first; state-size measurements "

@@ -84,7 +84,7 @@ def load_teachers(args):
 
 def run_one(teacher, env_id, mode, seed, args, teacher_reward, holdout):
     from qbsp_rl import distill
-    from qbsp_rl.forest import QBSPForest
+    from qbsp_rl.model.forest import QBSPForest
     from qbsp_rl import evaluate, fidelity
 
     forest = QBSPForest(int(teacher.action_space.n), seed=seed, **forest_kwargs(args))

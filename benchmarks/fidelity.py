@@ -25,7 +25,7 @@ Kinds
 ``speed``
     :func:`benchmarks.core_speed.bench_env` (the lead's core speed benchmark).
 ``verify``, ``importance``, ``partition``
-    Analyses of a saved forest (qbsp_rl.verify / qbsp_rl.importance / qbsp_rl.export).
+    Analyses of a saved forest (qbsp_rl.verify / qbsp_rl.explain.importance / qbsp_rl.explain.export).
 """
 from __future__ import annotations
 
@@ -74,7 +74,7 @@ def _setup_worker():
 
 def _load_teacher(env_id: str, path=None):
     from qbsp_rl import zoo
-    from qbsp_rl.teachers import as_teacher
+    from qbsp_rl.online.teachers import as_teacher
 
     model = zoo.load_checkpoint(path) if path else zoo.load_teacher(env_id)
     return as_teacher(model)
@@ -258,7 +258,7 @@ def _job_distill(spec):
 
 
 def _job_curve(spec):
-    from qbsp_rl.metrics import rmse
+    from qbsp_rl.online.metrics import rmse
 
     with np.load(spec["data"]) as z:
         X, Q = z["X"], z["Q"]
@@ -314,13 +314,13 @@ def _job_verify(spec):
 
 
 def _job_importance(spec):
-    """The paper's Tables IV-V through :func:`qbsp_rl.importance.feature_influence`: the forest's impurity (GI)
+    """The paper's Tables IV-V through :func:`qbsp_rl.explain.importance.feature_influence`: the forest's impurity (GI)
     and permutation (MDA: drop in greedy-action agreement with the teacher) importances and the teacher's
     Integrated Gradients (captum, the library's default mean-state baseline), each relative (sums to 1)."""
     import torch
 
     from qbsp_rl import QBSPForest
-    from qbsp_rl.importance import feature_influence
+    from qbsp_rl.explain.importance import feature_influence
 
     forest = QBSPForest.load(spec["forest"])
     teacher = _load_teacher(spec["env"], spec.get("teacher_path"))
@@ -328,7 +328,7 @@ def _job_importance(spec):
         X = z["X"][:spec["n"]]
     res = feature_influence(forest, teacher, X, seed=spec["seed"])
     return {
-        "source": "qbsp_rl.importance.feature_influence",
+        "source": "qbsp_rl.explain.importance.feature_influence",
         "gi": res.gi.tolist(), "mda": res.mda.tolist(), "mda_q": res.mda_q.tolist(), "ig": res.ig.tolist(),
         "spearman_vs_ig": {k: (None if not np.isfinite(v) else float(v)) for k, v in res.spearman.items()},
         "n_states": int(res.n_states), "torch": torch.__version__,
@@ -340,7 +340,7 @@ def _job_partition(spec):
 
     matplotlib.use("Agg")
     from qbsp_rl import QBSPForest
-    from qbsp_rl.export import plot_partition
+    from qbsp_rl.explain.export import plot_partition
 
     forest = QBSPForest.load(spec["forest"])
     fixed = np.zeros(forest.n_features_in_)

@@ -32,7 +32,7 @@ __all__ = ["QBSPDistiller", "RiverPerAction", "CARTPerAction", "QGapClassifier",
 
 
 def _argmax(Q: np.ndarray) -> np.ndarray:
-    # ties to the lowest index, as QBSPForest.act and qbsp_rl.metrics do
+    # ties to the lowest index, as QBSPForest.act and qbsp_rl.online.metrics do
     return np.argmax(Q, axis=1).astype(np.int64)
 
 
@@ -219,7 +219,7 @@ def viper(teacher, env_id: str, X0, Q0, *, max_leaf_nodes: int, n_iterations: in
 
     Parameters
     ----------
-    teacher : qbsp_rl.teachers.Teacher
+    teacher : qbsp_rl.online.teachers.Teacher
     env_id : str
     X0, Q0 : arrays (n0, d), (n0, m)
     max_leaf_nodes : int

@@ -178,7 +178,7 @@ def soak(env_id: str, *, transitions: int, batch: int = 1000, every: int = 10, h
          trace: bool = True, progress: bool = True, teacher=None) -> dict:
     """Run the soak; returns the record (``{"checkpoints": [...], "summary": {...}, ...}``)."""
     from qbsp_rl import QBSPForest
-    from qbsp_rl.metrics import fidelity, leaf_counts
+    from qbsp_rl.online.metrics import fidelity, leaf_counts
 
     forest_params = dict(forest_params or {})
     stream = Stream(env_id, epsilon=epsilon, seed=seed, n_envs=n_envs, teacher=teacher)

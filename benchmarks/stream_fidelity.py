@@ -39,7 +39,7 @@ def run_one(teacher, env_id: str, seed: int, args) -> dict:
     from sklearn.tree import DecisionTreeRegressor
 
     from qbsp_rl import QBSPForest, collect_states
-    from qbsp_rl.metrics import fidelity
+    from qbsp_rl.online.metrics import fidelity
 
     X, Q = collect_states(teacher, env_id, args.train + args.test, seed=seed)
     Xtr, Qtr, Xte, Qte = X[:args.train], Q[:args.train], X[args.train:], Q[args.train:]

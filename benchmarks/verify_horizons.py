@@ -50,7 +50,7 @@ def sim_violations(flat, half, T, rad, n=20_000, seed=123):
 
 
 def scan(path, half, budget, horizons, sims, t20_timeout=60.0):
-    from qbsp_rl.export import load_forest
+    from qbsp_rl.explain.export import load_forest
     from qbsp_rl.verify import (cartpole_linearization, check_certificate, make_certificate, verify_cartpole,
                                 verify_horizons)
 

@@ -33,7 +33,7 @@ def main(argv=None):
 
     from qbsp_rl import zoo
     from qbsp_rl._cli.verify import _teacher_states
-    from qbsp_rl.export import load_forest
+    from qbsp_rl.explain.export import load_forest
     from qbsp_rl.verify import pgd_attack, robustness
 
     flat = load_forest(a.forest).flat()

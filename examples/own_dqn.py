@@ -107,8 +107,8 @@ def main(argv=None) -> dict:
 
     import qbsp_rl
     from qbsp_rl import EnvInfo, QBSPForest, zoo
-    from qbsp_rl.export import export_text
-    from qbsp_rl.preflight import preflight
+    from qbsp_rl.explain.export import export_text
+    from qbsp_rl.online.preflight import preflight
     from qbsp_rl.verify import verify_linear
 
     torch.set_num_threads(1)

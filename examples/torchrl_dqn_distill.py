@@ -51,7 +51,7 @@ from torchrl.record.loggers import TensorboardLogger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from qbsp_rl import QBSPForest
-from qbsp_rl.metrics import fidelity
+from qbsp_rl.online.metrics import fidelity
 from qbsp_rl.wrappers import QBSPActor, QBSPRecorder
 
 SMOKE = dict(total_frames=600, frames_per_batch=100, init_random_frames=100, utd=0.2, buffer_size=2000,

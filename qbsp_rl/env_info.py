@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-__all__ = ["EnvInfo"]
+__all__ = ["EnvInfo", "KNOWN_FEATURE_NAMES", "KNOWN_ACTION_NAMES"]
 
 
 def _names(value, what):
@@ -160,3 +160,17 @@ class EnvInfo:
         if n is not None:
             info.check(n_actions=int(n))
         return info
+
+
+#: Observation names of the environments the zoo bundles (gymnasium's documentation order).
+KNOWN_FEATURE_NAMES = {
+    "CartPole-v1": ("Cart Position", "Cart Velocity", "Pole Angle", "Pole Velocity"),
+    "MountainCar-v0": ("Position", "Velocity"),
+    "LunarLander-v3": ("x", "y", "vx", "vy", "angle", "angular velocity", "left leg", "right leg"),
+}
+#: Action names of the same environments.
+KNOWN_ACTION_NAMES = {
+    "CartPole-v1": ("push left", "push right"),
+    "MountainCar-v0": ("accelerate left", "no acceleration", "accelerate right"),
+    "LunarLander-v3": ("noop", "fire left", "fire main", "fire right"),
+}

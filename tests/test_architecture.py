@@ -100,22 +100,22 @@ def _cycles(edges: dict) -> list:
 
 def test_no_import_cycle_anywhere_in_the_package():
     modules = _modules()
-    assert {"qbsp_rl.online", "qbsp_rl.teachers", "qbsp_rl.wrappers.torchrl"} <= set(modules)
+    assert {"qbsp_rl.online", "qbsp_rl.online.teachers", "qbsp_rl.wrappers.torchrl"} <= set(modules)
     edges = _import_edges(modules)
     assert _cycles(edges) == []
 
 
 def test_the_cycle_finder_finds_a_cycle():
     # the checker has teeth: the layering the package used to have (Data importing a Plugin) is a cycle
-    edges = {"qbsp_rl.teachers": {"qbsp_rl.wrappers.torchrl"}, "qbsp_rl.wrappers.torchrl": {"qbsp_rl.metrics"},
-             "qbsp_rl.metrics": {"qbsp_rl.teachers"}, "qbsp_rl.online": {"qbsp_rl.teachers"}}
-    assert _cycles(edges) == [["qbsp_rl.metrics", "qbsp_rl.teachers", "qbsp_rl.wrappers.torchrl"]]
+    edges = {"qbsp_rl.online.teachers": {"qbsp_rl.wrappers.torchrl"}, "qbsp_rl.wrappers.torchrl": {"qbsp_rl.online.metrics"},
+             "qbsp_rl.online.metrics": {"qbsp_rl.online.teachers"}, "qbsp_rl.online": {"qbsp_rl.online.teachers"}}
+    assert _cycles(edges) == [["qbsp_rl.online.metrics", "qbsp_rl.online.teachers", "qbsp_rl.wrappers.torchrl"]]
 
 
 def test_data_and_metrics_never_import_plugins_or_the_loop():
     edges = _import_edges(_modules())
-    lower = ("qbsp_rl.teachers", "qbsp_rl.buffer", "qbsp_rl.metrics", "qbsp_rl.rollout", "qbsp_rl._validation")
-    upper = ("qbsp_rl.online", "qbsp_rl.wrappers", "qbsp_rl.callbacks", "qbsp_rl.cli", "qbsp_rl._cli")
+    lower = ("qbsp_rl.online.teachers", "qbsp_rl.model.buffer", "qbsp_rl.online.metrics", "qbsp_rl.online.rollout", "qbsp_rl._validation")
+    upper = ("qbsp_rl.online.loop", "qbsp_rl.wrappers", "qbsp_rl.callbacks", "qbsp_rl.cli", "qbsp_rl._cli")
     for low in lower:
         bad = sorted(t for t in edges[low] if t.startswith(upper))
         # metrics' deprecated names resolve to rollout only (same layer), never upwards
@@ -132,8 +132,8 @@ def _partial_fit_calls(path: Path) -> int:
 def test_the_online_step_is_defined_once_and_every_entry_point_calls_it():
     callers = {name for name, path in _modules().items() if _partial_fit_calls(path)}
     # the forest defines partial_fit; outside it, exactly one place feeds a forest: the online step
-    assert callers - {"qbsp_rl.forest"} == {"qbsp_rl.online"}
-    for entry in ("callbacks/sb3.py", "wrappers/sb3.py", "wrappers/torchrl/_recorder.py", "online.py"):
+    assert callers - {"qbsp_rl.model.forest"} == {"qbsp_rl.online.loop"}
+    for entry in ("callbacks/sb3.py", "wrappers/sb3.py", "wrappers/torchrl/_recorder.py", "online/loop.py"):
         assert "OnlineStep(" in (ROOT / entry).read_text(), entry
 
 
@@ -145,13 +145,13 @@ def test_top_level_api_is_functions_and_old_paths_warn():
     with pytest.warns(DeprecationWarning, match="qbsp_rl.distill.distill moved to qbsp_rl.online.distill"):
         from qbsp_rl.distill import distill
     assert distill is qbsp_rl.distill
-    with pytest.warns(DeprecationWarning, match="qbsp_rl.metrics.evaluate moved to qbsp_rl.rollout.evaluate"):
+    with pytest.warns(DeprecationWarning, match="qbsp_rl.metrics.evaluate moved to qbsp_rl.online.rollout.evaluate"):
         from qbsp_rl.metrics import evaluate
     assert evaluate is qbsp_rl.evaluate
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         from qbsp_rl.wrappers.torchrl import TorchRLTeacher  # a re-export, not a deprecation
-        from qbsp_rl.teachers import TorchRLTeacher as same
+        from qbsp_rl.online.teachers import TorchRLTeacher as same
     assert TorchRLTeacher is same
     with pytest.raises(AttributeError):
         importlib.import_module("qbsp_rl.distill").no_such_name

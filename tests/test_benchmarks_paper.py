@@ -46,7 +46,7 @@ def test_quick_run_completes_every_job(quick_run):
     failed = {k: r["error"] for k, r in doc["runs"].items() if not r["ok"]}
     assert not failed, failed
     imp = doc["summary"]["importance"]["CartPole-v1"]
-    assert imp["source"] == "qbsp_rl.importance.feature_influence"  # Tables IV-V come from the library
+    assert imp["source"] == "qbsp_rl.explain.importance.feature_influence"  # Tables IV-V come from the library
     for k in ("gi", "mda", "mda_q", "ig"):
         assert len(imp[k]) == 4 and min(imp[k]) >= 0 and abs(sum(imp[k]) - 1) < 1e-9, k
     assert proc.returncode in (0, 1), proc.stderr[-2000:]
@@ -132,7 +132,7 @@ def test_scheduler_skips_dependents_of_a_failed_job(tmp_path):
 
 def test_viper_keeps_the_best_iterate():
     from benchmarks.peers import q_gap, viper
-    from qbsp_rl.teachers import CallableTeacher
+    from qbsp_rl.online.teachers import CallableTeacher
 
     # a hand-written balancing teacher: push towards the pole's lean
     teacher = CallableTeacher(lambda s: np.stack([-s[:, 2] - s[:, 3], s[:, 2] + s[:, 3]], 1), 2)

@@ -12,7 +12,7 @@ from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 from stable_baselines3.common.vec_env import VecNormalize  # noqa: E402
 
 from qbsp_rl.callbacks import QBSPDistillCallback  # noqa: E402
-from qbsp_rl.forest import QBSPForest  # noqa: E402
+from qbsp_rl.model.forest import QBSPForest  # noqa: E402
 
 torch.set_num_threads(1)
 TINY = dict(max_leaves=8, n_particles=4, n_stages=3, window=1000)

@@ -11,7 +11,7 @@ from stable_baselines3 import DQN  # noqa: E402
 
 from qbsp_rl import zoo  # noqa: E402
 from qbsp_rl.cli import main  # noqa: E402
-from qbsp_rl.forest import QBSPForest  # noqa: E402
+from qbsp_rl.model.forest import QBSPForest  # noqa: E402
 from qbsp_rl import evaluate  # noqa: E402
 
 TINY = ["--max-leaves", "8", "--n-particles", "4", "--n-stages", "3", "--window", "600"]

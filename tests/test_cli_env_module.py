@@ -9,7 +9,7 @@ import pytest
 
 import qbsp_rl.online
 from qbsp_rl import cli
-from qbsp_rl.teachers import ObsNormalization, SB3Teacher
+from qbsp_rl.online.teachers import ObsNormalization, SB3Teacher
 
 MY_PKG = textwrap.dedent('''
     """A user's package that registers its env at import time, as gymnasium packages do."""

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from qbsp_rl import collect_states, distill
-from qbsp_rl.forest import QBSPForest
+from qbsp_rl.model.forest import QBSPForest
 from qbsp_rl import evaluate
-from qbsp_rl.teachers import CallableTeacher
+from qbsp_rl.online.teachers import CallableTeacher
 
 TINY = dict(max_leaves=8, n_particles=4, n_stages=3, window=1000)
 
@@ -170,7 +170,7 @@ def test_select_best_returns_a_top_evaluated_iterate():
 def test_finalists_are_replayed_on_fresh_episodes(monkeypatch, last_fresh, chosen):
     """The iterate with the best fresh-episode reward among the top evaluations and the last iterate is
     returned, not the one whose evaluation was luckiest; ties keep the earlier iterate."""
-    import qbsp_rl._evaluation as evaluation_mod
+    import qbsp_rl.online._evaluation as evaluation_mod
 
     class Stub:
         def __init__(self, i):
@@ -205,7 +205,7 @@ def test_finalists_are_replayed_on_fresh_episodes(monkeypatch, last_fresh, chose
 
 def test_the_last_iterate_is_not_replayed_twice(monkeypatch):
     """When the last evaluated iterate is already a finalist it is played once."""
-    import qbsp_rl._evaluation as evaluation_mod
+    import qbsp_rl.online._evaluation as evaluation_mod
 
     class Stub:
         def __init__(self, i):
@@ -316,7 +316,7 @@ def test_sb3_models_are_wrapped_automatically():
     model = DQN("MlpPolicy", "CartPole-v1", seed=0, device="cpu")
     f = distill(model, "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=400, batch_size=200,
                 mode="teacher", seed=0, progress=False, eval_every=None)
-    from qbsp_rl.teachers import SB3Teacher
+    from qbsp_rl.online.teachers import SB3Teacher
 
     x, q = f.batches[0]
     np.testing.assert_allclose(q, SB3Teacher(model).q_values(x), atol=1e-6)

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from qbsp_rl._partition import _leaf_polygons
-from qbsp_rl.export import (
+from qbsp_rl.explain._partition import _leaf_polygons
+from qbsp_rl.explain.export import (
     export_graphviz,
     export_text,
     from_json,
@@ -16,7 +16,7 @@ from qbsp_rl.export import (
     plot_partition,
     to_json,
 )
-from qbsp_rl.flat import FlatForest
+from qbsp_rl.model.flat import FlatForest
 
 
 # ------------------------------------------------------------------------------------------ fixtures
@@ -65,7 +65,7 @@ def derived_forest():
 
 @pytest.fixture(scope="module")
 def real_forests():
-    from qbsp_rl.forest import QBSPForest
+    from qbsp_rl.model.forest import QBSPForest
 
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, (500, 3))
@@ -400,7 +400,7 @@ def test_plot_partition_writes_a_png(tmp_path):
 def test_light_imports():
     """export, importance and verify import without pulling in matplotlib, torch, captum or z3."""
     code = (
-        "import sys, qbsp_rl.export, qbsp_rl.importance, qbsp_rl.verify\n"
+        "import sys, qbsp_rl.explain.export, qbsp_rl.explain.importance, qbsp_rl.verify\n"
         "heavy = [m for m in ('matplotlib', 'torch', 'captum', 'z3') if m in sys.modules]\n"
         "assert not heavy, heavy\n"
     )

@@ -11,7 +11,7 @@ import pytest
 
 from qbsp_rl import QBSPForest, distill, load
 from qbsp_rl.online import OnlineStep, TeacherFaultWarning
-from qbsp_rl.teachers import CallableTeacher
+from qbsp_rl.online.teachers import CallableTeacher
 
 
 @pytest.fixture(autouse=True)
@@ -180,7 +180,7 @@ def test_an_interrupted_save_leaves_the_previous_file_intact(tmp_path, monkeypat
     def crashing(p, write):
         return real(p, lambda fh: write(_CrashingFile(fh, 2_000, exc)))
 
-    monkeypatch.setattr("qbsp_rl._persist.atomic_write", crashing)
+    monkeypatch.setattr("qbsp_rl.model._persist.atomic_write", crashing)
     with pytest.raises(type(exc)):
         forest.save(path)
     assert path.read_bytes() == saved_bytes  # the previous file, byte for byte

@@ -10,7 +10,7 @@ SMALL = dict(max_leaves=10, n_particles=4, n_stages=3, window=500)
 @pytest.fixture(autouse=True)
 def threaded_kernels_on_small_batches(monkeypatch):
     """``n_jobs=2`` reaches the threaded kernels here at any batch size (they start at 8,192 rows)."""
-    import qbsp_rl.flat as flat_module
+    import qbsp_rl.model.flat as flat_module
     monkeypatch.setattr(flat_module, "_PARALLEL_ROWS", 1)
 
 
@@ -310,7 +310,7 @@ def test_serial_and_parallel_kernels_cache_apart():
     """numba keys its on-disk cache by function name and bytecode, not by ``parallel=``: twins compiled
     from one function shared one cache entry, and the serial kernel loaded the parallel one's code
     (2-3x slower batch prediction). Each twin must have its own cache files and its own options."""
-    from qbsp_rl._kernels import predict as pk
+    from qbsp_rl.model._kernels import predict as pk
 
     for name in ("qs_predict", "predict", "apply"):
         serial, parallel = getattr(pk, name + "_serial"), getattr(pk, name + "_parallel")

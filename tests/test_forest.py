@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from qbsp_rl import QBSPForest
-from qbsp_rl import _smc
-from qbsp_rl._kernels.rng import make_state
+from qbsp_rl.model import _smc
+from qbsp_rl.model._kernels.rng import make_state
 from tests._support import SMALL, toy
 
 
@@ -60,7 +60,7 @@ def test_same_seed_same_forest_whatever_n_jobs(n_particles, extra):
 def test_calibration_grows_beside_the_fit_for_the_next_batch(n_jobs):
     """From the second batch on, a batch's budget comes from the calibration the previous batches left,
     and the batch adds its own fresh prior trees (grown on its window) at the head of the next one."""
-    from qbsp_rl import _fitting as fmod
+    from qbsp_rl.model import _fitting as fmod
 
     X, Q = toy(900, seed=4)
     f = QBSPForest(2, seed=3, n_jobs=n_jobs, **SMALL)
@@ -102,7 +102,7 @@ def test_a_queued_job_is_run_by_the_caller():
 def test_leaves_prepared_side_by_side_give_the_same_forest(monkeypatch, extra):
     """With a pool, leaves born together get their candidates in two threads (each leaf on its own
     stream): the forest is the one n_jobs=1 grows, and the handover really happened."""
-    import qbsp_rl._smc as smc
+    import qbsp_rl.model._smc as smc
 
     monkeypatch.setattr(smc, "_DEFER_POINTS", 2)  # hand over every group of leaves, however small
     calls = []
@@ -126,7 +126,7 @@ def test_leaves_prepared_side_by_side_give_the_same_forest(monkeypatch, extra):
 
 
 def test_node_streams_are_distinct_and_reproducible():
-    from qbsp_rl._kernels import rng as R
+    from qbsp_rl.model._kernels import rng as R
 
     states = []
     for key, q in [(7, 0), (7, 1), (8, 0), (7, 0)]:
@@ -209,7 +209,7 @@ def test_top1_and_rank_losses_grow_the_same_two_action_forest():
 
 
 def _window_rank_loss(f, X, Q):
-    from qbsp_rl._ranking import ranking_table
+    from qbsp_rl.model._ranking import ranking_table
 
     ranks, _ = ranking_table(Q, "rank")
     return float(((ranks - ranking_table(f.predict(X), "rank")[0]) ** 2).sum())

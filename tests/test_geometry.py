@@ -4,10 +4,10 @@ import pytest
 from scipy import stats
 from scipy.spatial import ConvexHull
 
-from qbsp_rl import process
-from qbsp_rl._kernels import geometry as geo
-from qbsp_rl._kernels import hull as hk
-from qbsp_rl._kernels.rng import make_state
+from qbsp_rl.model import process
+from qbsp_rl.model._kernels import geometry as geo
+from qbsp_rl.model._kernels import hull as hk
+from qbsp_rl.model._kernels.rng import make_state
 
 
 def _random_points(seed, n):
@@ -190,7 +190,7 @@ def test_point_in_hull_reads_its_slot_and_agrees_with_exact_arithmetic():
     """Online expansion's test (:func:`point_in_hull` on a stored tree's slot arrays, read in place): each
     (node, pair) slot answers for its own polygon, and the answers are those of exact arithmetic away from
     the boundary; vertices and points on an axis-parallel face (a binary feature) count as inside."""
-    from qbsp_rl._kernels.extend import HULL_MAX
+    from qbsp_rl.model._kernels.extend import HULL_MAX
     rng = np.random.default_rng(5)
     C, P = 3, 4
     hx = np.full((C, P, HULL_MAX), np.nan)  # slots past hlen hold NaN, as unwritten memory would hold garbage

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from qbsp_rl.flat import FlatForest
-from qbsp_rl.importance import (
+from qbsp_rl.model.flat import FlatForest
+from qbsp_rl.explain.importance import (
     feature_influence,
     gini_importance,
     ig_importance,
@@ -242,7 +242,7 @@ def test_ig_through_sb3_and_vecnormalize():
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from qbsp_rl.teachers import SB3Teacher
+    from qbsp_rl.online.teachers import SB3Teacher
 
     model = sb3.DQN("MlpPolicy", "CartPole-v1", device="cpu", seed=0, policy_kwargs={"net_arch": [16]})
     X = np.random.default_rng(4).uniform(-0.2, 0.2, (30, 4))
@@ -275,7 +275,7 @@ def test_ig_through_sb3_and_vecnormalize():
 @pytest.fixture(scope="module")
 def synthetic():
     """A linear teacher whose Q depends on x0 (strongly) and x2 (weakly), and a real forest distilled from it."""
-    from qbsp_rl.forest import QBSPForest
+    from qbsp_rl.model.forest import QBSPForest
 
     W = np.array([[1.5, 0.0, 0.8, 0.0], [-1.5, 0.0, -0.8, 0.0]])
     teacher = Linear(W)
@@ -313,7 +313,7 @@ def test_feature_influence_checks_names(synthetic):
 def test_cli_importance(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
     from qbsp_rl.cli import main
-    from qbsp_rl.forest import QBSPForest
+    from qbsp_rl.model.forest import QBSPForest
 
     rng = np.random.default_rng(0)
     X = rng.uniform(-0.2, 0.2, (400, 4))

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from qbsp_rl import FlatForest
-from qbsp_rl.metrics import agreement, fidelity, mae, rmse
-from qbsp_rl.rollout import evaluate
-from qbsp_rl.teachers import CallableTeacher
+from qbsp_rl.online.metrics import agreement, fidelity, mae, rmse
+from qbsp_rl.online.rollout import evaluate
+from qbsp_rl.online.teachers import CallableTeacher
 
 
 def _pole_stump(flip=False):
@@ -105,7 +105,7 @@ def test_evaluate_accepts_teachers_wrappers_models_and_callables():
     pytest.importorskip("stable_baselines3")
     from stable_baselines3 import DQN
 
-    from qbsp_rl.teachers import SB3Teacher
+    from qbsp_rl.online.teachers import SB3Teacher
     from qbsp_rl.wrappers import QBSPPolicy
 
     stump = _pole_stump()

@@ -14,7 +14,7 @@ ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator
 from stable_baselines3 import DQN  # noqa: E402
 
 from qbsp_rl import QBSPForest, collect_states, distill  # noqa: E402
-from qbsp_rl.teachers import CallableTeacher, SB3Teacher  # noqa: E402
+from qbsp_rl.online.teachers import CallableTeacher, SB3Teacher  # noqa: E402
 
 pytestmark = pytest.mark.slow  # four end-to-end runs (about 15 s on 2 cores)
 torch.set_num_threads(1)

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from qbsp_rl import _smc
-from qbsp_rl._kernels import grow as gk
-from qbsp_rl._kernels import direction as dk
-from qbsp_rl._kernels import posterior as pk
-from qbsp_rl._kernels import rng as _rng
-from qbsp_rl._kernels import layout as _lay
-from qbsp_rl._kernels.rng import make_state
+from qbsp_rl.model import _smc
+from qbsp_rl.model._kernels import grow as gk
+from qbsp_rl.model._kernels import direction as dk
+from qbsp_rl.model._kernels import posterior as pk
+from qbsp_rl.model._kernels import rng as _rng
+from qbsp_rl.model._kernels import layout as _lay
+from qbsp_rl.model._kernels.rng import make_state
 from tests._support import _closed_form_logm
 
 

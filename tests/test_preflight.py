@@ -6,8 +6,8 @@ import torch
 from gymnasium import spaces
 
 import qbsp_rl
-from qbsp_rl.preflight import MAX_FEATURES, PreflightError, PreflightTypeError, check_width, preflight
-from qbsp_rl.teachers import CallableTeacher
+from qbsp_rl.online.preflight import MAX_FEATURES, PreflightError, PreflightTypeError, check_width, preflight
+from qbsp_rl.online.teachers import CallableTeacher
 
 TINY = {"max_leaves": 4, "n_particles": 2, "n_stages": 2}
 
@@ -69,7 +69,7 @@ def test_callback_on_a_policy_gradient_agent_is_refused():
 def test_torchrl_module_without_action_value_is_refused():
     from tensordict.nn import TensorDictModule
 
-    from qbsp_rl.teachers import TorchRLTeacher
+    from qbsp_rl.online.teachers import TorchRLTeacher
 
     actor = TensorDictModule(torch.nn.Linear(4, 2), in_keys=["observation"], out_keys=["logits"])
     with pytest.raises(PreflightTypeError, match=r"needs a Q-value module that writes 'action_value' .* "
@@ -133,7 +133,7 @@ def test_image_observations_are_a_hard_error_naming_the_way_out():
 def test_wide_observations_are_a_hard_error():
     env = Probe(spaces.Box(-1, 1, (100,)), spaces.Discrete(2))
     with pytest.raises(PreflightError, match=rf"100 features \(4,950 feature pairs\); at most {MAX_FEATURES} are "
-                                             r"accepted \(qbsp_rl\.preflight\.MAX_FEATURES\)"):
+                                             r"accepted \(qbsp_rl\.online\.preflight\.MAX_FEATURES\)"):
         _distill(_teacher(2), env)
     _untouched(env)
     check_width(spaces.Box(-1, 1, (100,)), max_features=100)  # the limit is the only thing that refused it

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from qbsp_rl import process
+from qbsp_rl.model import process
 
 
 @pytest.fixture(scope="module")
@@ -161,7 +161,7 @@ def test_stored_hulls_stay_bounded_on_points_of_a_circle():
     expansion does not grow the tree's memory with the points it sees."""
     from scipy.spatial import ConvexHull
 
-    from qbsp_rl._kernels.extend import HULL_MAX
+    from qbsp_rl.model._kernels.extend import HULL_MAX
 
     rng = np.random.default_rng(5)
     ang = rng.uniform(0, 2 * np.pi, 4000)
@@ -185,7 +185,7 @@ def test_stored_hulls_stay_bounded_on_points_of_a_circle():
 def test_online_expansion_resumes_when_node_room_runs_out():
     """The expansion kernel stops before a point when fewer than 2 nodes are free and resumes from there:
     room added in small steps gives exactly the tree of one call with room for every point."""
-    from qbsp_rl._kernels import extend as ek
+    from qbsp_rl.model._kernels import extend as ek
 
     rng = np.random.default_rng(3)
     X = rng.normal(size=(1500, 3))

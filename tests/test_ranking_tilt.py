@@ -5,12 +5,12 @@ rank kernel, the tilt's unit, and what the tilt buys on a target whose variance 
 import numpy as np
 import pytest
 
-from qbsp_rl import _ranking, _smc
-from qbsp_rl._kernels import direction as dk
-from qbsp_rl._kernels import grow as gk
-from qbsp_rl._kernels import layout as _lay
-from qbsp_rl._kernels import rank as rk
-from qbsp_rl._ranking import ranking_table
+from qbsp_rl.model import _ranking, _smc
+from qbsp_rl.model._kernels import direction as dk
+from qbsp_rl.model._kernels import grow as gk
+from qbsp_rl.model._kernels import layout as _lay
+from qbsp_rl.model._kernels import rank as rk
+from qbsp_rl.model._ranking import ranking_table
 from tests._support import _closed_form_logm
 
 
@@ -262,7 +262,7 @@ def test_rank_tilt_raises_agreement_where_the_likelihood_ignores_it():
     """A target whose variance sits in a few large values and whose sign (the action) flips elsewhere: the
     likelihood-driven cuts follow the large values, the tilted ones also find the sign change."""
     from qbsp_rl import QBSPForest
-    import qbsp_rl._fitting as fitting
+    import qbsp_rl.model._fitting as fitting
 
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, size=(3000, 2))

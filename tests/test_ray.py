@@ -16,7 +16,7 @@ from torchrl.collectors.distributed import RayCollector  # noqa: E402
 from torchrl.envs import GymEnv  # noqa: E402
 
 from qbsp_rl import QBSPForest, load  # noqa: E402
-from qbsp_rl.teachers import CallableTeacher  # noqa: E402
+from qbsp_rl.online.teachers import CallableTeacher  # noqa: E402
 from qbsp_rl.wrappers.torchrl import QBSPActor, QBSPRecorder, WorkerLostWarning, distill_collector  # noqa: E402
 
 pytestmark = pytest.mark.slow

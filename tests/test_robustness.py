@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from qbsp_rl.flat import FlatForest
+from qbsp_rl.model.flat import FlatForest
 from qbsp_rl.verify import certify_ball, pgd_attack, robustness
 
 
@@ -137,7 +137,7 @@ def test_cli_robustness(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("gymnasium")
     from qbsp_rl.cli import main
-    from qbsp_rl.export import to_json
+    from qbsp_rl.explain.export import to_json
 
     forest = FlatForest(  # push right iff theta + 0.3 theta_dot >= 0
         n_features=4, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[2, 0, 0], f2=[3, 0, 0],

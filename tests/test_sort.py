@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from qbsp_rl._kernels import sort as sk
+from qbsp_rl.model._kernels import sort as sk
 
 
 @pytest.mark.parametrize("n", [1, 7, 48, 49, 300, 1024, 1025, 5000])

@@ -11,8 +11,8 @@ from stable_baselines3 import DQN  # noqa: E402
 from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 from stable_baselines3.common.vec_env import VecNormalize  # noqa: E402
 
-import qbsp_rl.teachers as teachers_mod  # noqa: E402
-from qbsp_rl.teachers import CallableTeacher, SB3Teacher, Teacher, TorchTeacher, as_teacher  # noqa: E402
+import qbsp_rl.online.teachers as teachers_mod  # noqa: E402
+from qbsp_rl.online.teachers import CallableTeacher, SB3Teacher, Teacher, TorchTeacher, as_teacher  # noqa: E402
 
 torch.set_num_threads(1)
 RNG = np.random.default_rng(0)
@@ -223,7 +223,7 @@ def test_a_missing_n_actions_is_the_same_type_error_in_every_adapter():
     pytest.importorskip("torchrl")
     from tensordict.nn import TensorDictModule
 
-    from qbsp_rl.teachers import TorchRLTeacher
+    from qbsp_rl.online.teachers import TorchRLTeacher
 
     module = TensorDictModule(torch.nn.Linear(2, 2), in_keys=["observation"], out_keys=["action_value"])
     with pytest.raises(TypeError, match="pass n_actions="):

@@ -16,7 +16,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.modules import MLP, EGreedyModule, QValueActor, QValueModule  # noqa: E402
 
 from qbsp_rl import NotFittedError, QBSPForest  # noqa: E402
-from qbsp_rl.flat import FlatForest  # noqa: E402
+from qbsp_rl.model.flat import FlatForest  # noqa: E402
 from qbsp_rl.wrappers import QBSPActor  # noqa: E402
 
 TINY = dict(max_leaves=8, n_particles=4, n_stages=3, window=600)

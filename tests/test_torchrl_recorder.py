@@ -16,7 +16,7 @@ from torchrl.modules import MLP, QValueActor  # noqa: E402
 
 from qbsp_rl import QBSPForest  # noqa: E402
 from qbsp_rl.online import TeacherFaultWarning  # noqa: E402
-from qbsp_rl.teachers import Teacher, as_teacher  # noqa: E402
+from qbsp_rl.online.teachers import Teacher, as_teacher  # noqa: E402
 from qbsp_rl.wrappers import QBSPActor, QBSPRecorder  # noqa: E402
 from qbsp_rl.wrappers.torchrl import TorchRLTeacher  # noqa: E402
 

@@ -46,8 +46,8 @@ def test_bounds_and_options():
 
 
 def test_every_entry_point_reports_the_same_mistake_the_same_way():
-    from qbsp_rl.buffer import TransitionBuffer
-    from qbsp_rl.teachers import CallableTeacher
+    from qbsp_rl.model.buffer import TransitionBuffer
+    from qbsp_rl.online.teachers import CallableTeacher
 
     t = CallableTeacher(lambda s: s[:, :2], n_actions=2)
     for call, owner in ((lambda: qbsp_rl.distill(t, "CartPole-v1", batch_size=0), "distill"),
@@ -60,7 +60,7 @@ def test_every_entry_point_reports_the_same_mistake_the_same_way():
 
 
 def test_load_opens_both_kinds_of_forest_file_and_says_what_is_wrong(tmp_path):
-    export = pytest.importorskip("qbsp_rl.export")
+    export = pytest.importorskip("qbsp_rl.explain.export")
     rng = np.random.default_rng(0)
     X = rng.random((40, 3))
     forest = qbsp_rl.QBSPForest(2, max_leaves=4, n_particles=2, n_stages=2, seed=0)

@@ -9,7 +9,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from qbsp_rl import zoo
-from qbsp_rl.teachers import ObsNormalization, SB3Teacher, as_teacher
+from qbsp_rl.online.teachers import ObsNormalization, SB3Teacher, as_teacher
 
 STATES = np.array([[0.0, 0.0, 0.0, 0.0], [0.5, -1.0, 0.1, 2.0], [-2.0, 3.0, -0.2, -3.0]])
 

@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("z3")
 
-from qbsp_rl.flat import FlatForest  # noqa: E402
+from qbsp_rl.model.flat import FlatForest  # noqa: E402
 from qbsp_rl.verify import (  # noqa: E402
     cartpole_linearization,
     simulate_linear,
@@ -431,7 +431,7 @@ def test_accepts_a_forest_object_with_flat():
 
 
 def test_real_forest_verdict_matches_simulation():
-    from qbsp_rl.forest import QBSPForest
+    from qbsp_rl.model.forest import QBSPForest
 
     rng = np.random.default_rng(0)
     X = rng.uniform(-0.3, 0.3, (600, 4))
@@ -476,7 +476,7 @@ def test_bad_inputs_raise_clear_errors():
 # ------------------------------------------------------------------------------------------ CLI
 def test_cli_verify_exit_codes(tmp_path, capsys):
     from qbsp_rl.cli import main
-    from qbsp_rl.export import to_json
+    from qbsp_rl.explain.export import to_json
 
     bad, good = tmp_path / "left.json", tmp_path / "balancer.json"
     to_json(constant_forest(4, 2, 0), bad)

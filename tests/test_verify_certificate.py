@@ -6,8 +6,8 @@ import pytest
 
 pytest.importorskip("z3")
 
-from qbsp_rl.export import to_json  # noqa: E402
-from qbsp_rl.flat import FlatForest  # noqa: E402
+from qbsp_rl.explain.export import to_json  # noqa: E402
+from qbsp_rl.model.flat import FlatForest  # noqa: E402
 from qbsp_rl.verify import (  # noqa: E402
     cartpole_linearization,
     check_certificate,

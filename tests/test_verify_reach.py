@@ -4,7 +4,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from qbsp_rl.flat import FlatForest
+from qbsp_rl.model.flat import FlatForest
 from qbsp_rl.verify import cartpole_linearization, simulate_linear, verify_cartpole, verify_horizons, verify_linear
 
 THETA_C = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -1.0, 0.0]])
@@ -115,7 +115,7 @@ def test_verify_horizons_is_monotone_and_matches_simulation():
 
 
 def test_reach_and_smt_agree_on_a_distilled_forest():
-    from qbsp_rl.forest import QBSPForest
+    from qbsp_rl.model.forest import QBSPForest
 
     rng = np.random.default_rng(0)
     X = rng.uniform(-0.3, 0.3, (600, 4))

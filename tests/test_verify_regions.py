@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from qbsp_rl.flat import FlatForest
+from qbsp_rl.model.flat import FlatForest
 from qbsp_rl.verify import export_policy_text, policy_regions
 
 
@@ -89,7 +89,7 @@ def test_value_tree_and_redundant_cuts_are_left_out():
 
 def test_cli_policy_format(tmp_path, capsys):
     from qbsp_rl.cli import main
-    from qbsp_rl.export import to_json
+    from qbsp_rl.explain.export import to_json
 
     path = tmp_path / "f.json"
     to_json(random_forest(0), path)

@@ -8,9 +8,9 @@ from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
 
 from qbsp_rl import FlatForest  # noqa: E402
-from qbsp_rl.buffer import TransitionBuffer  # noqa: E402
-from qbsp_rl.forest import QBSPForest  # noqa: E402
-from qbsp_rl.teachers import CallableTeacher  # noqa: E402
+from qbsp_rl.model.buffer import TransitionBuffer  # noqa: E402
+from qbsp_rl.model.forest import QBSPForest  # noqa: E402
+from qbsp_rl.online.teachers import CallableTeacher  # noqa: E402
 from qbsp_rl.wrappers import QBSPPolicy, RecordTeacher  # noqa: E402
 
 

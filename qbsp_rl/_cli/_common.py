@@ -64,7 +64,7 @@ def add_forest_arg(parser: argparse.ArgumentParser) -> None:
 
 def load_forest(path: str):
     """The forest in ``path`` (either kind); a missing or unreadable file is a :class:`UsageError`."""
-    from .._load import load
+    from ..model._load import load
 
     try:
         return load(path)
@@ -269,9 +269,9 @@ def compare(teacher, forest, env, *, episodes: int, holdout: int, seed: int) -> 
     holdout seeds come from :func:`qbsp_rl._defaults.final_seeds`, so ``distill``, ``demo`` and ``evaluate``
     with the same ``--seed`` report the same numbers for the same forest.
     """
-    from ..metrics import fidelity
-    from ..rollout import collect_states, evaluate
-    from ..teachers import as_teacher
+    from ..online.metrics import fidelity
+    from ..online.rollout import collect_states, evaluate
+    from ..online.teachers import as_teacher
 
     episode_seed, holdout_seed = _defaults.final_seeds(seed)
     teacher = as_teacher(teacher)

@@ -77,7 +77,7 @@ def run(args) -> int:
 
 
 def _rules(forest) -> str:
-    from ..export import KNOWN_ACTION_NAMES, KNOWN_FEATURE_NAMES, export_text
+    from ..explain.export import KNOWN_ACTION_NAMES, KNOWN_FEATURE_NAMES, export_text
 
     return export_text(forest, feature_names=KNOWN_FEATURE_NAMES[ENV_ID], action_names=KNOWN_ACTION_NAMES[ENV_ID])
 

@@ -32,9 +32,9 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..rollout import evaluate
+    from ..online.rollout import evaluate
 
-    from ..export import env_info_of
+    from ..explain.export import env_info_of
 
     forest = load_forest(args.forest)
     env = resolve_env(args, args.env or env_info_of(forest).env_id)

@@ -23,7 +23,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description=(
             "Export a forest saved by QBSPForest.save (or a JSON file written by this command). "
             "text: nested if/else rules, each cut a linear inequality in raw units, each leaf what it adds to "
-            "the Q-vector. json: the versioned flat forest (qbsp_rl.export.from_json reads it back). dot: "
+            "the Q-vector. json: the versioned flat forest (qbsp_rl.explain.export.from_json reads it back). dot: "
             "Graphviz source. png: a 2-D slice of the partition coloured by the greedy action (needs --out). "
             "policy: the regions of the training range where each action wins, as exact polytopes (value tree "
             "left out, redundant cuts dropped), with their number."
@@ -58,8 +58,8 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
-    from .. import export
-    from .._reading import _default_names
+    from ..explain import export
+    from ..model._reading import _default_names
 
     forest = export.load_forest(args.forest)
     fnames = _names(args.feature_names)

@@ -40,9 +40,9 @@ def run(args) -> int:
     import torch
 
     from .. import zoo
-    from ..export import KNOWN_FEATURE_NAMES, env_info_of
-    from ..importance import feature_influence
-    from ..rollout import collect_states
+    from ..explain.export import KNOWN_FEATURE_NAMES, env_info_of
+    from ..explain.importance import feature_influence
+    from ..online.rollout import collect_states
 
     torch.set_num_threads(1)
     if args.states < 2:

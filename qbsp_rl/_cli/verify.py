@@ -123,7 +123,7 @@ def _run(args) -> int:
 
     import numpy as np
 
-    from ..export import env_info_of, load_forest
+    from ..explain.export import env_info_of, load_forest
     from ..verify import verify_cartpole
 
     if args.env is None:

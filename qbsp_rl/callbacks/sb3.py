@@ -16,9 +16,9 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 from .. import _defaults
 from .._validation import ParameterTypeError, ParameterValueError, check_bool, check_int, check_probability, param_message
 from ..online import MetricLogger, OnlineStep, default_forest, forest_hparams, hparams_text
-from ..rollout import evaluate
-from ..preflight import check_q_value_teacher, fill_env_info, preflight
-from ..teachers import SB3Teacher
+from ..online.rollout import evaluate
+from ..online.preflight import check_q_value_teacher, fill_env_info, preflight
+from ..online.teachers import SB3Teacher
 
 __all__ = ["QBSPDistillCallback"]
 

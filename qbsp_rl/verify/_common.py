@@ -8,8 +8,8 @@ from fractions import Fraction
 
 import numpy as np
 
-from .._reading import _as_flat
-from ..flat import FlatForest
+from ..model._reading import _as_flat
+from ..model.flat import FlatForest
 
 @dataclass(frozen=True)
 class VerificationResult:
@@ -126,7 +126,7 @@ def simulate_linear(forest, A, B, s0, horizon: int):
     Examples
     --------
     >>> import numpy as np
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> left = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 1], left=[-1], f1=[0], f2=[0],
     ...     w1=[0.0], w2=[0.0], b=[0.0], value=[[1.0, 0.0]], bias=[0.0, 0.0], n_samples=[1], sse=[0],
     ...     lo=[0.0], scale=[1.0], tree_kind=("shared",), tree_action=[-1])

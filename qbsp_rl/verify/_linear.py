@@ -8,7 +8,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from .._reading import _as_flat
+from ..model._reading import _as_flat
 from ._common import VerificationResult, _ExactForest, _System
 from ._reach import ProofTree, Problem, Reach, falsify
 from ._smt import smt_decide
@@ -159,7 +159,7 @@ def verify_linear(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizon:
     --------
     A one-dimensional plant ``s' = s + 0.1 u`` and a bang-bang forest that pushes towards 0:
 
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> bang = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [0, 1.0], [1.0, 0]], bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0],
@@ -242,7 +242,7 @@ def verify_horizons(forest, A, B, *, init_low, init_high, safe_C, safe_d, horizo
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> bang = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [0, 1.0], [1.0, 0]], bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0],
@@ -394,7 +394,7 @@ def verify_cartpole(
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> left = FlatForest(n_features=4, n_actions=2, tree_offset=[0, 1], left=[-1], f1=[0], f2=[0],
     ...     w1=[0.0], w2=[0.0], b=[0.0], value=[[1.0, 0.0]], bias=[0.0, 0.0], n_samples=[1], sse=[0],
     ...     lo=[-1.0] * 4, scale=[2.0] * 4, tree_kind=("shared",), tree_action=[-1])

@@ -23,7 +23,7 @@ vector propagated with the dynamics (a relative 1e-15 per step, several times fl
 the few operations per entry) and added to every range; a cut counts as decided only if the range
 clears it by a relative 1e-9, an action as certain only if it wins every reachable combination of
 leaves by a relative 1e-9, and the two halves of a split overlap by that margin. A cut on a derived
-feature is the dense row ``W[k]`` over the raw state (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`), and
+feature is the dense row ``W[k]`` over the raw state (:meth:`~qbsp_rl.model.flat.FlatForest.cut_weights`), and
 its 1e-9 is relative to ``|w1| |e_f1| + |w2| |e_f2|`` (before cancellation), which bounds both the rounding of
 ``W[k]`` and the kernel's (the derived feature summed first, then the pair). A proof therefore
 covers the exact rational system and its float64 simulation alike. Vertices are computed in

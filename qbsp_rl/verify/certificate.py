@@ -25,8 +25,8 @@ from fractions import Fraction
 
 import numpy as np
 
-from .. import __version__
-from .._reading import _as_flat
+from .._version import __version__
+from ..model._reading import _as_flat
 from ._common import _exact, _exact_cut, _exact_directions, _first_violation, simulate_linear
 
 __all__ = ["forest_hash", "make_certificate", "check_certificate", "CertificateCheck"]

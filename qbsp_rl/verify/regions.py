@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._reading import _as_flat
+from ..model._reading import _as_flat
 from ._reach import FloatPolicy, _clip
 
 __all__ = ["PolicyRegion", "policy_regions", "export_policy_text", "region_polygons", "plot_policy_regions"]
@@ -31,7 +31,7 @@ class PolicyRegion:
         Facets as ``({feature: coefficient}, bound, op)`` with op ``"<"`` (a cut's true side),
         ``">="`` (its false side), or a box bound (``"<="`` / ``">="`` on one feature). Features are raw
         ones: a cut on a derived feature is given by its dense form over the raw state
-        (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`, zero coefficients dropped).
+        (:meth:`~qbsp_rl.model.flat.FlatForest.cut_weights`, zero coefficients dropped).
     vertices : ndarray (k, d)
     """
 
@@ -78,7 +78,7 @@ def policy_regions(forest, bounds=None, *, max_regions: int = 100_000) -> list:
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> cut = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0],
@@ -159,7 +159,7 @@ def export_policy_text(forest, bounds=None, *, feature_names=None, action_names=
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> cut = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0],
@@ -202,7 +202,7 @@ def region_polygons(forest, dims, x0, box) -> list:
     ``box`` is ``((umin, umax), (vmin, vmax))`` for the two features; the other features are fixed at
     ``x0``. :func:`plot_policy_regions` draws them.
     """
-    from .._partition import _clip as _clip2d
+    from ..explain._partition import _clip as _clip2d
 
     flat = _as_flat(forest)
     i, j = (int(v) for v in dims)
@@ -231,11 +231,11 @@ def region_polygons(forest, dims, x0, box) -> list:
 
 
 def plot_policy_regions(forest, dims=(0, 1), fixed=None, *, bounds=None, path=None, **kwargs):
-    """:func:`qbsp_rl.export.plot_partition` with the policy regions of the slice outlined.
+    """:func:`qbsp_rl.explain.export.plot_partition` with the policy regions of the slice outlined.
 
     The regions are drawn thick, in their action's colour, over the trees' leaf cells (thin, black;
     ``show_cells=False`` hides them): where each action wins, without the cells that do not change
-    it. ``dims``, ``fixed``, ``bounds`` and ``kwargs`` are :func:`~qbsp_rl.export.plot_partition`'s.
+    it. ``dims``, ``fixed``, ``bounds`` and ``kwargs`` are :func:`~qbsp_rl.explain.export.plot_partition`'s.
 
     Returns
     -------
@@ -243,7 +243,7 @@ def plot_policy_regions(forest, dims=(0, 1), fixed=None, *, bounds=None, path=No
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],
@@ -252,7 +252,7 @@ def plot_policy_regions(forest, dims=(0, 1), fixed=None, *, bounds=None, path=No
     >>> len(fig.axes[0].lines)
     2
     """
-    from .._partition import _slice, plot_partition
+    from ..explain._partition import _slice, plot_partition
 
     flat = _as_flat(forest)
     fig = plot_partition(flat, dims, fixed, bounds=bounds, **kwargs)

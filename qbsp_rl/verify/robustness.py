@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._reading import _as_flat
+from ..model._reading import _as_flat
 from ._reach import FloatPolicy, _clip
 
 __all__ = ["RobustnessResult", "robustness", "certify_ball", "AttackResult", "pgd_attack"]
@@ -183,7 +183,7 @@ def certify_ball(forest, state, eps, *, norm="inf"):
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> cut = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0],
@@ -229,7 +229,7 @@ def robustness(forest, states, eps, *, norm="inf", radius: bool = True, max_radi
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> cut = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0],

@@ -3,7 +3,7 @@
 Names are resolved lazily so that importing one integration never imports the other's framework:
 ``QBSPPolicy`` and ``RecordTeacher`` live in :mod:`qbsp_rl.wrappers.sb3` (SB3 / gymnasium),
 ``QBSPRecorder`` and ``QBSPActor`` in :mod:`qbsp_rl.wrappers.torchrl` (TorchRL), which also re-exports
-``TorchRLTeacher`` from :mod:`qbsp_rl.teachers`.
+``TorchRLTeacher`` from :mod:`qbsp_rl.online.teachers`.
 """
 import importlib
 

@@ -6,7 +6,7 @@
   ``stable_baselines3.common.evaluation.evaluate_policy``. It needs neither torch nor a features
   extractor: the forest reads the raw observation vector.
 * :class:`RecordTeacher` is a ``gymnasium.Wrapper`` that records every state the wrapped env hands to
-  the agent, labels them with a teacher's Q-vectors and feeds a :class:`~qbsp_rl.buffer.TransitionBuffer`
+  the agent, labels them with a teacher's Q-vectors and feeds a :class:`~qbsp_rl.model.buffer.TransitionBuffer`
   or a forest (through the shared :class:`~qbsp_rl.online.OnlineStep`, with the same metrics and tags as
   :func:`qbsp_rl.distill`), so a hand-written training loop distills without SB3 or TorchRL. It records its
   constructor arguments (``gymnasium.utils.RecordConstructorArgs``, by reference), so ``gym.make(env.spec)``
@@ -23,9 +23,9 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 
 from .. import _defaults
 from .._validation import ParameterValueError, check_int, check_probability
-from ..buffer import TransitionBuffer
+from ..model.buffer import TransitionBuffer
 from ..online import OnlineStep
-from ..teachers import as_teacher
+from ..online.teachers import as_teacher
 
 __all__ = ["QBSPPolicy", "RecordTeacher"]
 
@@ -152,7 +152,7 @@ class RecordTeacher(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ----------
     env : gymnasium.Env
     teacher : Teacher, SB3 model, ...
-        Anything :func:`~qbsp_rl.teachers.as_teacher` accepts.
+        Anything :func:`~qbsp_rl.online.teachers.as_teacher` accepts.
     sink : TransitionBuffer, QBSPForest, or callable ``(states, q_values) -> None``
         A buffer receives ``add(states, q)``; a forest (anything with ``partial_fit``) learns the batch through
         :class:`~qbsp_rl.online.OnlineStep` (prequential fidelity, ``partial_fit``, leaf counts, logging).
@@ -173,8 +173,8 @@ class RecordTeacher(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Examples
     --------
     >>> import gymnasium as gym
-    >>> from qbsp_rl.buffer import TransitionBuffer
-    >>> from qbsp_rl.teachers import CallableTeacher
+    >>> from qbsp_rl.model.buffer import TransitionBuffer
+    >>> from qbsp_rl.online.teachers import CallableTeacher
     >>> teacher = CallableTeacher(lambda s: np.stack([-s[:, 2], s[:, 2]], axis=1), n_actions=2)
     >>> buf = TransitionBuffer(capacity=1000)
     >>> env = RecordTeacher(gym.make("CartPole-v1"), teacher, buf, batch_size=4)

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # annotations only: SB3 is imported when a teacher is loaded
     from stable_baselines3 import DQN
 
-    from ..teachers import SB3Teacher
+    from ..online.teachers import SB3Teacher
 
 from ._checkpoint import (_INSTALL_HINT, FORMAT_VERSION, _read_weights, _sha256, _stem,  # noqa: F401
                           load_checkpoint, read_metadata, save_teacher)
@@ -186,7 +186,7 @@ def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None, *
         The observation statistics an SB3 ``.zip`` was trained with (SB3's ``VecNormalize.save`` file is a
         pickle: only open files you trust). A model reloaded with ``DQN.load`` has none, so without them the
         teacher would label raw observations: given, the result is an
-        :class:`~qbsp_rl.teachers.SB3Teacher` that normalises with them. Left out, a statistics file next to
+        :class:`~qbsp_rl.online.teachers.SB3Teacher` that normalises with them. Left out, a statistics file next to
         the ``.zip`` (``vecnormalize.pkl``, ``<stem>_vecnormalize.pkl`` or ``<stem>.vecnormalize.pkl``) is an
         error that names it; ``False`` says the model was trained on raw observations. A qbsp-rl checkpoint
         restores its own statistics (:func:`save_teacher` stores them), so this must not be given for one.
@@ -215,7 +215,7 @@ def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None, *
     model = _resolve_model(spec, env_id, vec_normalize)
     if vec_normalize is None or vec_normalize is False:
         return model
-    from ..teachers import SB3Teacher
+    from ..online.teachers import SB3Teacher
 
     return SB3Teacher(model, vec_normalize=vec_normalize)
 

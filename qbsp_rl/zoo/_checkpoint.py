@@ -164,7 +164,7 @@ def _versions() -> dict:
     import stable_baselines3
     import torch
 
-    from .. import __version__
+    from .._version import __version__
 
     return {
         "qbsp_rl": __version__,
@@ -248,7 +248,7 @@ def save_teacher(
         np.savez(buf, **state)
         fh.write(buf.getvalue())
 
-    from .._obs_norm import ObsNormalization, as_obs_normalization
+    from ..online._obs_norm import ObsNormalization, as_obs_normalization
 
     if isinstance(vec_normalize, str) and vec_normalize == "auto":
         vn = model.get_vec_normalize_env()
@@ -293,7 +293,7 @@ def load_checkpoint(path: str | os.PathLike, *, env=None) -> "DQN":
     ``model.learn`` would continue with them) on a new environment, and the saved parameters are loaded into
     both ``q_net`` and ``q_net_target``. If the checkpoint stores VecNormalize statistics, the environment is
     wrapped in a ``VecNormalize`` holding them (``training=False``, ``norm_reward=False``), so
-    ``model.get_vec_normalize_env()`` and :class:`~qbsp_rl.teachers.SB3Teacher` normalise exactly as before
+    ``model.get_vec_normalize_env()`` and :class:`~qbsp_rl.online.teachers.SB3Teacher` normalise exactly as before
     saving. There is no optimizer state and the replay buffer is empty. The
     policy is put in evaluation mode; use ``model.predict(obs, deterministic=True)`` to act greedily.
 
@@ -359,7 +359,7 @@ def _read_vec_normalize(meta: dict, stem: Path):
     data = meta.get("vec_normalize")
     if data is None:
         return None
-    from .._obs_norm import ObsNormalization
+    from ..online._obs_norm import ObsNormalization
 
     try:
         return ObsNormalization.from_dict(data)

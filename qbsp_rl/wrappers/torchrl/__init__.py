@@ -13,8 +13,8 @@ Three pieces, each following TorchRL's own contracts (TorchRL 0.15, tensordict 0
 * :func:`distill_collector` - the learner's loop over any collector (local, multi-process, Ray): feeds the
   recorder, re-sends the actor's trees after each fit, rebuilds a Ray collector whose worker died or stops
   cleanly, and saves the forest however the run ends (:class:`CollectorRun` says what happened).
-* :class:`~qbsp_rl.teachers.TorchRLTeacher` - the teacher adapter for tensordict modules that write
-  ``action_value``; it lives with the other teachers in :mod:`qbsp_rl.teachers` and is re-exported here.
+* :class:`~qbsp_rl.online.teachers.TorchRLTeacher` - the teacher adapter for tensordict modules that write
+  ``action_value``; it lives with the other teachers in :mod:`qbsp_rl.online.teachers` and is re-exported here.
 
 See ``docs/torchrl.md`` for where each piece runs with multi-process and distributed collectors, and
 ``docs/scale.md`` for Ray.
@@ -28,7 +28,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
         'qbsp_rl.wrappers.torchrl needs TorchRL and tensordict: pip install "qbsp-rl[torchrl]"'
     ) from exc
 
-from ...teachers import TorchRLTeacher
+from ...online.teachers import TorchRLTeacher
 from ._actor import QBSPActor
 from ._recorder import QBSPRecorder
 from ._run import CollectorRun, WorkerLostWarning, distill_collector

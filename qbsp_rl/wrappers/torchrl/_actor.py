@@ -5,7 +5,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from ..._validation import check_int, check_key
-from ...flat import FlatForest
+from ...model.flat import FlatForest
 from ._common import _discrete_action_spec, _rows
 
 __all__ = ["QBSPActor"]
@@ -39,7 +39,7 @@ class QBSPActor(TensorDictModuleBase):
     Parameters
     ----------
     forest : QBSPForest or FlatForest
-        A fitted forest (its current trees are copied) or a frozen :class:`~qbsp_rl.flat.FlatForest`.
+        A fitted forest (its current trees are copied) or a frozen :class:`~qbsp_rl.model.flat.FlatForest`.
     spec : OneHot, Categorical or Composite, optional
         The env's action spec (``env.action_spec``; batched or unbatched). ``None`` writes categorical
         indices (int64).
@@ -59,7 +59,7 @@ class QBSPActor(TensorDictModuleBase):
     >>> import numpy as np, torch
     >>> from tensordict import TensorDict
     >>> from torchrl.data import OneHot
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> z = np.zeros(3)
     >>> flat = FlatForest(n_features=4, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[0, 0, 0],
     ...                   f2=[1, 0, 0], w1=[1.0, 0, 0], w2=z, b=z, value=[[0.5, 0.5], [1, 0], [0, 1]],
@@ -166,7 +166,7 @@ class QBSPActor(TensorDictModuleBase):
         return self
 
     def flat(self) -> FlatForest:
-        """The trees this actor currently plays, as a :class:`~qbsp_rl.flat.FlatForest` (a view)."""
+        """The trees this actor currently plays, as a :class:`~qbsp_rl.model.flat.FlatForest` (a view)."""
         key = (int(self.flat_version), self.flat_left.data_ptr())
         if self._flat_cache[0] != key:
             n = int(self.flat_tree_offset[-1])

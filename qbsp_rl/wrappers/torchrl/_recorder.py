@@ -11,10 +11,10 @@ from torchrl.envs import Transform
 
 from ... import _defaults
 from ..._validation import ParameterValueError, check_callable, check_int, check_key
-from ...buffer import TransitionBuffer
+from ...model.buffer import TransitionBuffer
 from ...online import OnlineStep, default_forest, teacher_fault
-from ...preflight import check_recorder_rows, check_recorder_spec
-from ...teachers import TorchRLTeacher, as_teacher
+from ...online.preflight import check_recorder_rows, check_recorder_spec
+from ...online.teachers import TorchRLTeacher, as_teacher
 from ._common import _rows
 
 __all__ = ["QBSPRecorder"]
@@ -56,7 +56,7 @@ class QBSPRecorder(Transform):
         Rows per ``partial_fit``.
     teacher : TensorDictModuleBase, Teacher or SB3 model, optional
         Label observations with this teacher, ignoring any ``action_value`` in the data. A tensordict module
-        is wrapped in :class:`TorchRLTeacher`, anything else goes through :func:`qbsp_rl.teachers.as_teacher`.
+        is wrapped in :class:`TorchRLTeacher`, anything else goes through :func:`qbsp_rl.online.teachers.as_teacher`.
     n_actions : int, optional
         Width of the Q-vectors, when neither ``forest`` nor ``teacher`` gives it.
     observation_key, action_value_key : str or tuple of str

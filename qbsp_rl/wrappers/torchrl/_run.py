@@ -150,7 +150,7 @@ def distill_collector(make_collector, recorder, *, total_frames: int, actor=None
     >>> from torchrl.envs import GymEnv
     >>> from qbsp_rl import QBSPForest
     >>> from qbsp_rl.wrappers import QBSPRecorder
-    >>> from qbsp_rl.teachers import CallableTeacher
+    >>> from qbsp_rl.online.teachers import CallableTeacher
     >>> import numpy as np
     >>> push = CallableTeacher(lambda s: np.stack([-s[:, 2] - s[:, 3], s[:, 2] + s[:, 3]], 1), n_actions=2)
     >>> rec = QBSPRecorder(QBSPForest(2, max_leaves=4, n_particles=2, n_stages=2, seed=0), batch_size=100,

@@ -13,12 +13,10 @@ plus the fraction of states on which both pick the same greedy action (ties to t
 which is why agreement and :func:`evaluate` (reward over 100 games, its "APER") matter.
 
 These are pure functions of arrays: nothing here runs an environment. Reward over episodes
-(:func:`qbsp_rl.evaluate`) lives in :mod:`qbsp_rl.rollout` with the rest of the env-running code; the
-old path ``qbsp_rl.metrics.evaluate`` still works for one release, with a ``DeprecationWarning``.
+(:func:`qbsp_rl.evaluate`) lives in :mod:`qbsp_rl.online.rollout` with the rest of the env-running code; the
+old path ``qbsp_rl.online.metrics.evaluate`` still works for one release, with a ``DeprecationWarning``.
 """
 from __future__ import annotations
-
-import warnings
 
 import numpy as np
 
@@ -128,17 +126,3 @@ def leaf_counts(forest) -> dict:
     leaves = np.asarray(forest.n_leaves, dtype=np.float64).reshape(-1)
     return {"n_leaves": float(leaves.mean()), "n_leaves_max": float(leaves.max()),
             "n_leaves_total": float(forest.n_leaves_total)}
-
-
-_MOVED = {"evaluate": "evaluate", "as_actor": "as_actor", "make_env": "make_env", "raw_vec_view": "raw_vec_view"}
-
-
-def __getattr__(name):
-    # Env-running code moved to qbsp_rl.rollout; the old names keep working for one release.
-    if name in _MOVED:
-        warnings.warn(f"qbsp_rl.metrics.{name} moved to qbsp_rl.rollout.{name} (qbsp_rl.evaluate for evaluate); "
-                      "the old path will be removed in the next release.", DeprecationWarning, stacklevel=2)
-        from . import rollout
-
-        return getattr(rollout, _MOVED[name])
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -3,8 +3,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-__all__ = ["load"]
+if TYPE_CHECKING:
+    from .flat import FlatForest
+    from .forest import QBSPForest
+
+__all__ = ["load", "load_forest"]
 
 
 def load(path):
@@ -46,9 +51,33 @@ def load(path):
     with open(path, "rb") as fh:
         head = fh.read(64).lstrip()
     if head.startswith(b"{"):
-        from .export import from_json
+        from ._json import from_json
 
         return from_json(path)
     from .forest import QBSPForest
 
+    return QBSPForest.load(path)
+
+
+def load_forest(path) -> "QBSPForest | FlatForest":
+    """Open a forest file: a :meth:`QBSPForest.save` file, or a JSON file written by :func:`to_json`.
+
+    Returns
+    -------
+    QBSPForest or FlatForest
+        Whichever the file holds; both work with every function in this module.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"Expected a forest file. Got {str(path)!r}, which is not a file.")
+    with open(path, "rb") as fh:
+        head = fh.read(64).lstrip()
+    if head.startswith(b"{"):
+        from ._json import from_json
+
+        return from_json(path)
+    try:
+        from .forest import QBSPForest
+    except ImportError as exc:  # pragma: no cover - forest.py is part of the package
+        raise ValueError(f"{str(path)!r} is not a FlatForest JSON file and QBSPForest is unavailable: {exc}") from None
     return QBSPForest.load(path)

@@ -1,4 +1,4 @@
-"""What every reader of a forest shares (:mod:`qbsp_rl.export` and its partition plots): the FlatForest
+"""What every reader of a forest shares (:mod:`qbsp_rl.explain.export` and its partition plots): the FlatForest
 behind a forest, the environment information it carries, and the feature / action names to print."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 from .flat import FlatForest
 
 if TYPE_CHECKING:
-    from .env_info import EnvInfo
+    from ..env_info import EnvInfo
 
 
 def _as_flat(forest) -> FlatForest:
@@ -33,7 +33,7 @@ def env_info_of(forest) -> "EnvInfo":
     >>> env_info_of(object()).is_empty
     True
     """
-    from .env_info import EnvInfo
+    from ..env_info import EnvInfo
 
     info = getattr(forest, "env_info", None)
     return info if isinstance(info, EnvInfo) else EnvInfo()

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._validation import check_int, check_option
+from .._validation import check_int, check_option
 
 __all__ = [
     "gini_importance",
@@ -134,7 +134,7 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
     scaled (not raw) coefficients are used so that a feature's credit does not depend on its units.
     A cut on a derived feature (``QBSPForest(n_directions=...)``, a linear combination of raw features)
     credits the raw features: written over the raw state as ``W[k] · x < b[k]``
-    (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`), its coefficient on raw feature i in scaled units is
+    (:meth:`~qbsp_rl.model.flat.FlatForest.cut_weights`), its coefficient on raw feature i in scaled units is
     ``W[k, i] · scale[i]``, and its gain is shared in proportion to ``|W[k, i] · scale[i]|``, so the
     importances stay per raw feature and still sum to the total gain.
     Gains are summed over all nodes of the selected trees (negative gains, possible only through
@@ -155,7 +155,7 @@ def gini_importance(forest, *, trees: str = "all", normalize: bool = True) -> np
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> flat = FlatForest(n_features=3, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[2, 0, 0], w1=[3.0, 0, 0], w2=[1.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0], n_samples=[10, 5, 5],
@@ -205,7 +205,7 @@ def _teacher_q(teacher, X: np.ndarray, n_actions: int) -> np.ndarray:
                 f"Teacher Q-values must have shape ({X.shape[0]}, {n_actions}) (one row per state). Got {Q.shape} instead."
             )
         return Q
-    from .teachers import as_teacher
+    from ..online.teachers import as_teacher
 
     Q = np.asarray(as_teacher(teacher, n_actions=n_actions).q_values(X), dtype=np.float64)
     if Q.shape != (X.shape[0], n_actions):
@@ -250,7 +250,7 @@ def permutation_importance(forest, states, teacher, *, n_repeats: int = 5, seed=
     forest : QBSPForest or FlatForest
     states : array (n, d)
     teacher : array (n, m) of teacher Q-values, or a teacher
-        Anything :func:`qbsp_rl.teachers.as_teacher` accepts (SB3 DQN, torch module, callable...).
+        Anything :func:`qbsp_rl.online.teachers.as_teacher` accepts (SB3 DQN, torch module, callable...).
     n_repeats : int, default 5
     seed : int, optional
 
@@ -261,7 +261,7 @@ def permutation_importance(forest, states, teacher, *, n_repeats: int = 5, seed=
     Examples
     --------
     >>> import numpy as np
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0], n_samples=[10, 5, 5],
@@ -304,7 +304,7 @@ def _torch_q_function(teacher):
     """(fn, module-for-mode-switching, device): a differentiable map float tensor (n, d) -> Q (n, m)."""
     import torch
 
-    from .teachers import SB3Teacher, TorchTeacher, _is_sb3_q_model
+    from ..online.teachers import SB3Teacher, TorchTeacher, _is_sb3_q_model
 
     if _is_sb3_q_model(teacher) and not isinstance(teacher, SB3Teacher):
         teacher = SB3Teacher(teacher)

@@ -26,7 +26,7 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import numpy as np
 
 from ._obs_norm import ObsNormalization, as_obs_normalization  # noqa: F401  (ObsNormalization exported)
-from ._validation import check_callable, check_int, check_key
+from .._validation import check_callable, check_int, check_key
 
 __all__ = ["Teacher", "SB3Teacher", "TorchTeacher", "TorchRLTeacher", "CallableTeacher", "ObsNormalization",
            "as_teacher", "is_sb3_q_model"]

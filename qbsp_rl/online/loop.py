@@ -52,8 +52,8 @@ import warnings
 
 import numpy as np
 
-from . import _defaults
-from ._validation import (ParameterTypeError, ParameterValueError, check_bool, check_callable, check_int, check_option,
+from .. import _defaults
+from .._validation import (ParameterTypeError, ParameterValueError, check_bool, check_callable, check_int, check_option,
                           check_probability, param_message)
 from .metrics import fidelity, leaf_counts
 from .rollout import Runner, collect_states, epsilon_greedy, greedy
@@ -184,7 +184,7 @@ def forest_hparams(forest) -> dict:
 
 def default_forest(n_actions: int, seed: int, params: dict | None = None):
     """``QBSPForest(n_actions, seed=seed, **params)``: the library's own defaults plus the user's overrides only."""
-    from .forest import QBSPForest
+    from ..model.forest import QBSPForest
 
     return QBSPForest(n_actions, seed=seed, **(params or {}))
 
@@ -398,7 +398,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     Parameters
     ----------
     teacher : Teacher, SB3 DQN/QR-DQN, TorchRL Q-value module, torch module or callable
-        Wrapped with :func:`~qbsp_rl.teachers.as_teacher` (torch modules and callables need ``n_actions``).
+        Wrapped with :func:`~qbsp_rl.online.teachers.as_teacher` (torch modules and callables need ``n_actions``).
     env : str, gymnasium.Env or SB3 VecEnv
         Where the transitions come from. A VecEnv contributes ``num_envs`` transitions per step; behind an
         outermost ``VecNormalize`` its raw observations are used and its statistics are frozen for the run.
@@ -470,7 +470,7 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     Examples
     --------
     >>> import numpy as np
-    >>> from qbsp_rl.teachers import CallableTeacher
+    >>> from qbsp_rl.online.teachers import CallableTeacher
     >>> push = CallableTeacher(lambda s: np.stack([-s[:, 2] - s[:, 3], s[:, 2] + s[:, 3]], 1), n_actions=2)
     >>> forest = distill(push, "CartPole-v1", n_transitions=400, batch_size=200, eval_every=None,
     ...                  forest_params={"max_leaves": 4, "n_particles": 2, "n_stages": 2}, progress=False)

@@ -2,7 +2,7 @@
 
 Every kernel takes the same cut decision at a node: go right iff ``w1 * x[f1] + w2 * x[f2] >= b``,
 evaluated in float64 as two products and one sum (no fastmath, no fused multiply-add), so all of them
-reach the same leaf as the plain reading of :class:`qbsp_rl.flat.FlatForest` and as export/Z3. The
+reach the same leaf as the plain reading of :class:`qbsp_rl.model.flat.FlatForest` and as export/Z3. The
 Q-estimate is then ``bias`` plus the trees' leaf rows, added in tree order, so batch and single-state
 results agree bit for bit.
 

@@ -1,4 +1,4 @@
-"""A trained forest's stored trees as one :class:`~qbsp_rl.flat.FlatForest`: nodes relabelled breadth first,
+"""A trained forest's stored trees as one :class:`~qbsp_rl.model.flat.FlatForest`: nodes relabelled breadth first,
 cuts rewritten from scaled to raw units, leaf values mapped to actions."""
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """2-D geometry on a convex hull for the BSP process: perimeters, widths l(θ) and exact cut samplers.
 
 References are to ``docs/bsp-process.md``: the exact θ sampler §1.4, the exterior-cut sampler for online
-expansion §4.4. The hulls themselves are built in :mod:`qbsp_rl._kernels.hull` (§1.6/§5).
+expansion §4.4. The hulls themselves are built in :mod:`qbsp_rl.model._kernels.hull` (§1.6/§5).
 """
 import numpy as np
 from numba import njit

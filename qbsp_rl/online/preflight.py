@@ -20,14 +20,14 @@ the forest should carry (env id, names, the observation space's shape and bounds
 Examples
 --------
 >>> import gymnasium as gym
->>> from qbsp_rl.teachers import CallableTeacher
+>>> from qbsp_rl.online.teachers import CallableTeacher
 >>> teacher = CallableTeacher(lambda s: s[:, :2], n_actions=2, observation_space=gym.make("CartPole-v1").observation_space)
 >>> preflight(teacher, "CartPole-v1").feature_names[:2]
 ('Cart Position', 'Cart Velocity')
 >>> preflight(CallableTeacher(lambda s: s[:, :3], n_actions=3), "CartPole-v1")
 Traceback (most recent call last):
 ...
-qbsp_rl.preflight.PreflightError: distill: the teacher has 3 actions but the environment CartPole-v1 has 2 (Discrete(2)). Distill on the environment the teacher was trained on.
+qbsp_rl.online.preflight.PreflightError: distill: the teacher has 3 actions but the environment CartPole-v1 has 2 (Discrete(2)). Distill on the environment the teacher was trained on.
 """
 from __future__ import annotations
 
@@ -35,8 +35,8 @@ import sys
 
 import numpy as np
 
-from ._validation import ParameterTypeError, ParameterValueError
-from .env_info import EnvInfo
+from .._validation import ParameterTypeError, ParameterValueError
+from ..env_info import EnvInfo
 
 __all__ = ["MAX_FEATURES", "PreflightError", "PreflightTypeError", "preflight", "check_q_value_teacher",
            "check_env_kind", "check_spaces", "check_width", "env_spaces", "env_id_of", "env_info_for",
@@ -83,7 +83,7 @@ def check_q_value_teacher(obj, owner: str = "distill") -> None:
         f"{owner} needs a Q-value teacher (DQN, QR-DQN). Got {name}, {kind}: it gives actions (or action "
         "probabilities and a state value), not one Q-value per action, so there is nothing to regress. Train a "
         "stable_baselines3.DQN or an sb3_contrib.QRDQN on the same environment, or wrap your own Q-function in "
-        "qbsp_rl.teachers.CallableTeacher(fn, n_actions=...)."
+        "qbsp_rl.online.teachers.CallableTeacher(fn, n_actions=...)."
     )
 
 
@@ -195,7 +195,7 @@ def check_width(observation_space, owner: str = "distill", *, max_features: int 
     >>> check_width(spaces.Box(0, 255, (84, 84, 4), np.uint8))
     Traceback (most recent call last):
     ...
-    qbsp_rl.preflight.PreflightError: distill: the observations are image-like (shape (84, 84, 4), 28224 features, 398,282,976 feature pairs). A Q-BSP forest cuts on pairs of raw features, and every new leaf enumerates all pairs: that does not fit in memory. Distil from a small state instead: a feature extractor (a gymnasium.ObservationWrapper emitting the few quantities the rules should read, with the DQN trained on it), or a chosen subset of features (the same wrapper selecting them). See docs/own-dqn.md, "Wide observations".
+    qbsp_rl.online.preflight.PreflightError: distill: the observations are image-like (shape (84, 84, 4), 28224 features, 398,282,976 feature pairs). A Q-BSP forest cuts on pairs of raw features, and every new leaf enumerates all pairs: that does not fit in memory. Distil from a small state instead: a feature extractor (a gymnasium.ObservationWrapper emitting the few quantities the rules should read, with the DQN trained on it), or a chosen subset of features (the same wrapper selecting them). See docs/own-dqn.md, "Wide observations".
     """
     limit = MAX_FEATURES if max_features is None else int(max_features)
     shape = tuple(getattr(observation_space, "shape", None) or ())
@@ -215,8 +215,8 @@ def check_width(observation_space, owner: str = "distill", *, max_features: int 
     if d > limit:
         raise PreflightError(
             f"{owner}: the observations have {d} features ({pairs:,} feature pairs); at most {limit} are accepted "
-            f"(qbsp_rl.preflight.MAX_FEATURES). The cost of a batch grows with the number of pairs (about 0.13 s "
-            f"per pair per 1,000 states at a window of 3,000). {way_out} Raise qbsp_rl.preflight.MAX_FEATURES "
+            f"(qbsp_rl.online.preflight.MAX_FEATURES). The cost of a batch grows with the number of pairs (about 0.13 s "
+            f"per pair per 1,000 states at a window of 3,000). {way_out} Raise qbsp_rl.online.preflight.MAX_FEATURES "
             "only if you accept that cost.")
 
 
@@ -275,7 +275,7 @@ def check_teacher_width(teacher, owner: str = "distill") -> None:
 # ----------------------------------------------------------------------------------------- env info
 def env_info_for(env_id, observation_space, action_space=None) -> EnvInfo:
     """The :class:`~qbsp_rl.EnvInfo` for an env: its id, the known names of the zoo envs, the Box bounds."""
-    from .export import KNOWN_ACTION_NAMES, KNOWN_FEATURE_NAMES
+    from ..env_info import KNOWN_ACTION_NAMES, KNOWN_FEATURE_NAMES
 
     d = _n_features(observation_space) if observation_space is not None else None
     fnames = KNOWN_FEATURE_NAMES.get(env_id) if env_id else None
@@ -360,7 +360,7 @@ def check_recorder_rows(recorder, td, obs, owner: str = "QBSPRecorder") -> None:
 
 # ---------------------------------------------------------------------------------------------- all
 def preflight(teacher, env, owner: str = "distill", *, eval_env=None) -> EnvInfo:
-    """Run every check for ``teacher`` (a :class:`~qbsp_rl.teachers.Teacher`) on ``env`` (and ``eval_env``)
+    """Run every check for ``teacher`` (a :class:`~qbsp_rl.online.teachers.Teacher`) on ``env`` (and ``eval_env``)
     and return the env's :class:`~qbsp_rl.EnvInfo`.
 
     ``env`` is a gymnasium id, a gymnasium env or an SB3 VecEnv. Raises :class:`PreflightTypeError` or

@@ -263,7 +263,7 @@ def convex_hull(px, py, n, out_x, out_y, work):
 @njit(cache=True, nogil=True)
 def convex_hull_axes(px, py, n, ix_hi, ix_lo, iy_hi, iy_lo, out_x, out_y, work):
     """:func:`convex_hull` given an index of the largest and smallest x and y (found once for all the pairs
-    of a gathered node: :func:`qbsp_rl._kernels.grow.gather_node`); only their values are read, ties are
+    of a gathered node: :func:`qbsp_rl.model._kernels.grow.gather_node`); only their values are read, ties are
     resolved inside, so the hull is the same."""
     return _hull(px, py, n, ix_hi, iy_hi, ix_lo, iy_lo, True, out_x, out_y, work)
 

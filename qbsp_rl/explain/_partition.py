@@ -1,4 +1,4 @@
-"""2-D partition plots of a forest (:func:`plot_partition`, re-exported by :mod:`qbsp_rl.export`): the leaf
+"""2-D partition plots of a forest (:func:`plot_partition`, re-exported by :mod:`qbsp_rl.explain.export`): the leaf
 cells of every tree in a slice, clipped exactly from the cut lines, over the greedy action. matplotlib is
 imported only when a plot is drawn."""
 from __future__ import annotations
@@ -7,9 +7,9 @@ import math
 
 import numpy as np
 
-from ._io import atomic_write
-from ._reading import _as_flat, named
-from .flat import FlatForest
+from .._io import atomic_write
+from ..model._reading import _as_flat, named
+from ..model.flat import FlatForest
 
 
 def _clip(poly: list, a: float, b: float, c: float) -> list:
@@ -124,7 +124,7 @@ def plot_partition(
     grid of cell centres); the outlines are every tree's leaf cells in the slice, clipped exactly
     from the cut lines (so overlapping trees show the overlay of their partitions). A cut on a derived
     feature (a linear combination of raw features) is the line its dense raw form
-    (:meth:`~qbsp_rl.flat.FlatForest.cut_weights`) draws in the slice.
+    (:meth:`~qbsp_rl.model.flat.FlatForest.cut_weights`) draws in the slice.
 
     Parameters
     ----------
@@ -154,7 +154,7 @@ def plot_partition(
 
     Examples
     --------
-    >>> from qbsp_rl.flat import FlatForest
+    >>> from qbsp_rl.model.flat import FlatForest
     >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
     ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0],
     ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],

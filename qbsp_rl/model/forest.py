@@ -18,9 +18,9 @@ from numpy.typing import ArrayLike
 from . import _directions, _fitting, _flatten, _persist, _ranking, _smc
 from ._kernels.predict import with_derived as _with_derived
 from ._persist import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (re-exported)
-from ._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
+from .._validation import check_float, check_int, check_option, param_message, ParameterTypeError, ParameterValueError
 from .buffer import TransitionBuffer
-from .env_info import EnvInfo
+from ..env_info import EnvInfo
 from .flat import FlatForest
 
 __all__ = ["QBSPForest", "NotFittedError"]
@@ -122,7 +122,7 @@ class QBSPForest:
         state whose actions a tree puts in reverse order (R_max: 2, 8, 20 for 2, 3, 4 actions) costs
         e^{-30 η} (docs/algorithm.md §3.6; measured in §7.1, session 14).
     ranking_loss : {"rank", "top1", "regret"}, default "rank"
-        What the ranking term counts per state (:func:`qbsp_rl._ranking.ranking_table`): ``"rank"`` the squared differences
+        What the ranking term counts per state (:func:`qbsp_rl.model._ranking.ranking_table`): ``"rank"`` the squared differences
         between the teacher's and the forest's action ranks (paper §3.3's rank loss), ``"top1"`` whether the
         forest's argmax is a teacher argmax, ``"regret"`` the teacher's Q-value lost by the forest's argmax
         (normalised over the window). All three coincide for two actions up to ties and the regret weights.
@@ -137,14 +137,14 @@ class QBSPForest:
         Derived features: k linear combinations of the state, fixed at the first batch, that the pairwise
         cuts may read beside the raw features (a cut on a derived feature is an oblique cut over all the
         features it combines). The directions are the leading singular vectors of a least-squares fit of
-        the first batch's advantages on the scaled state (:mod:`qbsp_rl._directions`): where a linear model
+        the first batch's advantages on the scaled state (:mod:`qbsp_rl.model._directions`): where a linear model
         of the teacher's action preferences changes. ``"auto"`` is min(m - 1, d - 2) from d = 6 features on
         and 0 below (:attr:`n_directions_`): 3 on LunarLander-v3, 2 on Acrobot-v1, none on CartPole-v1 and
         MountainCar-v0. ``0`` is the paper's raw-feature cuts. Measured (``distill`` defaults, 100
         episodes, seeds 0-9, docs/algorithm.md §7.1): LunarLander-v3 223.9 with three, >= 200 on 10 of 10
         (200.5 and 6 of 10 without); CartPole-v1 with one, teacher mode 387 against 444 without, hence
         none below six features. The flat view, export, importance and verification express such cuts
-        over the raw state (:meth:`FlatForest.cut_weights <qbsp_rl.flat.FlatForest.cut_weights>`). The
+        over the raw state (:meth:`FlatForest.cut_weights <qbsp_rl.model.flat.FlatForest.cut_weights>`). The
         directions never change after the first batch: distilling a DQN that is still learning (the SB3
         callback on a fresh model) fits them to its early Q-values, so there pass ``n_directions=0`` or
         attach the callback once the teacher plays well.
@@ -408,7 +408,7 @@ class QBSPForest:
 
     def _init_features(self, X, Q):
         """The first batch fixes the features the trees cut: the raw ones' scaling, the derived features'
-        directions (:mod:`qbsp_rl._directions`) and their scaling (the same quantile rule, no bounds)."""
+        directions (:mod:`qbsp_rl.model._directions`) and their scaling (the same quantile rule, no bounds)."""
         lo, scale = self._init_scaling(X)
         D = _directions.fit_directions(X, Q, lo, scale, self._resolve_directions(X.shape[1]))
         if D.shape[0]:
@@ -512,7 +512,7 @@ class QBSPForest:
         return np.ascontiguousarray((_with_derived(X, self._directions) - self._lo) / self._scale)
 
     def _fit_batch(self, X, Q, slots, window, first, max_leaves_cap):
-        """One batch on ``slots`` / ``window`` (copies): :func:`qbsp_rl._fitting.fit_batch`."""
+        """One batch on ``slots`` / ``window`` (copies): :func:`qbsp_rl.model._fitting.fit_batch`."""
         return _fitting.fit_batch(self, X, Q, slots, window, first, max_leaves_cap)
 
     # ------------------------------------------------------------------ the frozen view

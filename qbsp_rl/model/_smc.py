@@ -2,7 +2,7 @@
 
 The loop over stages and particles stays in Python (R + 1 kernel calls per stage) so that threads can
 grow particles beside the reference's truncation, and the calibration's prior trees side by side
-(``n_jobs``); the inner work is in :mod:`qbsp_rl._kernels`. Every particle and every calibration tree draws
+(``n_jobs``); the inner work is in :mod:`qbsp_rl.model._kernels`. Every particle and every calibration tree draws
 from its own random stream, keyed by (batch, tree, sweep, stage, particle), and every leaf's candidates from
 a stream of the particle's key and its node id, so leaves born together are prepared side by side
 (:meth:`Particle.grow`) and the result does not depend on ``n_jobs``.
@@ -104,7 +104,7 @@ class TreeData:
 
 
 class Particle:
-    """One SMC particle: a :class:`~qbsp_rl._kernels.layout.Particle` bundle whose node capacity doubles
+    """One SMC particle: a :class:`~qbsp_rl.model._kernels.layout.Particle` bundle whose node capacity doubles
     on demand."""
 
     __slots__ = ("a",)
@@ -216,7 +216,7 @@ class Particle:
 
 class StoredTree:
     """A tree kept between batches: cuts, split times, per-node hulls (fixed slots of
-    ``HULL_MAX`` vertices, :mod:`qbsp_rl._kernels.extend`) and node statistics."""
+    ``HULL_MAX`` vertices, :mod:`qbsp_rl.model._kernels.extend`) and node statistics."""
 
     def __init__(self, cap: int, P: int, mo: int, _empty: bool = False):
         if _empty:
@@ -363,7 +363,7 @@ class StoredTree:
 
 
 def window_hulls(X: np.ndarray, pairs: np.ndarray) -> tuple:
-    """(pool_x, pool_y, off): the hull of all the rows of X for every pair (:func:`qbsp_rl._kernels.grow.window_hulls`),
+    """(pool_x, pool_y, off): the hull of all the rows of X for every pair (:func:`qbsp_rl.model._kernels.grow.window_hulls`),
     computed once per batch for the roots of all its trees."""
     N, d = X.shape
     return _gk.window_hulls(X, pairs, np.empty((d, N)), np.zeros(d, np.int64), np.zeros(d, np.int64),

@@ -6,7 +6,7 @@ import copy
 
 import numpy as np
 
-from . import _defaults
+from .. import _defaults
 from .metrics import fidelity
 from .rollout import evaluate
 

@@ -16,9 +16,9 @@ import zipfile
 import numpy as np
 
 from . import _smc
-from ._io import atomic_write
+from .._io import atomic_write
 from .buffer import TransitionBuffer
-from .env_info import EnvInfo
+from ..env_info import EnvInfo
 
 FORMAT_NAME = "qbsp-rl-forest"
 FORMAT_VERSION = 4  # 4: derived features; 3: env_info; 2: proposal / n_candidates, fixed-size hull slots

@@ -2,7 +2,7 @@
 
 A :class:`FlatForest` is plain arrays with cuts in raw (unscaled) units. It is enough to deploy a
 policy (``act`` / ``predict``) without the training state (hulls, window, priors), and it is the one
-description that :mod:`qbsp_rl.export` and :mod:`qbsp_rl.verify` read, so none of them re-derive cuts.
+description that :mod:`qbsp_rl.explain.export` and :mod:`qbsp_rl.verify` read, so none of them re-derive cuts.
 """
 from __future__ import annotations
 
@@ -150,7 +150,7 @@ class FlatForest:
         self._pack()
 
     def _pack(self):
-        """Build the kernels' layouts (see :mod:`qbsp_rl._kernels.predict`): the packed, self-looping
+        """Build the kernels' layouts (see :mod:`qbsp_rl.model._kernels.predict`): the packed, self-looping
         traversal form, the bit-vector form and the one-state buffer. Private: the public fields and the
         saved format are unchanged."""
         n = self.left.shape[0]
@@ -207,7 +207,7 @@ class FlatForest:
         object.__setattr__(self, "bias", buf[bias_off:bias_off + m])
 
     def _pack_bitvector(self, rows_vary):
-        """The bit-vector layout (see :mod:`qbsp_rl._kernels.predict`), or None if a tree has > 64 leaves."""
+        """The bit-vector layout (see :mod:`qbsp_rl.model._kernels.predict`), or None if a tree has > 64 leaves."""
         T = self.n_trees
         if np.max(self.n_leaves_per_tree()) > 64:
             object.__setattr__(self, "_qs", None)
@@ -368,7 +368,7 @@ class FlatForest:
     def _q(self, X, n_jobs, for_act):
         """Q-estimates of contiguous float64 states X (the kernels check that they are finite); with
         ``for_act`` the greedy actions instead, from the trees that can change the argmax summed as
-        :func:`~qbsp_rl._kernels.predict.act_one` sums them."""
+        :func:`~qbsp_rl.model._kernels.predict.act_one` sums them."""
         n, m = X.shape[0], self.n_actions
         X = self._cut_x(X)
         qs = self._qs

@@ -1,11 +1,11 @@
 """The observation statistics of an SB3 ``VecNormalize`` as plain arrays (:class:`ObsNormalization`, exported
-by :mod:`qbsp_rl.teachers`): what :class:`~qbsp_rl.teachers.SB3Teacher` applies to raw states and what teacher
+by :mod:`qbsp_rl.online.teachers`): what :class:`~qbsp_rl.online.teachers.SB3Teacher` applies to raw states and what teacher
 checkpoints store, loadable from SB3's pickle, a JSON file or the live wrapper."""
 from __future__ import annotations
 
 import numpy as np
 
-from ._validation import param_message
+from .._validation import param_message
 
 
 class ObsNormalization:
@@ -118,7 +118,7 @@ class ObsNormalization:
         """Write the statistics as JSON (no pickle)."""
         import json
 
-        from ._io import atomic_write
+        from .._io import atomic_write
 
         text = json.dumps(self.to_dict(), indent=1) + "\n"
         atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))

@@ -7,7 +7,7 @@ from its online expansion (docs/bsp-process.md §4.3).
 Examples
 --------
 >>> import numpy as np
->>> from qbsp_rl import process
+>>> from qbsp_rl.model import process
 >>> square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 >>> theta, u = process.sample_cut(square, 0)
 >>> 0.0 < theta <= np.pi

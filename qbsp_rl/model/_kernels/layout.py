@@ -8,17 +8,17 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     X (N, d) scaled states; Y (N, mo) targets shifted by the tree's prior mean; pairs (P, 2);
     tau2, sigma2 (mo,) prior and noise variances; base (N, m) the other trees' contribution to Q̂ plus
     this tree's prior mean mapped to actions; amapw (mo, m) the weighted map from this tree's outputs to
-    actions; trank (N, m) what the ranking loss reads (:func:`qbsp_rl._ranking.ranking_table`): the
+    actions; trank (N, m) what the ranking loss reads (:func:`qbsp_rl.model._ranking.ranking_table`): the
     teacher's action ranks (rk_mode 0) or each action's cost as the forest's argmax (rk_mode 1); lgn, qcoef
     (N + 1, mo) the per-count constants of the leaf marginal likelihood
-    (:func:`qbsp_rl._kernels.grow.count_tables`);
+    (:func:`qbsp_rl.model._kernels.grow.count_tables`);
     the ranking tilt of the posterior proposal (docs/algorithm.md §3.6): rk_kappa (float, 0 = off), the
     weight κ of the ranking loss in the interval scores; each point's ranking term as a step function of
     this tree's (single) output v: rk_t0 (N,) its value below every breakpoint, rk_pos (N, B) the global
     positions of its B breakpoints (m - 1 under rk_mode 0, 1 under rk_mode 1) in rk_val (N B,) (all
     breakpoints, sorted), rk_dlt (N, B) the increments at them;
     wh_x, wh_y, wh_off: the hull of the whole window for every pair (pair p's vertices at
-    wh_off[p]:wh_off[p + 1], :func:`qbsp_rl._kernels.grow.window_hulls`), computed once per batch for all the
+    wh_off[p]:wh_off[p + 1], :func:`qbsp_rl.model._kernels.grow.window_hulls`), computed once per batch for all the
     trees, whose roots hold every point of the window (wh_off empty: each root computes its own).
 ``Config``  — scalars: min_leaf (leaves with fewer points are never cut), min_child (the posterior
     proposal gives zero likelihood to cuts leaving a child with fewer points), max_leaves, use_rank,
@@ -36,17 +36,17 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     ist = [n_nodes, n_leaves].
 ``Scratch`` — per-thread work space (never shared between threads running at once). The ranking tilt
     works on the breakpoints of one point set at a time, compressed to their own order
-    (:func:`qbsp_rl._kernels.rank.local_breakpoints`): lk_val their sorted values, lk_pos the local
+    (:func:`qbsp_rl.model._kernels.rank.local_breakpoints`): lk_val their sorted values, lk_pos the local
     position of every (point slot, breakpoint), fen_a prefix sums over them; g_val, g_start, g_of, g_sum their
-    groups of equal value (:func:`qbsp_rl._kernels.rank.value_groups`) and the left child's sum per group.
-    xt (d, N): one node's points gathered feature by feature (:func:`qbsp_rl._kernels.grow.gather_node`), so
+    groups of equal value (:func:`qbsp_rl.model._kernels.rank.value_groups`) and the left child's sum per group.
+    xt (d, N): one node's points gathered feature by feature (:func:`qbsp_rl.model._kernels.grow.gather_node`), so
     the hulls of all pairs read contiguous rows instead of gathering through perm pair after pair; ext_hi,
     ext_lo (d,) the local index of each feature's first largest and smallest value there (the hulls' axis
     extremes, found once for all pairs); hlen (N + 1,) the edge lengths of the hull in hx / hy.
     sx (d, S), sy (S, mo), sdlt (S, B): the rows of a leaf's scoring subsample (S = SUBSAMPLE),
-    gathered once for its M candidates (:func:`qbsp_rl._kernels.posterior.gather_subsample`); bsum, bacc
+    gathered once for its M candidates (:func:`qbsp_rl.model._kernels.posterior.gather_subsample`); bsum, bacc
     (B bins) and q_* (the 2 (B - 1) rank queries of one candidate and their order): the work space of
-    :func:`qbsp_rl._kernels.posterior.direction_score`; pos_pt, pos_dlt (S B): the subsample's breakpoints in
+    :func:`qbsp_rl.model._kernels.posterior.direction_score`; pos_pt, pos_dlt (S B): the subsample's breakpoints in
     sorted order, whose slot and what increment each is.
 """
 from collections import namedtuple

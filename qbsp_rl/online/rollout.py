@@ -1,7 +1,7 @@
 """Everything that runs an environment: env construction, evaluation, and the collection runner.
 
 This is the one module of qbsp-rl that steps environments. The pure fidelity metrics live in
-:mod:`qbsp_rl.metrics`; the online loop (:mod:`qbsp_rl.online`) asks :class:`Runner` for batches of visited
+:mod:`qbsp_rl.online.metrics`; the online loop (:mod:`qbsp_rl.online`) asks :class:`Runner` for batches of visited
 states and learns them.
 
 * :func:`evaluate` plays whole episodes with fixed seeds (episode ``k`` is reset with ``seed + k``), so two
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import check_int, check_probability
+from .._validation import check_int, check_probability
 from .teachers import SB3Teacher, Teacher, as_teacher, is_sb3_q_model
 
 __all__ = ["evaluate", "collect_states", "make_env", "raw_vec_view", "is_vec_env", "as_actor", "Runner"]
@@ -79,7 +79,7 @@ def as_actor(policy):
 
     ``obs`` is a batch of *raw* observations with shape ``(k, *obs_shape)``; the result has shape ``(k,)``.
     Forests (``QBSPForest`` and ``FlatForest`` alike) and teachers receive the batch flattened to ``(k, d)``.
-    SB3 Q-learning models are wrapped in :class:`~qbsp_rl.teachers.SB3Teacher` (which applies their
+    SB3 Q-learning models are wrapped in :class:`~qbsp_rl.online.teachers.SB3Teacher` (which applies their
     ``VecNormalize`` statistics, if any, to the raw observations); other SB3 models are asked
     ``predict(obs, deterministic=True)``.
 
@@ -158,7 +158,7 @@ def evaluate(policy, env, n_episodes: int = 100, seed: int = 0, *, max_steps: in
     Examples
     --------
     >>> import numpy as np
-    >>> from qbsp_rl.teachers import CallableTeacher
+    >>> from qbsp_rl.online.teachers import CallableTeacher
     >>> push_with_pole = CallableTeacher(lambda s: np.stack([-s[:, 2] - s[:, 3], s[:, 2] + s[:, 3]], 1), 2)
     >>> mean, std = evaluate(push_with_pole, "CartPole-v1", n_episodes=5, seed=0)
     >>> mean > 100
@@ -408,7 +408,7 @@ def collect_states(teacher, env, n_states: int, *, seed=0, epsilon: float = 0.0,
 
     Examples
     --------
-    >>> from qbsp_rl.teachers import CallableTeacher
+    >>> from qbsp_rl.online.teachers import CallableTeacher
     >>> t = CallableTeacher(lambda s: np.stack([-s[:, 2] - s[:, 3], s[:, 2] + s[:, 3]], 1), 2)
     >>> X, Q = collect_states(t, "CartPole-v1", 50, seed=0)
     >>> X.shape, Q.shape
