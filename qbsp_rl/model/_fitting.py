@@ -98,6 +98,7 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
 
     def grow_times(streams, in_pool):
         return _smc.prior_split_times(DX, pairs, min_leaf=forest.min_leaf_samples, cap=ccap, streams=streams,
+                                      thinned=forest._resolve_thinned(DX.shape[1]),
                                       pool=pool if in_pool else None)
 
     try:
@@ -141,7 +142,8 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
     todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
     extending = [(pool.submit(extend, t), t) for t in todo] if pool is not None else []
     # the window's hulls for every tree's root (the same points in the same order), here while the pool extends
-    hulls = _smc.window_hulls(DX, pairs) if forest.proposal == "posterior" else None
+    thinned = forest._resolve_thinned(DX.shape[1])
+    hulls = _smc.window_hulls(DX, pairs) if forest.proposal == "posterior" and not thinned else None
     if pool is not None:
         n_inserted = int(sum(_smc.result_or_run(f, lambda t=t: extend(t)) for f, t in extending))
     else:
@@ -176,7 +178,7 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
             n_candidates=n_cand, min_child=int(forest.min_child_samples),
             rank_tilt=(_RANK_TILT * float(forest.ranking_temperature) / _ranking.worst_term(forest.ranking_loss, m)
                        if use_rank else 0.0),
-            rank_mode=rank_mode, hulls=hulls)
+            rank_mode=rank_mode, hulls=hulls, thinned=thinned)
         winner = _smc.ordered_smc(
             data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,
             n_stages=forest.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,

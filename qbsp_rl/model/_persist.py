@@ -21,7 +21,7 @@ from .buffer import TransitionBuffer
 from ..env_info import EnvInfo
 
 FORMAT_NAME = "qbsp-rl-forest"
-FORMAT_VERSION = 4  # 4: derived features; 3: env_info; 2: proposal / n_candidates, fixed-size hull slots
+FORMAT_VERSION = 5  # 5: split_rate; 4: derived features; 3: env_info; 2: proposal / n_candidates, fixed-size hull slots
 
 
 def write_forest(forest, path) -> None:
@@ -92,6 +92,9 @@ def read_forest(cls, slot_cls, path):
         if version < 4:
             # formats 1-3 predate derived features: the trees cut the raw features only
             params.setdefault("n_directions", 0)
+        if version < 5:
+            # formats 1-4 predate thinned rates: every leaf's rate was exact
+            params.setdefault("split_rate", "exact")
         fb = params.get("feature_bounds")
         if fb is not None:
             params["feature_bounds"] = (np.asarray(fb[0]), np.asarray(fb[1]))

@@ -43,7 +43,7 @@ class TreeData:
 
     def __init__(self, X, Y, pairs, m0, tau2, sigma2, min_leaf, max_leaves, use_rank, base, amapw, trank,
                  n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE, rank_tilt=0.0, rank_mode=0,
-                 hulls=None):
+                 hulls=None, thinned=False):
         N = X.shape[0]
         base = np.ascontiguousarray(base, np.float64)
         amapw = np.ascontiguousarray(amapw, np.float64)
@@ -63,8 +63,10 @@ class TreeData:
                                np.ascontiguousarray(pairs, np.int64), tau2, sigma2,
                                base, amapw, trank, lgn, qcoef, int(rank_mode), kappa, t0, pos, val, dlt,
                                *(hulls if hulls is not None else (np.zeros(0), np.zeros(0), np.zeros(0, np.int64))))
+        if thinned and X.shape[1] < 2:
+            raise ValueError(f"thinned rates need at least 2 features. Got {X.shape[1]} instead.")
         self.cfg = _lay.Config(int(min_leaf), int(min_child), int(max_leaves), bool(use_rank), int(n_candidates),
-                               int(subsample))
+                               int(subsample), bool(thinned))
         self._const = None
         self._scratch = threading.local()
 
@@ -98,7 +100,7 @@ class TreeData:
         if sc is None or sc.absr.shape[0] < cap:
             sc = _lay.make_scratch(self.N, self.pairs.shape[0], self.mo, self.base.shape[1],
                                    self.cfg.n_candidates, max(cap, 16), self.win.rk_val.shape[0],
-                                   self.win.X.shape[1], self.win.rk_pos.shape[1])
+                                   self.win.X.shape[1], self.win.rk_pos.shape[1], self.cfg.thinned)
             self._scratch.sc = sc
         return sc
 
@@ -117,7 +119,8 @@ class Particle:
 
     @classmethod
     def empty(cls, data: TreeData, cap: int) -> "Particle":
-        return cls(_lay.empty_particle(cap, data.N, data.pairs.shape[0], data.mo))
+        # thinned rates keep no perimeter per pair: one column, so a particle's size does not follow P
+        return cls(_lay.empty_particle(cap, data.N, 1 if data.cfg.thinned else data.pairs.shape[0], data.mo))
 
     def copy(self) -> "Particle":
         return Particle(_lay.Particle(*(f.copy() for f in self.a)))
@@ -504,13 +507,15 @@ def calibration_cap(target_leaves: float | None, cap: int) -> int:
     return int(max(2, 2 * target_leaves + 2)) if target_leaves is not None else int(cap)
 
 
-def prior_split_times(X: np.ndarray, pairs: np.ndarray, *, min_leaf: int, cap: int, streams, pool=None) -> np.ndarray:
+def prior_split_times(X: np.ndarray, pairs: np.ndarray, *, min_leaf: int, cap: int, streams, pool=None,
+                      thinned: bool = False) -> np.ndarray:
     """(len(streams), cap - 1) split times of prior trees grown on X, one per random stream, each stopped at
     ``cap`` leaves (global-clock trees are nested in time, so one growth gives the whole leaves(B) curve).
-    Every tree has its own stream, so with a ``pool`` they grow side by side and the times are the same."""
+    Every tree has its own stream, so with a ``pool`` they grow side by side and the times are the same.
+    ``thinned``: the prior grown by thinning against the leaves' feature boxes (the same law, no hull)."""
     N = X.shape[0]
     data = TreeData(X, np.zeros((N, 1)), pairs, np.zeros(1), np.ones(1), np.ones(1), min_leaf, cap, False,
-                    np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), n_candidates=0)
+                    np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), n_candidates=0, thinned=thinned)
 
     def grow(ss):
         p = Particle.empty(data, 2 * cap + 1)

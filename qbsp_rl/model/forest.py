@@ -34,6 +34,13 @@ _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algo
 # n_candidates="auto": about this many candidate directions per leaf, shared out over the pairs with at least
 # 4 and at most 16 angles per pair (docs/algorithm.md §7.1, session 11)
 _AUTO_CANDIDATE_BUDGET = 96
+_SPLIT_RATES = ("auto", "exact", "thinned")
+# split_rate="auto": thinned rates above this many feature pairs (docs/algorithm.md §8.4), with this many
+# candidates per leaf in all when n_candidates="auto"
+_AUTO_THINNED_PAIRS = 28
+_AUTO_THINNED_CANDIDATES = 96
+# max_leaves="auto" never passes this: a policy a person can read, at any number of features (§8.4)
+_AUTO_LEAVES_MAX = 64
 _AUTO_CANDIDATES_PER_PAIR = (4, 16)
 
 
@@ -81,8 +88,9 @@ class QBSPForest:
     max_leaves : int, "auto" or None, default "auto"
         Leaf control: the budget is re-calibrated on every window so that the *prior* mean leaf count
         is ``max_leaves``, and no tree grows past ``max_leaves`` leaves. ``"auto"`` is
-        ``max(32, 8 * n_features)``, fixed at the first batch (:attr:`max_leaves_`): 32 for CartPole-v1 and
-        MountainCar-v0, 64 for LunarLander-v3 (docs/algorithm.md §7). ``None`` needs ``budget``.
+        ``min(64, max(32, 8 * n_features))``, fixed at the first batch (:attr:`max_leaves_`): 32 for CartPole-v1 and
+        MountainCar-v0, 64 for LunarLander-v3 and for every wider state (docs/algorithm.md §7, §8.4). ``None``
+        needs ``budget``.
     budget : float or None, default None
         A fixed budget B (the paper's behaviour). When given, leaf control does not calibrate; a given
         ``max_leaves`` still caps the leaves.
@@ -104,6 +112,14 @@ class QBSPForest:
         best-iterate selection finds the good iterates; the last one plays no better) and agreement 0.843
         instead of 0.853, at 1.2x the CartPole stream's time (docs/algorithm.md §7.1, session 11; with the
         session-14 ranking tilt, agreement 0.880 and teacher mode >= 400 on 17 to 20 seeds in 20: session 15).
+    split_rate : {"auto", "exact", "thinned"}, default "auto"
+        How a leaf's cut rate r = Σ_p PE_p (the prior's measure of the lines that cut it, summed over its
+        P feature pairs) is used. ``"exact"`` builds the 2-D hull of every pair (cost and memory per leaf
+        grow with P = c (c - 1) / 2). ``"thinned"`` builds none: the prior's lines are drawn by thinning
+        against the leaf's feature box (exactly the prior's law), the K = ``n_candidates`` candidates are K
+        such lines over all pairs, and r enters the split decision through unbiased estimates
+        (docs/algorithm.md §8), so a leaf costs O(n c + K n), not O(P n). ``"auto"``: thinned above 28 pairs
+        (from 9 cut features on), exact below (:attr:`split_rate_`).
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
@@ -186,7 +202,8 @@ class QBSPForest:
     """
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
-                 proposal="posterior", n_candidates="auto", n_particles="auto", n_stages=8, ranking_weight=0.9,
+                 proposal="posterior", n_candidates="auto", split_rate="auto", n_particles="auto", n_stages=8,
+                 ranking_weight=0.9,
                  ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", n_directions="auto",
                  window=30_000,
                  min_leaf_samples=6, min_child_samples=1, n_sweeps=1, feature_bounds=None, seed=None, n_jobs=-1):
@@ -197,6 +214,7 @@ class QBSPForest:
         self.budget = budget
         self.proposal = proposal
         self.n_candidates = n_candidates
+        self.split_rate = split_rate
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.ranking_weight = ranking_weight
@@ -221,7 +239,7 @@ class QBSPForest:
         return {
             "n_actions": self.n_actions, "target": self.target, "trees_per_action": self.trees_per_action,
             "max_leaves": self.max_leaves, "budget": self.budget, "proposal": self.proposal,
-            "n_candidates": self.n_candidates, "n_particles": self.n_particles,
+            "n_candidates": self.n_candidates, "split_rate": self.split_rate, "n_particles": self.n_particles,
             "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
             "ranking_temperature": self.ranking_temperature, "ranking_loss": self.ranking_loss,
             "leaf_values": self.leaf_values, "n_directions": self.n_directions, "window": self.window,
@@ -237,6 +255,7 @@ class QBSPForest:
         check_int(self.n_actions, "n_actions", owner, low=1)
         check_option(self.target, "target", owner, _TARGETS)
         check_option(self.proposal, "proposal", owner, _PROPOSALS)
+        check_option(self.split_rate, "split_rate", owner, _SPLIT_RATES)
         check_option(self.ranking_loss, "ranking_loss", owner, _ranking.LOSSES)
         check_option(self.leaf_values, "leaf_values", owner, _LEAF_VALUES)
         for name in ("trees_per_action", "n_stages", "window", "min_leaf_samples", "min_child_samples",
@@ -281,7 +300,21 @@ class QBSPForest:
             return _AUTO_PARTICLES[self.proposal]
         return int(self.n_particles)
 
+    def _resolve_thinned(self, n_features) -> bool:
+        if self.split_rate == "auto":
+            return int(n_features) * (int(n_features) - 1) // 2 > _AUTO_THINNED_PAIRS
+        return self.split_rate == "thinned"
+
+    @property
+    def split_rate_(self) -> str:
+        """The leaves' cut rates in use, ``"exact"`` or ``"thinned"`` (``"auto"`` resolved for this forest's cut
+        features, raw and derived: thinned above 28 feature pairs, i.e. from 9 cut features on)."""
+        self._check_fitted()
+        return "thinned" if self._resolve_thinned(self._lo.shape[0]) else "exact"
+
     def _resolve_candidates(self, n_features) -> int:
+        if isinstance(self.n_candidates, str) and self._resolve_thinned(n_features):
+            return _AUTO_THINNED_CANDIDATES
         if isinstance(self.n_candidates, str):  # "auto" (validated)
             n_pairs = max(1, int(n_features) * (int(n_features) - 1) // 2)
             low, high = _AUTO_CANDIDATES_PER_PAIR
@@ -290,14 +323,15 @@ class QBSPForest:
 
     @property
     def n_candidates_(self) -> int:
-        """Candidate angles per dimension pair in use: ``n_candidates``, or what ``"auto"`` resolved to for
-        this forest's cut features, raw and derived (16 up to four, 9 for five, 6 for six, 4 from seven up)."""
+        """Candidates in use: per dimension pair with exact rates, in all with thinned ones (:attr:`split_rate_`):
+        ``n_candidates``, or what ``"auto"`` resolved to for this forest's cut features, raw and derived
+        (exact: 16 per pair up to four, 9 for five, 6 for six, 4 for seven or eight; thinned: 96 in all)."""
         self._check_fitted()
         return self._resolve_candidates(self._lo.shape[0])
 
     def _resolve_max_leaves(self, n_features):
         if isinstance(self.max_leaves, str):  # "auto" (validated)
-            return max(32, 8 * int(n_features))
+            return min(_AUTO_LEAVES_MAX, max(32, 8 * int(n_features)))
         return self.max_leaves
 
     @property

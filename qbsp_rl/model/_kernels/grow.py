@@ -19,6 +19,7 @@ from numba import njit
 from .geometry import perimeter, sample_cut
 from .hull import convex_hull, convex_hull_axes
 from .rng import categorical, exponential, uniform
+from .thin import box_rate, hits, leaf_box, pair_index, propose_line
 
 _LOG2PI = np.log(2.0 * np.pi)
 
@@ -298,6 +299,8 @@ def init_root(w, cfg, p, sc):
         p.rate[0] = 0.0
     elif cfg.n_candidates > 0:
         p.rate[0] = -1.0
+    elif cfg.thinned:
+        p.rate[0] = box_rate(leaf_box(w.X, p.perm, 0, N, sc.blo, sc.bhi), w.X.shape[1])
     else:
         p.rate[0] = node_perimeters(w.X, p.perm, 0, N, w.pairs, p.pe[0], sc)
     p.zhat[0] = np.nan
@@ -338,6 +341,16 @@ def split_leaf(w, cfg, p, k, pp, c, s, u, t, sc):
         p.end[child] = cb
         set_leaf(child, w, p)
         p.st[1] += p.logm[child]
+        p.zhat[child] = np.nan
+        if cfg.thinned:
+            # no hulls: the prior's global clock runs on the box rate, the posterior's candidates draw the pilot
+            if (cb - ca) < cfg.min_leaf:
+                p.rate[child] = 0.0
+            elif cfg.n_candidates > 0:
+                p.rate[child] = -1.0
+            else:
+                p.rate[child] = box_rate(leaf_box(w.X, p.perm, ca, cb, sc.blo, sc.bhi), w.X.shape[1])
+            continue
         # every pair's perimeter is bounded by the parent's (stored negated: not computed) and so is the rate
         bound = 0.0
         for q in range(P):
@@ -345,7 +358,6 @@ def split_leaf(w, cfg, p, k, pp, c, s, u, t, sc):
             p.pe[child, q] = -v
             bound += v
         p.rate[child] = -bound if (cb - ca) >= cfg.min_leaf else 0.0
-        p.zhat[child] = np.nan
     if cfg.use_rank:
         for ii in range(a, b):
             q = p.perm[ii]
@@ -396,6 +408,16 @@ def grow_stage(w, cfg, p, t_end, rng, sc):
             p.st[0] = t_end
             return 0
         p.st[0] = t
+        if cfg.thinned:
+            # every leaf's rate is its box rate R_B >= Σ_p PE: a box line of a leaf ∝ R_B is kept iff it hits
+            # the leaf's points, so each leaf is cut at exactly Σ_p PE, by the prior's lines (docs/algorithm.md §8.1)
+            k = categorical(rng, sc.absr, nn)
+            W = leaf_box(w.X, p.perm, p.start[k], p.end[k], sc.blo, sc.bhi)
+            i1, i2, c, s, u = propose_line(sc.blo, sc.bhi, W, rng)
+            if not hits(w.X, p.perm, p.start[k], p.end[k], i1, i2, c, s, u):
+                continue                                     # a thinned (rejected) event
+            p.st[3] += split_leaf(w, cfg, p, k, pair_index(i1, i2, w.X.shape[1]), c, s, u, t, sc)
+            continue
         k = categorical(rng, sc.absr, nn)                    # leaf ∝ Σ_p PE (Alg. 1 l. 7)
         for q in range(P):
             sc.pair_w[q] = abs(p.pe[k, q])
@@ -431,7 +453,10 @@ def finish_rates(w, cfg, p, all_leaves, sc):
             continue
         a = p.start[k]
         b = p.end[k]
-        tot = node_perimeters(w.X, p.perm, a, b, w.pairs, p.pe[k], sc)
+        if cfg.thinned:
+            tot = box_rate(leaf_box(w.X, p.perm, a, b, sc.blo, sc.bhi), w.X.shape[1])
+        else:
+            tot = node_perimeters(w.X, p.perm, a, b, w.pairs, p.pe[k], sc)
         p.rate[k] = tot if (b - a) >= cfg.min_leaf else 0.0
 
 

@@ -15,35 +15,21 @@ from .geometry import edge_lengths, sample_cut, sample_theta_lengths
 from .grow import gather_node, gathered_hull, leaf_g, node_perimeters, pair_hull, split_leaf
 from .rank import local_breakpoints
 from .rng import categorical, node_stream, uniform
+from .thin import (box_rate, first_hit, first_hit_given_hit, hits, leaf_box, pair_index, pilot_rate, propose_line,
+                   split_probability_estimate, survival_estimate)
 
 
 @njit(cache=True, nogil=True)
-def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed_p, fixed_c, fixed_s, rng, sc):
-    """Draw the leaf's candidate directions, select one, draw its offset; returns
-    (pair, c, s, u, log Ẑ, log Z, Σ PE).
-
-    One hull per pair gives the pair's perimeter (written to ``pe_row`` when ``need_pe``, else read
-    from it) and K angles θ ∝ l_p(θ) (stratified over pairs, M = K P candidates in all); candidate j
-    carries the prior-to-proposal factor a_j = P PE_p / Σ PE. Each is scored by
-    :func:`direction_score` on a random subsample of m <= ``cfg.subsample`` points, one is selected with
-    probability π_j ∝ a_j exp((n / m) log Z̃_j), its Z on all n points is computed exactly, and
-    Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the selection scores
-    (multiple-try importance sampling, docs/algorithm.md §3.2). The offset u is drawn from the selected
-    direction's exact interval posterior. With ``fixed_p >= 0`` the given direction takes the selected
-    slot (the reference particle's cut: §3.4) and is the one returned.
-    """
+def _hull_candidates(w, cfg, perm, a, b, pe_row, need_pe, fixed_p, fixed_c, fixed_s, rng, sc):
+    """The exact rate's candidates: one hull per pair gives the pair's perimeter (written to ``pe_row`` when
+    ``need_pe``, else read from it) and K angles θ ∝ l_p(θ) (stratified over pairs, M = K P candidates);
+    candidate j's ``sc.cand_w`` is the log prior-to-proposal factor a_j = P PE_p / Σ PE (-inf for a pair
+    with no perimeter). Returns Σ PE. A root (it holds the whole window: a fresh particle's in window
+    order, a reference's in its own) reads the batch's window hulls: the hull of a point set does not depend
+    on the order of its points."""
     P = w.pairs.shape[0]
     K = cfg.n_candidates
-    M = K * P
     n = b - a
-    if n < 2:
-        if need_pe:
-            for p in range(P):
-                pe_row[p] = 0.0
-        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
-    # one hull per pair: its perimeter and K angles from the prior given the pair. A root (it holds the whole
-    # window: a fresh particle's in window order, a reference's in its own) reads the batch's window hulls instead:
-    # the hull of a point set does not depend on the order of its points
     tot_pe = 0.0
     j = 0
     shared = n == w.X.shape[0] and w.wh_off.shape[0] == P + 1
@@ -74,8 +60,53 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
                     sc.cand_s[j] = np.sin(theta)
             j += 1
         tot_pe += pe_row[p]
-    if not tot_pe > 0.0:
-        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, tot_pe
+    if tot_pe > 0.0:
+        for j in range(K * P):
+            pe = pe_row[sc.cand_p[j]]
+            sc.cand_w[j] = np.log(P * pe / tot_pe) if pe > 0.0 else -np.inf
+    return tot_pe
+
+
+@njit(cache=True, nogil=True)
+def _thinned_candidates(w, cfg, perm, a, b, fixed_p, fixed_c, fixed_s, rng, sc):
+    """The thinned rate's candidates (docs/algorithm.md §8.2): M = ``cfg.n_candidates`` accepted box lines'
+    (pair, θ), exact draws from the prior's direction law (pair and θ ∝ l_p(θ)), so every a_j = 1
+    (``sc.cand_w`` = 0). With ``fixed_p >= 0`` the given direction takes slot 0. The leaf's feature box is
+    left in ``sc.blo``, ``sc.bhi``; returns Σ_i w_i (0: the points are all equal)."""
+    M = cfg.n_candidates
+    d = w.X.shape[1]
+    W = leaf_box(w.X, perm, a, b, sc.blo, sc.bhi)
+    if not W > 0.0:
+        return 0.0
+    j = 0
+    if fixed_p >= 0:
+        sc.cand_p[0] = fixed_p
+        sc.cand_c[0] = fixed_c
+        sc.cand_s[0] = fixed_s
+        sc.cand_w[0] = 0.0
+        j = 1
+    while j < M:
+        i1, i2, c, s, u = propose_line(sc.blo, sc.bhi, W, rng)
+        if hits(w.X, perm, a, b, i1, i2, c, s, u):
+            sc.cand_p[j] = pair_index(i1, i2, d)
+            sc.cand_c[j] = c
+            sc.cand_s[j] = s
+            sc.cand_w[j] = 0.0
+            j += 1
+    return W
+
+
+@njit(cache=True, nogil=True)
+def _select(w, cfg, perm, a, b, S_row, g_parent, M, fixed_slot, rng, sc):
+    """Score the M candidates in ``sc.cand_*`` on a subsample, select one, compute its exact Z and draw its
+    offset; returns (pair, c, s, u, log Ẑ, log Z).
+
+    Candidate j (log prior-to-proposal factor ``sc.cand_w[j]``) is selected with probability
+    π_j ∝ a_j exp((n / m) log Z̃_j), Z̃ the :func:`direction_score` on a random subsample of m <= ``cfg.subsample``
+    points; then Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the selection scores
+    (multiple-try importance sampling, docs/algorithm.md §3.2). With ``fixed_slot >= 0`` that candidate is
+    the one returned (the reference particle's cut: §3.4)."""
+    n = b - a
     # the subsample (with replacement) and its sufficient statistics
     m = n if n <= cfg.subsample else cfg.subsample
     mo = S_row.shape[0]
@@ -99,28 +130,26 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
         local_breakpoints(w, sc.sub, m, sc)
     gather_subsample(w, sc.sub, m, sc)
     for j in range(M):
-        p = sc.cand_p[j]
-        if pe_row[p] <= 0.0:
+        la = sc.cand_w[j]
+        if la == -np.inf:
             sc.cand_lz[j] = -np.inf
-            sc.cand_w[j] = -np.inf
             continue
-        la = np.log(P * pe_row[p] / tot_pe)
+        p = sc.cand_p[j]
         lzs = direction_score(w, sc.sub, m, w.pairs[p, 0], w.pairs[p, 1], sc.cand_c[j], sc.cand_s[j], sc.SS,
                               g_sub, cfg.min_child, sc)
         sc.cand_lz[j] = la + beta * lzs  # log of the unnormalised selection probability
-        sc.cand_w[j] = la
     best = -np.inf
     for i in range(M):
         best = max(best, sc.cand_lz[i])
     if best == -np.inf:
-        if fixed_p < 0:
-            return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, tot_pe
+        if fixed_slot < 0:
+            return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf
         best = 0.0
     tot = 0.0
     for i in range(M):
         tot += np.exp(sc.cand_lz[i] - best)
-    if fixed_p >= 0:
-        k = fixed_p * K
+    if fixed_slot >= 0:
+        k = fixed_slot
     else:
         target = uniform(rng) * tot
         acc = 0.0
@@ -136,14 +165,50 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
     c = sc.cand_c[k]
     s = sc.cand_s[k]
     if not tot > 0.0 or sc.cand_lz[k] == -np.inf:
-        return pp, c, s, 0.0, -np.inf, -np.inf, tot_pe
+        return pp, c, s, 0.0, -np.inf, -np.inf
     log_pi = sc.cand_lz[k] - best - np.log(tot)
     la_k = sc.cand_w[k]
     lz_k = direction_logz(w, perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], c, s, S_row, g_parent, cfg.min_child, sc)
     if lz_k == -np.inf:
-        return pp, c, s, 0.0, -np.inf, lz_k, tot_pe
+        return pp, c, s, 0.0, -np.inf, lz_k
     u = sample_offset(n, lz_k, rng, sc)
-    return pp, c, s, u, la_k + lz_k - np.log(M) - log_pi, lz_k, tot_pe
+    return pp, c, s, u, la_k + lz_k - np.log(M) - log_pi, lz_k
+
+
+@njit(cache=True, nogil=True)
+def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed_p, fixed_c, fixed_s, rng, sc):
+    """Draw the leaf's candidate directions, select one, draw its offset; returns
+    (pair, c, s, u, log Ẑ, log Z, rate).
+
+    ``cfg.thinned`` False (the exact rate): :func:`_hull_candidates`, rate = Σ PE. True: the thinned
+    candidates (:func:`_thinned_candidates`, no hull, ``pe_row`` unused) and rate = the leaf's pilot rate
+    estimate (:func:`qbsp_rl.model._kernels.thin.pilot_rate`), which steers the split decision. With
+    ``fixed_p >= 0`` the given direction takes the selected slot (the reference particle's cut: §3.4) and is
+    the one returned.
+    """
+    n = b - a
+    if cfg.thinned:
+        if n < 2:
+            return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
+        W = _thinned_candidates(w, cfg, perm, a, b, fixed_p, fixed_c, fixed_s, rng, sc)
+        if not W > 0.0:
+            return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
+        rate = pilot_rate(w.X, perm, a, b, sc.blo, sc.bhi, W, rng)
+        pp, c, s, u, lzh, lz = _select(w, cfg, perm, a, b, S_row, g_parent, cfg.n_candidates,
+                                       0 if fixed_p >= 0 else -1, rng, sc)
+        return pp, c, s, u, lzh, lz, rate
+    P = w.pairs.shape[0]
+    if n < 2:
+        if need_pe:
+            for p in range(P):
+                pe_row[p] = 0.0
+        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
+    tot_pe = _hull_candidates(w, cfg, perm, a, b, pe_row, need_pe, fixed_p, fixed_c, fixed_s, rng, sc)
+    if not tot_pe > 0.0:
+        return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, tot_pe
+    pp, c, s, u, lzh, lz = _select(w, cfg, perm, a, b, S_row, g_parent, cfg.n_candidates * P,
+                                   fixed_p * cfg.n_candidates if fixed_p >= 0 else -1, rng, sc)
+    return pp, c, s, u, lzh, lz, tot_pe
 
 
 @njit(cache=True, nogil=True)
@@ -169,7 +234,7 @@ def leaf_candidates(w, cfg, p, k, rng, sc):
         p.rate[k] = 0.0
         p.zhat[k] = -np.inf
         return
-    need_pe = p.rate[k] < 0.0
+    need_pe = p.rate[k] < 0.0 or cfg.thinned  # thinned: rate is the pilot estimate, drawn with the candidates
     pp, c, s, u, lzh, lz, tot = choose_direction(w, cfg, p.perm, a, b, p.S[k], p.logm[k], p.pe[k], need_pe, -1,
                                                  0.0, 0.0, rng, sc)
     if need_pe:
@@ -289,7 +354,10 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts, key, defer, 
                 continue
             if prior_cuts:
                 if p.rate[q] < 0.0:
-                    tot = node_perimeters(w.X, p.perm, p.start[q], p.end[q], w.pairs, p.pe[q], sc)
+                    if cfg.thinned:
+                        tot = box_rate(leaf_box(w.X, p.perm, p.start[q], p.end[q], sc.blo, sc.bhi), w.X.shape[1])
+                    else:
+                        tot = node_perimeters(w.X, p.perm, p.start[q], p.end[q], w.pairs, p.pe[q], sc)
                     p.rate[q] = tot
                 if p.rate[q] <= 0.0:
                     p.tsplit[q] = np.inf
@@ -309,6 +377,18 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts, key, defer, 
         r = p.rate[k]
         dt = t1 - tb
         ps = -np.expm1(-r * dt)
+        if prior_cuts and cfg.thinned:
+            # the prior's first cut of the leaf after tb by thinning: its time and its line, exactly
+            W = leaf_box(w.X, p.perm, p.start[k], p.end[k], sc.blo, sc.bhi)
+            t, i1, i2, c, s, u = first_hit(w.X, p.perm, p.start[k], p.end[k], sc.blo, sc.bhi, W, tb, t1, rng)
+            if not t <= t1:
+                p.tsplit[k] = t1
+                continue
+            p.st[3] += split_leaf(w, cfg, p, k, pair_index(i1, i2, w.X.shape[1]), c, s, u, t, sc)
+            p.zhat[p.left[k]] = np.nan
+            p.tsplit[p.left[k]] = t
+            p.tsplit[p.right[k]] = t
+            continue
         if prior_cuts:
             if not uniform(rng) < ps:
                 p.tsplit[k] = t1
@@ -325,6 +405,25 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts, key, defer, 
         l_no = -r * dt
         l_sp = np.log(ps) + p.zhat[k]
         lw = _logaddexp(l_no, l_sp)
+        if cfg.thinned:
+            # r is the leaf's pilot estimate: the decision is drawn from it, and the weight is the target over
+            # the proposal with unbiased estimates of e^{-r dt} and 1 - e^{-r dt} (docs/algorithm.md §8.3)
+            a = p.start[k]
+            b = p.end[k]
+            W = leaf_box(w.X, p.perm, a, b, sc.blo, sc.bhi)
+            if not uniform(rng) < np.exp(l_sp - lw):
+                e = survival_estimate(w.X, p.perm, a, b, sc.blo, sc.bhi, W, dt, rng)
+                p.st[3] += (np.log(e) if e > 0.0 else -np.inf) - (l_no - lw)
+                p.tsplit[k] = t1
+                continue
+            q_sp = split_probability_estimate(w.X, p.perm, a, b, sc.blo, sc.bhi, W, dt, r, rng)
+            p.st[3] += (np.log(q_sp) if q_sp > 0.0 else -np.inf) + p.zhat[k] - (l_sp - lw)
+            t = first_hit_given_hit(w.X, p.perm, a, b, sc.blo, sc.bhi, W, tb, t1, rng)
+            pp, c, s, u = cut_from_candidates(w, cfg, p, k, rng, sc)
+            split_leaf(w, cfg, p, k, pp, c, s, u, t, sc)
+            p.tsplit[p.left[k]] = t
+            p.tsplit[p.right[k]] = t
+            continue
         p.st[3] += lw
         if not uniform(rng) < np.exp(l_sp - lw):
             p.tsplit[k] = t1                                  # whole up to t1

@@ -10,6 +10,7 @@ from numba import njit
 from .grow import node_perimeters, partition_range, post_mean, rank_total, set_leaf
 from .direction import direction_logz
 from .posterior import _logaddexp, choose_direction
+from .thin import leaf_box, pilot_rate, split_probability_estimate, survival_estimate
 
 
 @njit(cache=True, nogil=True)
@@ -82,11 +83,19 @@ def own_cut_logz(w, cfg, f, v, sc):
     n = b - a
     pp = f.pair[v]
     P = w.pairs.shape[0]
-    tot_pe = 0.0
-    for q in range(P):
-        tot_pe += f.pe[v, q]
-    if n < 2 or not f.pe[v, pp] > 0.0:
-        return -np.inf
+    if cfg.thinned:
+        la = 0.0  # prior candidates over all pairs: a = 1, M = n_candidates (docs/algorithm.md §8.2)
+        M = cfg.n_candidates
+        if n < 2:
+            return -np.inf
+    else:
+        tot_pe = 0.0
+        for q in range(P):
+            tot_pe += f.pe[v, q]
+        if n < 2 or not f.pe[v, pp] > 0.0:
+            return -np.inf
+        la = np.log(P * f.pe[v, pp] / tot_pe)
+        M = cfg.n_candidates * P
     lz = direction_logz(w, f.perm, a, b, w.pairs[pp, 0], w.pairs[pp, 1], f.cc[v], f.ss[v], f.S[v], f.logm[v],
                         cfg.min_child, sc)
     if lz == -np.inf:
@@ -99,8 +108,7 @@ def own_cut_logz(w, cfg, f, v, sc):
         return -np.inf
     width = sc.zs[n - 1] - sc.zs[0]
     gap = sc.zs[j] - sc.zs[j - 1]
-    M = cfg.n_candidates * P
-    return np.log(P * f.pe[v, pp] / tot_pe) - np.log(M) + np.log(gap / width) + sc.lw[j]
+    return la - np.log(M) + np.log(gap / width) + sc.lw[j]
 
 
 @njit(cache=True, nogil=True)
@@ -137,7 +145,11 @@ def reference_logw(w, cfg, f, b_prev, b_time, rng, sc):
         a = f.start[v]
         b = f.end[v]
         if f.rate[v] < 0.0:
-            tot = node_perimeters(w.X, f.perm, a, b, w.pairs, f.pe[v], sc)
+            if cfg.thinned:  # the pilot rate, drawn once per node like a clone's (with its candidates)
+                Wb = leaf_box(w.X, f.perm, a, b, sc.blo, sc.bhi)
+                tot = pilot_rate(w.X, f.perm, a, b, sc.blo, sc.bhi, Wb, rng) if Wb > 0.0 else 0.0
+            else:
+                tot = node_perimeters(w.X, f.perm, a, b, w.pairs, f.pe[v], sc)
             f.rate[v] = tot if (b - a) >= cfg.min_leaf else 0.0
         r = f.rate[v]
         if r <= 0.0:
@@ -160,7 +172,19 @@ def reference_logw(w, cfg, f, b_prev, b_time, rng, sc):
                 f.zhat[v] = choose_direction(w, cfg, f.perm, a, b, f.S[v], f.logm[v], f.pe[v], False, -1, 0.0,
                                              0.0, rng, sc)[4]
             lzh = f.zhat[v]
-        total += _logaddexp(-r * dt, np.log(ps) + lzh)
+        lw = _logaddexp(-r * dt, np.log(ps) + lzh)
+        if cfg.thinned:
+            # the decision a clone would have drawn from the pilot rate, weighed with unbiased estimates
+            # (as in grow_stage_posterior: docs/algorithm.md §8.3)
+            Wb = leaf_box(w.X, f.perm, a, b, sc.blo, sc.bhi)
+            if splits:
+                q_sp = split_probability_estimate(w.X, f.perm, a, b, sc.blo, sc.bhi, Wb, dt, r, rng)
+                total += (np.log(q_sp) if q_sp > 0.0 else -np.inf) + lzh - (np.log(ps) + lzh - lw)
+            else:
+                e = survival_estimate(w.X, f.perm, a, b, sc.blo, sc.bhi, Wb, dt, rng)
+                total += (np.log(e) if e > 0.0 else -np.inf) - (-r * dt - lw)
+            continue
+        total += lw
     return total
 
 
