@@ -225,3 +225,71 @@ def test_split_rate_auto_switches_on_the_number_of_pairs_and_is_validated():
         assert f.split_rate_ == expected
     with pytest.raises(ValueError, match="split_rate"):
         qbsp_rl.QBSPForest(2, split_rate="fast").partial_fit(X, np.stack([X[:, 0], -X[:, 0]], 1))
+
+
+def _co_membership(labels_list):
+    L = np.array(labels_list)
+    return np.array([[np.mean(L[:, i] == L[:, j]) for j in range(L.shape[1])] for i in range(L.shape[1])])
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_thinned_online_expansion_equals_batch_in_law(d):
+    """A thinned prior tree on n points vs one on n - 1 points extended by the last (no hull anywhere: boxes,
+    point ranges and separating lines by thinning), against the batch law; with power against no insertion."""
+    rng = np.random.default_rng(2)
+    n = 8
+    X = rng.uniform(size=(n, d))
+    X[-1] = 1.4  # outside the hull of the others, so the expansion must insert cuts above nodes
+    budget = 1.5 if d == 2 else 1.0
+    reps = 3000
+
+    def prior_tree(Xfit, seed):
+        data = _data(Xfit, np.zeros(Xfit.shape[0]), K=0, min_leaf=1)
+        p = _smc.Particle.root(data, 16)
+        p.grow(data, budget, make_state(np.random.SeedSequence(seed)))
+        return _smc.StoredTree.from_particle(p, data), data.pairs
+
+    batch, online, frozen = [], [], []
+    for s in range(reps):
+        t, pairs = prior_tree(X, s)
+        assert t.thinned and t.hx.shape[1] == 0
+        batch.append(t.leaves_of(X, pairs))
+        t, pairs = prior_tree(X[:-1], reps + s)
+        frozen.append(t.leaves_of(X, pairs))
+        t.extend(X[-1:], np.zeros(1, np.int64), budget, pairs, make_state(np.random.SeedSequence(2 * reps + s)),
+                 Xold=X[:-1])
+        online.append(t.leaves_of(X, pairs))
+    groups_b = np.array([len(np.unique(r)) for r in batch])
+    groups_o = np.array([len(np.unique(r)) for r in online])
+    se = np.sqrt(groups_b.var() / reps + groups_o.var() / reps)
+    assert abs(groups_b.mean() - groups_o.mean()) < 4 * se
+    cb, co, cf = _co_membership(batch), _co_membership(online), _co_membership(frozen)
+    assert np.max(np.abs(cb - co)) < 4 * np.sqrt(0.5 / reps) + 1e-9
+    assert np.max(np.abs(cb[-1] - cf[-1])) > 4 * np.sqrt(0.5 / reps)
+
+
+def test_a_thinned_stored_tree_needs_the_rows_it_was_fitted_on():
+    X = np.random.default_rng(4).uniform(size=(40, 3))
+    data = _data(X, X[:, 0], K=0, min_leaf=1)
+    p = _smc.Particle.root(data, 16)
+    p.grow(data, 2.0, make_state(np.random.SeedSequence(0)))
+    t = _smc.StoredTree.from_particle(p, data)
+    with pytest.raises(ValueError, match="40 rows it was fitted on"):
+        t.extend(X[:5], np.arange(5, dtype=np.int64), 2.0, data.pairs, make_state(np.random.SeedSequence(1)),
+                 Xold=X[:30])
+
+
+def test_a_thinned_forest_round_trips_and_both_copies_keep_learning_identically(tmp_path):
+    rng = np.random.default_rng(6)
+    X = rng.uniform(-1, 1, (900, 10))
+    Q = np.stack([np.sin(3 * X[:, 1]) + X[:, 4], X[:, 1] - X[:, 4] ** 2], 1)
+    f = qbsp_rl.QBSPForest(2, split_rate="thinned", max_leaves=8, window=400, seed=1, n_jobs=1)
+    f.partial_fit(X[:300], Q[:300]).partial_fit(X[300:600], Q[300:600])  # the window has evicted rows
+    path = tmp_path / "thin.qbsp"
+    f.save(path)
+    g = qbsp_rl.load(path)
+    assert g.split_rate_ == "thinned"
+    np.testing.assert_array_equal(f.predict(X), g.predict(X))
+    f.partial_fit(X[600:], Q[600:])
+    g.partial_fit(X[600:], Q[600:])
+    np.testing.assert_array_equal(f.predict(X), g.predict(X))

@@ -64,6 +64,8 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
     """Add the batch to ``window``, calibrate the budget and re-cut every tree of ``slots`` (in place); returns
     the state ``partial_fit`` commits (budget, insertions, the calibration's split times)."""
     entropy = forest._entropy
+    # thinned stored trees extend against the window they were fitted on (rows in the same order)
+    DX_prev = forest._scale_x(window.states) if (not first and forest._resolve_thinned(len(forest._lo))) else None
     window.add(X, Q)
     Xn = forest._scale_x(X)
     DX = forest._scale_x(window.states)
@@ -112,7 +114,7 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
             times, n_stages=int(forest.n_stages), target_leaves=target,
             budget=None if forest.budget is None else float(forest.budget))
         state = fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-                           background=fresh)
+                           background=fresh, DX_prev=DX_prev)
         fresh_times = state.pop("background")
         state["calibration"] = np.concatenate(fresh_times + [times])[:_CALIBRATION_REPLICATES] if lagged else times
         return state
@@ -122,7 +124,7 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
 
 
 def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-               background=()):
+               background=(), DX_prev=None):
     """Extend every tree with the batch, then re-cut the window: the action trees Gauss-Seidel, the value
     trees beside them, and the ``background`` callables (results independent of the fits) in the pool
     while the action trees grow; returns their results under "background"."""
@@ -137,7 +139,7 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
         s = slots[t]
         ss = np.random.SeedSequence(entropy, spawn_key=forest._seed_key(t, 1 << 22))
         order = np.random.default_rng(ss).permutation(Xn.shape[0]).astype(np.int64)
-        return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
+        return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]), Xold=DX_prev)
 
     todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
     extending = [(pool.submit(extend, t), t) for t in todo] if pool is not None else []

@@ -14,6 +14,7 @@ import threading
 import numpy as np
 
 from ._kernels import extend as _ek
+from ._kernels import extend_thin as _etk
 from ._kernels import grow as _gk
 from ._kernels import posterior as _pk
 from ._kernels import layout as _lay
@@ -28,9 +29,11 @@ _DEFER_POINTS = 2048
 
 _STORED_NODE_FIELDS = ("left", "right", "parent", "pair", "cc", "ss", "uu", "tsplit", "hx", "hy", "hlen",
                        "mu", "cnt", "sse")
+# a thinned stored tree keeps no hull: per node its points' feature box and their range in its permutation
+_THIN_NODE_FIELDS = ("blo", "bhi", "pstart", "pend")
 _STORED_FILL = {"left": -1, "right": -1, "parent": -1, "pair": -1, "tsplit": np.inf}
 _STORED_DTYPES = {"left": np.int32, "right": np.int32, "parent": np.int32, "pair": np.int32, "hlen": np.int32,
-                  "tst": np.int64}
+                  "tst": np.int64, "pstart": np.int64, "pend": np.int64, "pperm": np.int64}
 
 
 class TreeData:
@@ -218,13 +221,23 @@ class Particle:
 
 
 class StoredTree:
-    """A tree kept between batches: cuts, split times, per-node hulls (fixed slots of
-    ``HULL_MAX`` vertices, :mod:`qbsp_rl.model._kernels.extend`) and node statistics."""
+    """A tree kept between batches: cuts, split times, node statistics and what online expansion reads: per-node
+    hulls (fixed slots of ``HULL_MAX`` vertices, :mod:`qbsp_rl.model._kernels.extend`), or with thinned rates
+    (``thinned``) per-node feature boxes and the fit-time points' ranges in ``pperm``, a permutation of the window
+    the tree was fitted on (:mod:`qbsp_rl.model._kernels.extend_thin`)."""
 
-    def __init__(self, cap: int, P: int, mo: int, _empty: bool = False):
+    def __init__(self, cap: int, P: int, mo: int, _empty: bool = False, d: int = 0, thinned: bool = False):
+        self.thinned = bool(thinned)
         if _empty:
             return
         H = _ek.HULL_MAX
+        if thinned:
+            P = 0  # no hull slots
+            self.blo = np.zeros((cap, d))
+            self.bhi = np.zeros((cap, d))
+            self.pstart = np.zeros(cap, np.int64)
+            self.pend = np.zeros(cap, np.int64)
+            self.pperm = np.zeros(0, np.int64)
         self.left = np.full(cap, -1, np.int32)
         self.right = np.full(cap, -1, np.int32)
         self.parent = np.full(cap, -1, np.int32)
@@ -249,17 +262,23 @@ class StoredTree:
     def n_leaves(self) -> int:
         return int(np.sum(self.left[: self.n_nodes] < 0))
 
+    def _node_fields(self) -> tuple:
+        return _STORED_NODE_FIELDS + (_THIN_NODE_FIELDS if self.thinned else ())
+
     @property
     def nbytes(self) -> int:
-        return int(sum(getattr(self, f).nbytes for f in _STORED_NODE_FIELDS + ("tst",)))
+        extra = ("pperm",) if self.thinned else ()
+        return int(sum(getattr(self, f).nbytes for f in self._node_fields() + ("tst",) + extra))
 
     def copy(self) -> "StoredTree":
         """A copy of the used nodes only (the slack that online expansion reserved is not kept)."""
-        new = StoredTree(0, 0, 0, _empty=True)
+        new = StoredTree(0, 0, 0, _empty=True, thinned=self.thinned)
         nn = self.n_nodes
-        for f in _STORED_NODE_FIELDS:
+        for f in self._node_fields():
             setattr(new, f, getattr(self, f)[:nn].copy())
         new.tst = self.tst.copy()
+        if self.thinned:
+            new.pperm = self.pperm.copy()
         return new
 
     def ensure_nodes(self, n_more: int) -> None:
@@ -268,7 +287,7 @@ class StoredTree:
         if need <= cap:
             return
         new_cap = max(2 * cap, need)
-        for f in _STORED_NODE_FIELDS:
+        for f in self._node_fields():
             a = getattr(self, f)
             b = np.full((new_cap,) + a.shape[1:], _STORED_FILL.get(f, 0), a.dtype)
             b[:cap] = a
@@ -277,12 +296,15 @@ class StoredTree:
     def compact(self) -> None:
         """Drop unused node capacity."""
         nn = self.n_nodes
-        for f in _STORED_NODE_FIELDS:
+        for f in self._node_fields():
             setattr(self, f, np.ascontiguousarray(getattr(self, f)[:nn]))
 
     def extend(self, Xnew: np.ndarray, order: np.ndarray, budget: float, pairs: np.ndarray,
-               rng_state: np.ndarray) -> int:
-        """Online expansion with the new (scaled) points; returns how many cuts were inserted."""
+               rng_state: np.ndarray, Xold: np.ndarray | None = None) -> int:
+        """Online expansion with the new (scaled) points; returns how many cuts were inserted. A thinned tree
+        also reads ``Xold``, the (scaled) window it was fitted on, rows in the same order."""
+        if self.thinned:
+            return self._extend_thinned(Xnew, order, budget, rng_state, Xold)
         n_ins = 0
         done = 0
         while done < len(order):
@@ -295,19 +317,58 @@ class StoredTree:
         self.compact()
         return int(n_ins)
 
+    def _extend_thinned(self, Xnew, order, budget, rng_state, Xold) -> int:
+        if Xold is None or Xold.ndim != 2 or Xold.shape[0] != self.pperm.shape[0] or Xold.shape[1] != Xnew.shape[1]:
+            found = None if Xold is None else Xold.shape
+            raise ValueError(f"a thinned stored tree extends against the {self.pperm.shape[0]} rows it was fitted on. "
+                             f"Got {found} instead.")
+        d = Xnew.shape[1]
+        n = len(order)
+        ehead = np.full(self.left.shape[0], -1, np.int64)
+        enext = np.empty(0, np.int64)
+        epoint = np.empty(0, np.int64)
+        est = np.zeros(1, np.int64)
+        lo_s, hi_s = np.empty(d), np.empty(d)
+        n_ins = 0
+        done = 0
+        while done < n:
+            self.ensure_nodes(2 * max(32, (n - done) // 8))
+            if ehead.shape[0] < self.left.shape[0]:
+                ehead = np.concatenate([ehead, np.full(self.left.shape[0] - ehead.shape[0], -1, np.int64)])
+            need = int(est[0]) + 2 * self.left.shape[0] + n + 2
+            if enext.shape[0] < need:
+                size = max(2 * enext.shape[0], need, 1024)
+                enext = np.concatenate([enext, np.empty(size - enext.shape[0], np.int64)])
+                epoint = np.concatenate([epoint, np.empty(size - epoint.shape[0], np.int64)])
+            ins, done = _etk.extend_batch_thinned(
+                np.ascontiguousarray(Xold, np.float64), Xnew, order, done, float(budget), rng_state, self.left,
+                self.right, self.parent, self.pair, self.cc, self.ss, self.uu, self.tsplit, self.blo, self.bhi,
+                self.pstart, self.pend, self.pperm, ehead, enext, epoint, est, self.tst, lo_s, hi_s)
+            n_ins += ins
+        self.compact()
+        return int(n_ins)
+
     @classmethod
     def from_particle(cls, p: Particle, data: TreeData) -> "StoredTree":
         nn = p.n_nodes
-        P = data.pairs.shape[0]
-        t = cls(nn, P, data.mo)
         N = data.N
         sc = data.scratch(1)  # this thread's: its gathered-node buffers
-        _ek.persist(data.X, data.pairs, data.m0, data.tau2, data.sigma2, data.Y,
+        if data.cfg.thinned:
+            t = cls(nn, 0, data.mo, d=data.X.shape[1], thinned=True)
+            pairs = np.zeros((0, 2), np.int64)  # node statistics only: the hull loops run over no pair
+        else:
+            t = cls(nn, data.pairs.shape[0], data.mo)
+            pairs = data.pairs
+        _ek.persist(data.X, pairs, data.m0, data.tau2, data.sigma2, data.Y,
                     p.left, p.right, p.pair, p.cc, p.ss, p.uu, p.tsplit, p.start, p.end, p.S, p.perm, nn,
                     t.left, t.right, t.parent, t.pair, t.cc, t.ss, t.uu, t.tsplit, t.hx, t.hy, t.hlen, t.mu,
                     t.cnt, t.sse, t.tst, np.empty(2 * _ek.HULL_MAX), np.empty(2 * _ek.HULL_MAX),
                     np.empty(N + 2 * _ek.HULL_MAX + 1), np.empty(N + 2 * _ek.HULL_MAX + 1),
                     np.empty(N + 2 * _ek.HULL_MAX, np.int64), sc.xt, sc.ext_hi, sc.ext_lo)
+        if data.cfg.thinned:
+            t.pperm = np.empty(N, np.int64)
+            _etk.persist_boxes(data.X, p.left, p.right, p.start, p.end, p.perm, nn, t.blo, t.bhi, t.pstart, t.pend,
+                               t.pperm)
         t.tsplit[t.left < 0] = np.inf  # particles keep a leaf's settled time there; stored leaves have none
         return t
 
@@ -329,16 +390,18 @@ class StoredTree:
     # ------------------------------------------------------------------ persistence
     def to_arrays(self, prefix: str) -> dict:
         nn = self.n_nodes
-        out = {f"{prefix}{f}": getattr(self, f)[:nn] for f in _STORED_NODE_FIELDS}
+        out = {f"{prefix}{f}": getattr(self, f)[:nn] for f in self._node_fields()}
         out[f"{prefix}tst"] = self.tst
+        if self.thinned:
+            out[f"{prefix}pperm"] = self.pperm
         return out
 
     @classmethod
     def from_arrays(cls, arrays: dict, prefix: str, version: int = 2) -> "StoredTree":
-        t = cls(0, 0, 0, _empty=True)
+        t = cls(0, 0, 0, _empty=True, thinned=f"{prefix}pperm" in arrays)
         if version < 2:
             return cls._from_v1_arrays(arrays, prefix)
-        for f in _STORED_NODE_FIELDS + ("tst",):
+        for f in t._node_fields() + ("tst",) + (("pperm",) if t.thinned else ()):
             setattr(t, f, np.array(arrays[f"{prefix}{f}"], dtype=_STORED_DTYPES.get(f, np.float64)))
         if t.hx.ndim != 3 or t.hx.shape[2] != _ek.HULL_MAX:
             raise ValueError(f"stored hull slots must have {_ek.HULL_MAX} vertices. Got shape {t.hx.shape} instead.")
