@@ -211,3 +211,233 @@ def test_python_module_follows_the_tie_rule_and_the_act_trees(lunar):
     exec(export_python(rounding), policy)
     assert [policy["act"](x) for x in ([0.0, 0.0], [1.0, 0.0])] == [1, 0]
     assert policy["q_values"](np.float32([0.0, 0.0])) == rounding.predict(np.zeros(2)).tolist()
+
+
+# ---------------------------------------------------------------------------- C
+_C_DRIVER = r"""
+#include "policy.c"
+
+void batch_act(const double *x, long n, int *out)
+{
+    long i;
+    for (i = 0; i < n; ++i) out[i] = qbsp_act(x + i * QBSP_N_FEATURES);
+}
+
+void batch_q(const double *x, long n, double *q)
+{
+    long i;
+    for (i = 0; i < n; ++i) qbsp_q_values(x + i * QBSP_N_FEATURES, q + i * QBSP_N_ACTIONS);
+}
+"""
+
+
+def _needs_cc():
+    if CC is None:
+        pytest.skip("no C compiler on PATH (cc, gcc or clang; or set CC): the C export cannot be compiled here")
+
+
+def _compile(src, tmp_path, flags=("-O2",)):
+    """The source compiled alone (-c, warnings as errors) and, with a batch driver, as a shared library."""
+    (tmp_path / "policy.c").write_text(src)
+    (tmp_path / "driver.c").write_text(_C_DRIVER)
+    alone = subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", *flags, "-c",
+                            str(tmp_path / "policy.c"), "-o", str(tmp_path / "policy.o")], capture_output=True,
+                           text=True)
+    assert alone.returncode == 0, alone.stderr
+    lib = tmp_path / f"libpolicy{abs(hash(flags))}.so"
+    out = subprocess.run([CC, "-std=c99", "-Wall", "-Werror", *flags, "-shared", "-fPIC", "-o", str(lib),
+                          str(tmp_path / "driver.c")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return ctypes.CDLL(str(lib))
+
+
+def _c_run(lib, X, m):
+    X = np.ascontiguousarray(X, np.float64)
+    n = X.shape[0]
+    acts = np.empty(n, np.intc)
+    q = np.empty((n, m))
+    ptr = lambda a, t: a.ctypes.data_as(ctypes.POINTER(t))  # noqa: E731
+    lib.batch_act(ptr(X, ctypes.c_double), ctypes.c_long(n), ptr(acts, ctypes.c_int))
+    lib.batch_q(ptr(X, ctypes.c_double), ctypes.c_long(n), ptr(q, ctypes.c_double))
+    return acts, q
+
+
+def _fma_flags():
+    """Flags that let GCC or clang fuse a*b + c*d into a fused multiply-add where the CPU has one (the
+    source's pragma must stop them); () if this compiler does not take them."""
+    flags = ("-O3", "-march=native", "-ffp-contract=fast")
+    probe = subprocess.run([CC, *flags, "-x", "c", "-c", "-o", os.devnull, "-"], input="int x;\n",
+                           capture_output=True, text=True)
+    return flags if probe.returncode == 0 else ()
+
+
+def test_c_source_compiles_cleanly_and_reproduces_act_and_predict(forest, tmp_path):
+    _needs_cc()
+    X = _states(forest)
+    src = export_c(forest, tmp_path / "out.c")
+    assert (tmp_path / "out.c").read_text() == src
+    for flags in {("-O0",), _fma_flags() or ("-O2",)}:
+        lib = _compile(src, tmp_path, flags)
+        acts, q = _c_run(lib, X, forest.flat().n_actions)
+        np.testing.assert_array_equal(acts, forest.act(X))
+        np.testing.assert_array_equal(q, forest.predict(X))  # bit for bit, FMA-capable flags or not
+
+
+def test_c_functions_called_one_state_at_a_time(lunar, tmp_path):
+    """The two public functions through ctypes: one state, the tie rule, the act trees, non-finite states."""
+    _needs_cc()
+    tied = _tied(lunar)
+    X = _states(lunar, 5000, seed=4)
+    assert _count_ties(tied, X) > 300
+    lib = _compile(export_c(tied), tmp_path)
+    lib.qbsp_act.restype = ctypes.c_int
+    lib.qbsp_act.argtypes = [ctypes.POINTER(ctypes.c_double)]
+    dp = ctypes.POINTER(ctypes.c_double)
+    acts = [lib.qbsp_act(np.ascontiguousarray(x).ctypes.data_as(dp)) for x in X]
+    np.testing.assert_array_equal(acts, tied.act(X))
+    q = np.empty(4)
+    for bad in (np.nan, np.inf, -np.inf):
+        x = X[0].copy()
+        x[3] = bad
+        assert lib.qbsp_act(x.ctypes.data_as(dp)) == -1
+        lib.qbsp_q_values(x.ctypes.data_as(dp), q.ctypes.data_as(dp))
+        assert np.all(np.isnan(q))
+    (tmp_path / "r").mkdir()
+    rounding = _compile(export_c(_rounding_forest()), tmp_path / "r")
+    got = [rounding.qbsp_act(np.ascontiguousarray(x, np.float64).ctypes.data_as(dp)) for x in ([0, 0], [1, 0])]
+    assert got == [1, 0]
+
+
+def test_c_refuses_builds_that_would_answer_differently(cartpole, tmp_path):
+    _needs_cc()
+    (tmp_path / "p.c").write_text(export_c(cartpole))
+    out = subprocess.run([CC, "-std=c99", "-ffast-math", "-c", str(tmp_path / "p.c"), "-o", os.devnull],
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "must not be compiled with -ffast-math" in out.stderr
+
+
+def test_c_prefix_names_every_definition(cartpole, tmp_path):
+    _needs_cc()
+    src = export_c(cartpole, prefix="cp")
+    assert "int cp_act(const double *x)" in src and "#define CP_N_FEATURES 4" in src and "qbsp" not in \
+        src.replace("qbsp-rl", "").replace("qbsp_rl", "")
+    # two policies in one program: no clash
+    (tmp_path / "a.c").write_text(src)
+    (tmp_path / "b.c").write_text(export_c(cartpole))
+    (tmp_path / "main.c").write_text('#include "a.c"\n#include "b.c"\nint main(void) { double x[4] = {0, 0, 0, 0};'
+                                     ' return cp_act(x) != qbsp_act(x); }\n')
+    exe = tmp_path / "main"
+    out = subprocess.run([CC, "-std=c99", "-Wall", "-Werror", "-o", str(exe), str(tmp_path / "main.c")],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert subprocess.run([str(exe)]).returncode == 0
+
+
+# ---------------------------------------------------------------------------- ONNX
+def test_onnx_model_reproduces_act_and_predict_in_onnxruntime(forest, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    X = _states(forest)
+    data = export_onnx(forest, tmp_path / "policy.onnx")
+    assert (tmp_path / "policy.onnx").read_bytes() == data
+    sess = ort.InferenceSession(str(tmp_path / "policy.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["states"]
+    q, acts = sess.run(["q_values", "action"], {"states": X})
+    assert acts.dtype == np.int64 and q.dtype == np.float64
+    np.testing.assert_array_equal(acts, forest.act(X))
+    np.testing.assert_array_equal(q, forest.predict(X))  # bit for bit
+    q1, a1 = sess.run(None, {"states": X[7:8]})  # one state
+    assert a1.tolist() == [forest.act(X[7])] and q1[0].tolist() == forest.predict(X[7]).tolist()
+
+
+def test_onnx_ties_float32_input_and_non_finite_rows(lunar):
+    ort = pytest.importorskip("onnxruntime")
+    tied = _tied(lunar)
+    X = _states(lunar, 20_000, seed=5)
+    assert _count_ties(tied, X) > 2000
+    sess = ort.InferenceSession(export_onnx(tied), providers=["CPUExecutionProvider"])
+    X[10, 2], X[11, 0], X[12, 7] = np.nan, np.inf, -np.inf
+    q, acts = sess.run(None, {"states": X})
+    good = np.ones(len(X), bool)
+    good[10:13] = False
+    np.testing.assert_array_equal(acts[good], tied.act(X[good]))
+    np.testing.assert_array_equal(q[good], tied.predict(X[good]))
+    assert acts[~good].tolist() == [-1, -1, -1] and np.all(np.isnan(q[~good]))
+    # float32 states: cast to float64 inside the model, as the forest casts them
+    X32 = X[good][np.all(np.abs(X[good]) < 1e38, axis=1)].astype(np.float32)  # (float32's range)
+    assert len(X32) > 19_000
+    s32 = ort.InferenceSession(export_onnx(lunar, dtype="float32"), providers=["CPUExecutionProvider"])
+    q32, a32 = s32.run(None, {"states": X32})
+    np.testing.assert_array_equal(a32, lunar.act(X32.astype(np.float64)))
+    np.testing.assert_array_equal(q32, lunar.predict(X32))
+    r = ort.InferenceSession(export_onnx(_rounding_forest()), providers=["CPUExecutionProvider"])
+    assert r.run(["action"], {"states": np.array([[0.0, 0.0], [1.0, 0.0]])})[0].tolist() == [1, 0]
+
+
+def test_onnx_graph_uses_no_op_that_could_reorder_a_sum():
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load_from_string(export_onnx(_rounding_forest()))
+    ops = {n.op_type for n in model.graph.node}
+    assert not ops & {"MatMul", "Gemm", "ArgMax", "ReduceMax", "Einsum"}
+    assert {"GatherElements", "GreaterOrEqual", "Where"} <= ops
+    assert model.opset_import[0].domain == "" and model.opset_import[0].version == 17
+
+
+# ---------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("export", [export_onnx, export_c, export_python])
+def test_bad_input_is_a_clear_error_and_writes_nothing(export, cartpole, tmp_path):
+    pytest.importorskip("onnx")
+    with pytest.raises(TypeError, match="Expected a QBSPForest or a FlatForest. Got dict instead"):
+        export({"left": [1]})
+    with pytest.raises(NotFittedError, match="not fitted yet"):
+        export(QBSPForest(2))
+    with pytest.raises(ValueError, match="'path' must name a file to write. Got .* which is a directory"):
+        export(cartpole, tmp_path)
+    with pytest.raises(TypeError, match="'path' must be None, a str or a path-like object. Got int instead"):
+        export(cartpole, 3)
+    keep = tmp_path / "keep"
+    keep.write_bytes(b"earlier export")
+    with pytest.raises(TypeError, match="Expected a QBSPForest"):
+        export(object(), keep)
+    assert keep.read_bytes() == b"earlier export" and os.listdir(tmp_path) == ["keep"]
+
+
+def test_explain_re_exports_the_three_exports():
+    from qbsp_rl import explain
+    from qbsp_rl.explain import export
+
+    for name, fn in (("export_onnx", export_onnx), ("export_c", export_c), ("export_python", export_python)):
+        assert getattr(export, name) is fn and getattr(explain, name) is fn
+        assert name in export.__all__ and name in explain.__all__
+
+
+def test_bad_options_are_clear_errors(cartpole):
+    with pytest.raises(ValueError, match=r"'prefix' must be a C identifier .* Got '2fast' instead"):
+        export_c(cartpole, prefix="2fast")
+    with pytest.raises(ValueError, match=r"'prefix' must be a C identifier .* Got 'my-policy' instead"):
+        export_c(cartpole, prefix="my-policy")
+    with pytest.raises(ValueError, match=r"'dtype' must be one of \('float64', 'float32'\). Got 'int8' instead"):
+        export_onnx(cartpole, dtype="int8")
+
+
+# ---------------------------------------------------------------------------- CLI
+def test_cli_writes_each_format(cartpole, tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    saved = tmp_path / "cp.qbsp"
+    cartpole.save(saved)
+    X = _states(cartpole, 2000, seed=6)
+    for fmt, name in (("onnx", "p.onnx"), ("c", "p.c"), ("python", "p.py")):
+        assert main(["export", str(saved), "--format", fmt, "--out", str(tmp_path / name)]) == 0
+        assert f"wrote {tmp_path / name}" in capsys.readouterr().out
+    import onnxruntime as ort
+
+    acts = ort.InferenceSession(str(tmp_path / "p.onnx")).run(["action"], {"states": X})[0]
+    np.testing.assert_array_equal(acts, cartpole.act(X))
+    assert (tmp_path / "p.c").read_text() == export_c(cartpole)
+    assert (tmp_path / "p.py").read_text() == export_python(cartpole)
+    # c and python print to stdout without --out; onnx (binary) needs --out
+    assert main(["export", str(saved), "--format", "python"]) == 0
+    assert capsys.readouterr().out == export_python(cartpole)
+    assert main(["export", str(saved), "--format", "onnx"]) == 2
+    assert "--format onnx needs --out PATH" in capsys.readouterr().err
+    assert main(["export", str(saved), "--format", "text"]) == 0  # the reading formats still work
+    assert capsys.readouterr().out.startswith(f"Q-BSP forest: {cartpole.flat().n_trees} trees, 4 features")

@@ -1,4 +1,5 @@
-"""``qbsp-rl export FOREST``: the forest as text rules, JSON, Graphviz DOT or a partition plot."""
+"""``qbsp-rl export FOREST``: the forest as text rules, JSON, Graphviz DOT or a partition plot, or as a policy that
+runs elsewhere (ONNX, C99, pure Python)."""
 from __future__ import annotations
 
 import argparse
@@ -19,20 +20,24 @@ def _floats(text, what):
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "export",
-        help="print or write a forest as rules, JSON, Graphviz DOT or a 2-D partition plot",
+        help="print or write a forest as rules, JSON, Graphviz DOT, a 2-D partition plot, ONNX, C or Python",
         description=(
             "Export a forest saved by QBSPForest.save (or a JSON file written by this command). "
             "text: nested if/else rules, each cut a linear inequality in raw units, each leaf what it adds to "
             "the Q-vector. json: the versioned flat forest (qbsp_rl.explain.export.from_json reads it back). dot: "
             "Graphviz source. png: a 2-D slice of the partition coloured by the greedy action (needs --out). "
             "policy: the regions of the training range where each action wins, as exact polytopes (value tree "
-            "left out, redundant cuts dropped), with their number."
+            "left out, redundant cuts dropped), with their number. onnx, c, python: the policy as an ONNX model "
+            "(needs --out and the deploy extra), one C99 source file or a dependency-free Python module, each "
+            "acting as the forest does bit for bit (docs/deploy.md)."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("forest", metavar="FOREST", help="a QBSPForest.save file or a FlatForest JSON file")
-    p.add_argument("--format", choices=("text", "json", "dot", "png", "policy"), default="text")
-    p.add_argument("--out", metavar="PATH", default=None, help="write here instead of stdout (required for png)")
+    p.add_argument("--format", choices=("text", "json", "dot", "png", "policy", "onnx", "c", "python"), default="text")
+    p.add_argument("--out", metavar="PATH", default=None, help="write here instead of stdout (required for png "
+                   "and onnx)")
+    p.add_argument("--prefix", default="qbsp", help="c: the prefix of every name the source defines")
     p.add_argument("--env", default=None, help="environment id whose feature and action names to print "
                    "(CartPole-v1, MountainCar-v0, LunarLander-v3); by default the names the forest file records")
     p.add_argument("--feature-names", default=None, help="comma-separated feature names (overrides --env and the "
@@ -85,6 +90,8 @@ def _run(args) -> int:
                               feature_names=fnames, action_names=anames)
         print(f"wrote {args.out}")
         return 0
+    if args.format in ("onnx", "c", "python"):
+        return _deploy(forest, args)
     if args.format == "json":
         if args.out is not None:
             export.to_json(forest, args.out)
@@ -105,5 +112,23 @@ def _run(args) -> int:
         from .._io import atomic_write
 
         atomic_write(args.out, lambda fh: fh.write((text + "\n").encode("utf-8")))
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _deploy(forest, args) -> int:
+    from .. import deploy
+
+    if args.format == "onnx":
+        if args.out is None:
+            raise ValueError("--format onnx needs --out PATH (the model is binary).")
+        deploy.export_onnx(forest, args.out)
+    elif args.format == "c":
+        text = deploy.export_c(forest, args.out, prefix=args.prefix)
+    else:
+        text = deploy.export_python(forest, args.out)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
         print(f"wrote {args.out}")
     return 0

@@ -8,5 +8,7 @@ Everything here reads the frozen :class:`~qbsp_rl.model.flat.FlatForest`; matplo
 imported only by the functions that need them.
 """
 from .export import export_graphviz, export_text, from_json, load_forest, plot_partition, to_json
+from .export import export_c, export_onnx, export_python
 
-__all__ = ["export_text", "export_graphviz", "to_json", "from_json", "plot_partition", "load_forest"]
+__all__ = ["export_text", "export_graphviz", "to_json", "from_json", "plot_partition", "load_forest",
+           "export_onnx", "export_c", "export_python"]

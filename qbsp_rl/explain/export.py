@@ -24,6 +24,7 @@ from ._partition import plot_partition  # noqa: F401  (re-exported)
 from ..env_info import KNOWN_ACTION_NAMES, KNOWN_FEATURE_NAMES  # noqa: F401  (re-exported)
 from ..model._json import JSON_FORMAT, JSON_VERSION, from_json, to_json  # noqa: F401  (re-exported)
 from ..model._load import load_forest  # noqa: F401  (re-exported)
+from ..deploy import export_c, export_onnx, export_python  # noqa: F401  (re-exported)
 from ..model.flat import FlatForest
 
 __all__ = [
@@ -36,6 +37,9 @@ __all__ = [
     "KNOWN_FEATURE_NAMES",
     "KNOWN_ACTION_NAMES",
     "env_info_of",
+    "export_onnx",
+    "export_c",
+    "export_python",
 ]
 
 def _fmt(v: float, precision) -> str:
