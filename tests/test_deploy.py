@@ -49,7 +49,15 @@ def lunar():
     return f
 
 
-@pytest.fixture(scope="module", params=["cartpole", "lunar"])
+@pytest.fixture(scope="module")
+def deep():
+    """Trees of more than 64 leaves: the forest then predicts with the traversal kernels, not the bit-vector ones."""
+    f = _fit(3, 3, 0, 100, 2)
+    assert f.flat()._qs is None and f.flat().n_leaves_per_tree().max() > 64
+    return f
+
+
+@pytest.fixture(scope="module", params=["cartpole", "lunar", "deep"])
 def forest(request):
     return request.getfixturevalue(request.param)
 
@@ -281,6 +289,25 @@ def test_c_source_compiles_cleanly_and_reproduces_act_and_predict(forest, tmp_pa
         acts, q = _c_run(lib, X, forest.flat().n_actions)
         np.testing.assert_array_equal(acts, forest.act(X))
         np.testing.assert_array_equal(q, forest.predict(X))  # bit for bit, FMA-capable flags or not
+
+
+def test_the_states_catch_a_build_that_fuses_multiply_adds(cartpole, tmp_path):
+    """Without the source's guard, a compiler allowed to contract a*b + c*d into a fused multiply-add (and a CPU
+    that has one) rounds the cut sums differently, and the states on cut lines then act differently: the guard
+    is what the bit-for-bit result rests on, and these states are sharp enough to show it."""
+    _needs_cc()
+    flags = _fma_flags()
+    src = export_c(cartpole).replace('#pragma GCC optimize ("fp-contract=off")', "").replace(
+        "#pragma STDC FP_CONTRACT OFF", "")
+    (tmp_path / "probe.c").write_text(src)
+    asm = subprocess.run([CC, "-std=c99", *flags, "-S", "-o", "-", str(tmp_path / "probe.c")], capture_output=True,
+                         text=True).stdout
+    if not flags or "fmadd" not in asm.lower():
+        pytest.skip("this compiler or CPU does not fuse multiply-adds here: nothing to show")
+    lib = _compile(src, tmp_path, flags)
+    X = _states(cartpole)
+    acts, q = _c_run(lib, X, 2)
+    assert np.sum(acts != cartpole.act(X)) > 0 and np.sum(np.any(q != cartpole.predict(X), axis=1)) > 0
 
 
 def test_c_functions_called_one_state_at_a_time(lunar, tmp_path):
