@@ -86,6 +86,46 @@ def _compile_c(src: str, work: Path):
     return ctypes.CDLL(str(lib)), obj_bytes, f"{cc} {' '.join(flags)}"
 
 
+def _on_cut_lines(flat, X, seed=0):
+    """X with, in every row, one raw-feature cut's x[f1] solved from w1 x[f1] + w2 x[f2] = b and moved by -1..1
+    ulp: states on and next to the cut lines, where a differently rounded cut sum flips the branch."""
+    rng = np.random.default_rng(seed)
+    d = flat.n_features
+    ks = np.flatnonzero((flat.left >= 0) & (flat.f1 < d) & (flat.f2 < d) & (flat.f1 != flat.f2) & (flat.w1 != 0))
+    X = X.copy()
+    if ks.size == 0:
+        return X
+    k = rng.choice(ks, len(X))
+    rows = np.arange(len(X))
+    sol = (flat.b[k] - flat.w2[k] * X[rows, flat.f2[k]]) / flat.w1[k]
+    step = rng.integers(-1, 2, len(X))
+    sol = np.where(step > 0, np.nextafter(sol, np.inf), np.where(step < 0, np.nextafter(sol, -np.inf), sol))
+    X[rows, flat.f1[k]] = sol
+    return X
+
+
+def _fused_build_disagreements(src: str, work: Path, X, forest):
+    """How many of X the C source, stripped of its fp-contract guard and built with ``-O3 -march=native
+    -ffp-contract=fast``, acts on differently from the forest (None if this compiler takes no such flags)."""
+    cc = shutil.which(os.environ.get("CC", "cc"))
+    src = src.replace('#pragma GCC optimize ("fp-contract=off")', "").replace("#pragma STDC FP_CONTRACT OFF", "")
+    (work / "fused").mkdir(exist_ok=True)
+    (work / "fused" / "policy.c").write_text(src)
+    (work / "fused" / "driver.c").write_text(_DRIVER)
+    lib = work / "fused" / "lib.so"
+    out = subprocess.run([cc, "-std=c99", "-O3", "-march=native", "-ffp-contract=fast", "-shared", "-fPIC", "-o",
+                          str(lib), str(work / "fused" / "driver.c")], capture_output=True)
+    if out.returncode != 0:
+        return None
+    return int(np.sum(_c_acts(ctypes.CDLL(str(lib)), X) != forest.act(X)))
+
+
+def _c_acts(lib, X):
+    acts = np.empty(len(X), np.intc)
+    lib.batch_act(ctypes.c_void_p(X.ctypes.data), ctypes.c_long(len(X)), ctypes.c_void_p(acts.ctypes.data))
+    return acts
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="CartPole-v1")
@@ -140,10 +180,15 @@ def main(argv=None):
             lib.batch_act(xb_p, n_b, out_p)
             return out
 
+        on_cut = _on_cut_lines(flat, Xb)
+        assert np.array_equal(_c_acts(lib, on_cut), forest.act(on_cut)), "C on cut lines"
+        fused = (_fused_build_disagreements(src, work, Xb, forest), _fused_build_disagreements(src, work, on_cut,
+                                                                                                forest))
         add("C qbsp_act via ctypes, one state", lambda: [lib.qbsp_act(a) for a in addrs], len(Xs),
             lambda: [lib.qbsp_act(a) for a in addrs])
         add("C qbsp_act looped over a batch in C", c_batch, len(Xb), c_batch)
 
+    fused = (None, None) if lib is None else fused
     onnx_note = ""
     try:
         import onnxruntime as ort
@@ -199,6 +244,10 @@ def main(argv=None):
     print(f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after (1 min); "
           f"best of {args.repeat}; {len(Xs)} single states, {len(Xb)} batch states")
     print(f"C: {cc if lib is not None else 'no compiler'}; {onnx_note}" + (f"; {dqn_note}" if dqn_note else ""))
+    if lib is not None and fused[0] is not None:
+        print(f"C without its fp-contract guard, built with -O3 -march=native -ffp-contract=fast: {fused[0]} of the "
+              f"{len(Xb)} batch states and {fused[1]} of the same states moved onto a cut line act differently "
+              f"(with the guard, at -O2: 0 and 0)")
     print()
     print(f"| {'what':<42} | {'µs / state':>10} | {'× numba act(x)':>14} |")
     print(f"|{'-' * 44}|{'-' * 12}:|{'-' * 15}:|")
