@@ -234,6 +234,10 @@ def main(argv=None):
         except Exception as exc:  # no torch / no zoo entry for this env: the table goes on without the row
             dqn_note = f"no DQN row ({type(exc).__name__}: {exc})"
 
+    # (not an export's doing: what rounding the states themselves to float32 does to the forest's actions)
+    f32 = int(np.sum(forest.act(Xb.astype(np.float32).astype(np.float64)) != ref_b))
+    f32_cut = int(np.sum(forest.act(on_cut.astype(np.float32).astype(np.float64)) != forest.act(on_cut))) \
+        if lib is not None else None
     load_before = os.getloadavg()
     best = _best(fns, args.repeat)
     load_after = os.getloadavg()
@@ -248,6 +252,9 @@ def main(argv=None):
         print(f"C without its fp-contract guard, built with -O3 -march=native -ffp-contract=fast: {fused[0]} of the "
               f"{len(Xb)} batch states and {fused[1]} of the same states moved onto a cut line act differently "
               f"(with the guard, at -O2: 0 and 0)")
+    print(f"states rounded to float32 first: {f32} of the {len(Xb)} batch states"
+          + ("" if f32_cut is None else f" and {f32_cut} of those on a cut line") + " change action (any export "
+          "given the rounded states answers as forest.act on them)")
     print()
     print(f"| {'what':<42} | {'µs / state':>10} | {'× numba act(x)':>14} |")
     print(f"|{'-' * 44}|{'-' * 12}:|{'-' * 15}:|")
