@@ -72,9 +72,8 @@ def _on_cut_states(flat, base, rng):
     rows = np.arange(out.shape[0])
     f1, f2 = flat.f1[k], flat.f2[k]
     sol = (flat.b[k] - flat.w2[k] * out[rows, f2]) / flat.w1[k]
-    for _ in range(3):  # (f1 == f2 cuts: re-solve against the moved value)
-        same = f1 == f2
-        sol[same] = flat.b[k[same]] / (flat.w1[k[same]] + flat.w2[k[same]])
+    same = f1 == f2  # (a cut on one feature: w1 x + w2 x = b)
+    sol[same] = flat.b[k[same]] / (flat.w1[k[same]] + flat.w2[k[same]])
     steps = rng.integers(-2, 3, out.shape[0])
     for s in (-2, -1, 1, 2):
         sel = steps == s
@@ -85,8 +84,8 @@ def _on_cut_states(flat, base, rng):
 
 
 def _states(forest, n=N_STATES, seed=0):
-    """n states: the forest's window, uniform inside and far outside the range it learned on, states on its
-    cut lines, and huge ones whose cut sums overflow (inf - inf = NaN: the left child, in every kernel)."""
+    """n states: the forest's window, uniform inside and far outside the range it learned on, huge ones (up to
+    the largest double) and states on its cut lines."""
     rng = np.random.default_rng(seed)
     flat = forest.flat()
     W = forest._window.states
@@ -94,16 +93,20 @@ def _states(forest, n=N_STATES, seed=0):
     q = n // 5
     inside = rng.uniform(lo, hi, (q, W.shape[1]))
     outside = rng.uniform(lo - 10 * (hi - lo), hi + 10 * (hi - lo), (q, W.shape[1]))
-    huge = rng.choice([-1.0, 1.0], (n // 50, W.shape[1])) * 10.0 ** rng.uniform(150, 308, (n // 50, W.shape[1]))
+    huge = rng.choice([-1.0, 1.0], (n // 50, W.shape[1])) * 10.0 ** rng.uniform(300, 308.25, (n // 50, W.shape[1]))
     window = W[rng.integers(0, W.shape[0], q)]
     rest = n - 3 * q - huge.shape[0]
     on_cut = _on_cut_states(flat, W[rng.integers(0, W.shape[0], rest)], rng)
     X = np.vstack([window, inside, outside, huge, on_cut])
     assert X.shape == (n, flat.n_features) and np.all(np.isfinite(X))
-    Xc = flat.cut_features(on_cut)
     internal = flat.left >= 0
-    V = flat.w1[internal] * Xc[:, flat.f1[internal]] + flat.w2[internal] * Xc[:, flat.f2[internal]]
-    assert np.sum(np.any(V == flat.b[internal], axis=1)) > rest // 10  # many states exactly on a cut line
+
+    def cut_sums(S):
+        Xc = flat.cut_features(S)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return flat.w1[internal] * Xc[:, flat.f1[internal]] + flat.w2[internal] * Xc[:, flat.f2[internal]]
+
+    assert np.sum(np.any(cut_sums(on_cut) == flat.b[internal], axis=1)) > rest // 10  # exactly on a cut line
     return X
 
 
@@ -115,11 +118,6 @@ def _tied(forest):
     arrays["value"] = np.round(arrays["value"] * 4) / 4
     arrays["bias"] = np.round(arrays["bias"] * 4) / 4
     return FlatForest.from_arrays(meta, arrays)
-
-
-def _check(forest, X, acts, q):
-    np.testing.assert_array_equal(acts, forest.act(X))
-    np.testing.assert_allclose(q, forest.predict(X), rtol=0, atol=1e-9)
 
 
 def _count_ties(flat, X):
@@ -138,6 +136,23 @@ def _rounding_forest():
                       value=[[3.0, 3.0], [0.0, 0.0], [1.0, 1.0 + ulp], [1.0, 1.0 - ulp]], bias=[0.0, 0.0],
                       n_samples=np.ones(4), sse=np.zeros(4), lo=np.zeros(2), scale=np.ones(2),
                       tree_kind=("value", "advantage"), tree_action=[-1, 1])
+
+
+def _overflow_forest():
+    """One cut, 4 x0 - 4 x1 >= 0 -> action 1: at |x| = 1e308 both products overflow, and inf - inf is NaN, which
+    every kernel sends left (``v >= b`` is false), not right (as ``not v < b`` would)."""
+    return FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1], f1=[0, 0, 0], f2=[1, 0, 0],
+                      w1=[4.0, 0, 0], w2=[-4.0, 0, 0], b=[0.0, 0, 0], value=[[0, 0], [1.0, 0], [0, 1.0]],
+                      bias=[0.0, 0.0], n_samples=np.ones(3), sse=np.zeros(3), lo=np.zeros(2), scale=np.ones(2))
+
+
+OVERFLOW_STATES = np.array([[1e308, 1e308], [1e308, -1e308], [-1e308, -1e308], [-1e308, 1e308], [1.0, 1.0]])
+
+
+def test_the_overflow_forest_sends_nan_cut_sums_left():
+    flat = _overflow_forest()
+    assert flat.act(OVERFLOW_STATES).tolist() == [0, 1, 0, 0, 1]
+    assert [flat.act(x) for x in OVERFLOW_STATES] == [0, 1, 0, 0, 1]
 
 
 def test_the_rounding_forest_separates_act_from_the_argmax_of_predict():
@@ -219,6 +234,8 @@ def test_python_module_follows_the_tie_rule_and_the_act_trees(lunar):
     exec(export_python(rounding), policy)
     assert [policy["act"](x) for x in ([0.0, 0.0], [1.0, 0.0])] == [1, 0]
     assert policy["q_values"](np.float32([0.0, 0.0])) == rounding.predict(np.zeros(2)).tolist()
+    exec(export_python(_overflow_forest()), policy)
+    assert [policy["act"](x) for x in OVERFLOW_STATES] == [0, 1, 0, 0, 1]
 
 
 # ---------------------------------------------------------------------------- C
@@ -333,6 +350,9 @@ def test_c_functions_called_one_state_at_a_time(lunar, tmp_path):
     rounding = _compile(export_c(_rounding_forest()), tmp_path / "r")
     got = [rounding.qbsp_act(np.ascontiguousarray(x, np.float64).ctypes.data_as(dp)) for x in ([0, 0], [1, 0])]
     assert got == [1, 0]
+    (tmp_path / "o").mkdir()
+    over = _compile(export_c(_overflow_forest()), tmp_path / "o")
+    assert _c_run(over, OVERFLOW_STATES, 2)[0].tolist() == [0, 1, 0, 0, 1]
 
 
 def test_c_refuses_builds_that_would_answer_differently(cartpole, tmp_path):
@@ -398,6 +418,8 @@ def test_onnx_ties_float32_input_and_non_finite_rows(lunar):
     np.testing.assert_array_equal(q32, lunar.predict(X32))
     r = ort.InferenceSession(export_onnx(_rounding_forest()), providers=["CPUExecutionProvider"])
     assert r.run(["action"], {"states": np.array([[0.0, 0.0], [1.0, 0.0]])})[0].tolist() == [1, 0]
+    o = ort.InferenceSession(export_onnx(_overflow_forest()), providers=["CPUExecutionProvider"])
+    assert o.run(["action"], {"states": OVERFLOW_STATES})[0].tolist() == [0, 1, 0, 0, 1]
 
 
 def test_onnx_graph_uses_no_op_that_could_reorder_a_sum():

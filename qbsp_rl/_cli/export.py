@@ -122,7 +122,11 @@ def _deploy(forest, args) -> int:
     if args.format == "onnx":
         if args.out is None:
             raise ValueError("--format onnx needs --out PATH (the model is binary).")
-        deploy.export_onnx(forest, args.out)
+        try:
+            deploy.export_onnx(forest, args.out)
+        except ImportError as exc:  # the deploy extra is missing: a setup problem, not a bug
+            print(f"qbsp-rl export: error: {exc}", file=sys.stderr)
+            return 2
     elif args.format == "c":
         text = deploy.export_c(forest, args.out, prefix=args.prefix)
     else:
