@@ -490,3 +490,20 @@ def test_cli_writes_each_format(cartpole, tmp_path, capsys):
     assert "--format onnx needs --out PATH" in capsys.readouterr().err
     assert main(["export", str(saved), "--format", "text"]) == 0  # the reading formats still work
     assert capsys.readouterr().out.startswith(f"Q-BSP forest: {cartpole.flat().n_trees} trees, 4 features")
+
+
+def test_a_forest_of_single_leaves_exports_everywhere(tmp_path):
+    """No cut at all (depth 0): the bias plus constant rows, and the tie between actions 0 and 1 goes to 0."""
+    flat = FlatForest(n_features=3, n_actions=3, tree_offset=[0, 1], left=[-1], f1=[0], f2=[0], w1=[0.0], w2=[0.0],
+                      b=[0.0], value=[[0.5, 0.5, 0.25]], bias=[0.0, 0.0, 0.125], n_samples=np.ones(1),
+                      sse=np.zeros(1), lo=np.zeros(3), scale=np.ones(3))
+    X = np.random.default_rng(0).normal(size=(5, 3))
+    policy = {}
+    exec(export_python(flat), policy)
+    assert [policy["act"](x) for x in X] == [0] * 5 and policy["q_values"](X[0]) == [0.5, 0.5, 0.375]
+    ort = pytest.importorskip("onnxruntime")
+    q, acts = ort.InferenceSession(export_onnx(flat), providers=["CPUExecutionProvider"]).run(None, {"states": X})
+    assert acts.tolist() == [0] * 5 and q.tolist() == [[0.5, 0.5, 0.375]] * 5
+    _needs_cc()
+    acts, q = _c_run(_compile(export_c(flat), tmp_path), X, 3)
+    assert acts.tolist() == [0] * 5 and q.tolist() == [[0.5, 0.5, 0.375]] * 5

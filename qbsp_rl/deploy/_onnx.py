@@ -123,13 +123,15 @@ def _model(onnx, p: Program, dtype: str):
         c = g.op("Concat", x, z, axis=1)
 
     # the descent: leaves loop onto themselves (next = the leaf, cut 0 * c + 0 * c >= 1 false)
-    internal = p.left >= 0
-    nxt = g.const(np.where(internal, p.left, np.arange(p.left.shape[0])).astype(np.int64), "next")
-    f1, f2 = g.const(p.f1.astype(np.int64), "f1"), g.const(p.f2.astype(np.int64), "f2")
-    w1, w2, b = g.const(p.w1, "w1"), g.const(p.w2, "w2"), g.const(p.b, "b")
     shape_nT = g.op("Concat", n_rows, g.const(np.array([T], np.int64)), axis=0)
     node = g.op("Expand", g.const(p.roots.reshape(1, T).astype(np.int64), "roots"), shape_nT)  # (n, T)
-    for _ in range(int(p.depths.max(initial=0))):
+    depth = int(p.depths.max(initial=0))
+    if depth:  # (a forest of single leaves has no cut to read: no tables the runtime would drop unused)
+        internal = p.left >= 0
+        nxt = g.const(np.where(internal, p.left, np.arange(p.left.shape[0])).astype(np.int64), "next")
+        f1, f2 = g.const(p.f1.astype(np.int64), "f1"), g.const(p.f2.astype(np.int64), "f2")
+        w1, w2, b = g.const(p.w1, "w1"), g.const(p.w2, "w2"), g.const(p.b, "b")
+    for _ in range(depth):
         v1 = g.op("Mul", g.op("Gather", w1, node), g.op("GatherElements", c, g.op("Gather", f1, node), axis=1))
         v2 = g.op("Mul", g.op("Gather", w2, node), g.op("GatherElements", c, g.op("Gather", f2, node), axis=1))
         right = g.op("Cast", g.op("GreaterOrEqual", g.op("Add", v1, v2), g.op("Gather", b, node)), to=TP.INT64)
