@@ -8,8 +8,9 @@ itself and its cut ``0 * c + 0 * c >= 1`` is false, so it stays. The graph repea
 the deepest tree is deep. This is the traversal kernel of :mod:`qbsp_rl.model._kernels.predict` written in
 tensors: the same operations in the same order, the graph's size grows with the depth rather than the node
 count (a per-node decision and path-indicator scheme evaluates every node for every state, and needs a
-product or a reduction to find the leaf), and no ``MatMul``, ``Gemm`` or reduction ever touches a value a
-comparison or the argmax reads. The leaves' rows are then added to the bias one tree at a time, in tree
+product or a reduction to find the leaf), and no ``MatMul``, ``Gemm`` or reduction ever touches a cut sum,
+a Q-value or the argmax (the one reduction, a sum of ``x - x`` per row that flags non-finite states, is exact in
+any order: zeros, or NaN). The leaves' rows are then added to the bias one tree at a time, in tree
 order, and the argmax is a chain of ``Greater`` / ``Where`` (the first maximum wins), not ``ArgMax``, whose
 tie rule a runtime might implement otherwise.
 """
