@@ -98,7 +98,9 @@ def _source(p: Program, prefix: str) -> str:
     d, m, k, nc = p.n_features, p.n_actions, p.n_directions, p.n_cut_features
     idx = lambda v: str(int(v))  # noqa: E731
     out = [_header(p, prefix, P), """#if defined(__GNUC__) && !defined(__clang__)
-/* GCC does not implement the standard pragma below (and warns about it); this is its equivalent */
+/* GCC does not implement the standard pragma below (and warns about it); this is its equivalent, restored at
+ * the end of the file so that a program that #includes it keeps its own options */
+#pragma GCC push_options
 #pragma GCC optimize ("fp-contract=off")
 #else
 #pragma STDC FP_CONTRACT OFF
@@ -206,5 +208,11 @@ int {prefix}_act(const double *x)
         if (q[a] > q[best]) best = a;
     return best;
 }}
+
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC pop_options
+#else
+#pragma STDC FP_CONTRACT DEFAULT
+#endif
 """)
     return "".join(out)
