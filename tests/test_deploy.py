@@ -488,6 +488,10 @@ def test_cli_writes_each_format(cartpole, tmp_path, capsys):
     assert capsys.readouterr().out == export_python(cartpole)
     assert main(["export", str(saved), "--format", "onnx"]) == 2
     assert "--format onnx needs --out PATH" in capsys.readouterr().err
+    assert main(["export", str(saved), "--format", "c", "--prefix", "9lives"]) == 2
+    assert "'prefix' must be a C identifier" in capsys.readouterr().err
+    assert main(["export", str(saved), "--format", "c", "--prefix", "cp"]) == 0
+    assert "int cp_act(const double *x)" in capsys.readouterr().out
     assert main(["export", str(saved), "--format", "text"]) == 0  # the reading formats still work
     assert capsys.readouterr().out.startswith(f"Q-BSP forest: {cartpole.flat().n_trees} trees, 4 features")
 
