@@ -219,7 +219,7 @@ def test_a_thinned_forest_does_not_depend_on_n_jobs_and_cuts_the_features_that_m
 
 def test_split_rate_auto_switches_on_the_number_of_pairs_and_is_validated():
     rng = np.random.default_rng(5)
-    for d, expected in ((8, "exact"), (9, "thinned")):
+    for d, expected in ((11, "exact"), (12, "thinned")):
         X = rng.uniform(size=(200, d))
         f = qbsp_rl.QBSPForest(2, n_directions=0, max_leaves=4, seed=0).partial_fit(X, np.stack([X[:, 0], -X[:, 0]], 1))
         assert f.split_rate_ == expected

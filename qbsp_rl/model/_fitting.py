@@ -180,7 +180,7 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
             n_candidates=n_cand, min_child=int(forest.min_child_samples),
             rank_tilt=(_RANK_TILT * float(forest.ranking_temperature) / _ranking.worst_term(forest.ranking_loss, m)
                        if use_rank else 0.0),
-            rank_mode=rank_mode, hulls=hulls, thinned=thinned)
+            rank_mode=rank_mode, hulls=hulls, thinned=thinned, screen=forest.candidate_pairs == "screened")
         winner = _smc.ordered_smc(
             data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,
             n_stages=forest.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,

@@ -46,7 +46,7 @@ class TreeData:
 
     def __init__(self, X, Y, pairs, m0, tau2, sigma2, min_leaf, max_leaves, use_rank, base, amapw, trank,
                  n_candidates=0, min_child=1, subsample=_lay.SUBSAMPLE, rank_tilt=0.0, rank_mode=0,
-                 hulls=None, thinned=False):
+                 hulls=None, thinned=False, screen=False):
         N = X.shape[0]
         base = np.ascontiguousarray(base, np.float64)
         amapw = np.ascontiguousarray(amapw, np.float64)
@@ -69,7 +69,7 @@ class TreeData:
         if thinned and X.shape[1] < 2:
             raise ValueError(f"thinned rates need at least 2 features. Got {X.shape[1]} instead.")
         self.cfg = _lay.Config(int(min_leaf), int(min_child), int(max_leaves), bool(use_rank), int(n_candidates),
-                               int(subsample), bool(thinned))
+                               int(subsample), bool(thinned), bool(thinned and screen))
         self._const = None
         self._scratch = threading.local()
 

@@ -35,9 +35,10 @@ _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algo
 # 4 and at most 16 angles per pair (docs/algorithm.md §7.1, session 11)
 _AUTO_CANDIDATE_BUDGET = 96
 _SPLIT_RATES = ("auto", "exact", "thinned")
+_CANDIDATE_PAIRS = ("screened", "prior")
 # split_rate="auto": thinned rates above this many feature pairs (docs/algorithm.md §8.4), with this many
 # candidates per leaf in all when n_candidates="auto"
-_AUTO_THINNED_PAIRS = 28
+_AUTO_THINNED_PAIRS = 55
 _AUTO_THINNED_CANDIDATES = 96
 # max_leaves="auto" never passes this: a policy a person can read, at any number of features (§8.4)
 _AUTO_LEAVES_MAX = 64
@@ -118,8 +119,15 @@ class QBSPForest:
         grow with P = c (c - 1) / 2). ``"thinned"`` builds none: the prior's lines are drawn by thinning
         against the leaf's feature box (exactly the prior's law), the K = ``n_candidates`` candidates are K
         such lines over all pairs, and r enters the split decision through unbiased estimates
-        (docs/algorithm.md §8), so a leaf costs O(n c + K n), not O(P n). ``"auto"``: thinned above 28 pairs
-        (from 9 cut features on), exact below (:attr:`split_rate_`).
+        (docs/algorithm.md §8), so a leaf costs O(n c + K n), not O(P n). ``"auto"``: thinned above 55 pairs
+        (from 12 cut features on), exact below (:attr:`split_rate_`): LunarLander-v3's 11 cut features stay
+        exact, which measured 0.87x CART's RMSE against 0.99x thinned (docs/algorithm.md §8.4).
+    candidate_pairs : {"screened", "prior"}, default "screened"
+        Where thinned rates take their candidates: ``"prior"`` K of the prior's lines (pairs ∝ perimeter, the
+        paper's law); ``"screened"`` a data-aware proposal, pairs of features with high screening scores (the
+        best one-feature split of the leaf's subsample) mixed with uniformly drawn pairs, each candidate weighted
+        by its prior-to-proposal density ratio so that the target stays the paper's posterior (docs/algorithm.md
+        §8.2): with few of many features that matter, prior lines rarely touch them. Ignored with exact rates.
     n_particles : int or "auto", default "auto"
         Free SMC particles R per stage (the reference is one more). ``"auto"`` is 1 with the posterior
         proposal and 20 with the prior one (the paper's setting). One free particle measured as well as
@@ -202,7 +210,8 @@ class QBSPForest:
     """
 
     def __init__(self, n_actions, *, target="advantage", trees_per_action=1, max_leaves="auto", budget=None,
-                 proposal="posterior", n_candidates="auto", split_rate="auto", n_particles="auto", n_stages=8,
+                 proposal="posterior", n_candidates="auto", split_rate="auto", candidate_pairs="screened",
+                 n_particles="auto", n_stages=8,
                  ranking_weight=0.9,
                  ranking_temperature=1.0, ranking_loss="rank", leaf_values="posterior", n_directions="auto",
                  window=30_000,
@@ -215,6 +224,7 @@ class QBSPForest:
         self.proposal = proposal
         self.n_candidates = n_candidates
         self.split_rate = split_rate
+        self.candidate_pairs = candidate_pairs
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.ranking_weight = ranking_weight
@@ -239,7 +249,8 @@ class QBSPForest:
         return {
             "n_actions": self.n_actions, "target": self.target, "trees_per_action": self.trees_per_action,
             "max_leaves": self.max_leaves, "budget": self.budget, "proposal": self.proposal,
-            "n_candidates": self.n_candidates, "split_rate": self.split_rate, "n_particles": self.n_particles,
+            "n_candidates": self.n_candidates, "split_rate": self.split_rate,
+            "candidate_pairs": self.candidate_pairs, "n_particles": self.n_particles,
             "n_stages": self.n_stages, "ranking_weight": self.ranking_weight,
             "ranking_temperature": self.ranking_temperature, "ranking_loss": self.ranking_loss,
             "leaf_values": self.leaf_values, "n_directions": self.n_directions, "window": self.window,
@@ -256,6 +267,7 @@ class QBSPForest:
         check_option(self.target, "target", owner, _TARGETS)
         check_option(self.proposal, "proposal", owner, _PROPOSALS)
         check_option(self.split_rate, "split_rate", owner, _SPLIT_RATES)
+        check_option(self.candidate_pairs, "candidate_pairs", owner, _CANDIDATE_PAIRS)
         check_option(self.ranking_loss, "ranking_loss", owner, _ranking.LOSSES)
         check_option(self.leaf_values, "leaf_values", owner, _LEAF_VALUES)
         for name in ("trees_per_action", "n_stages", "window", "min_leaf_samples", "min_child_samples",
@@ -308,7 +320,7 @@ class QBSPForest:
     @property
     def split_rate_(self) -> str:
         """The leaves' cut rates in use, ``"exact"`` or ``"thinned"`` (``"auto"`` resolved for this forest's cut
-        features, raw and derived: thinned above 28 feature pairs, i.e. from 9 cut features on)."""
+        features, raw and derived: thinned above 55 feature pairs, i.e. from 12 cut features on)."""
         self._check_fitted()
         return "thinned" if self._resolve_thinned(self._lo.shape[0]) else "exact"
 

@@ -25,7 +25,8 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     n_candidates (K: 0 = the paper's prior proposal, K >= 1 = the posterior proposal with K candidate
     angles per dimension pair, or K candidates in all when thinned), subsample (points the candidates are
     scored on), thinned (the leaves' rates and the prior's lines by thinning against the feature box, no
-    hull per pair: docs/algorithm.md §8; ``pe`` is then unused and may have a single column).
+    hull per pair: docs/algorithm.md §8; ``pe`` is then unused and may have a single column), screen (thinned:
+    candidates from the data-aware proposal of screened features instead of the prior's lines).
 ``Particle`` — one SMC particle's nodes (capacity C) and per-point state:
     left, right (int32, -1 = leaf), pair (int32), cc, ss, uu (cut: left iff cc x[d1] + ss x[d2] < uu),
     tsplit (+inf for leaves), start, end (int64 ranges into perm), S (C, mo) sums of shifted targets,
@@ -45,7 +46,8 @@ growing a particle's node capacity builds a new tuple around the enlarged arrays
     the hulls of all pairs read contiguous rows instead of gathering through perm pair after pair; ext_hi,
     ext_lo (d,) the local index of each feature's first largest and smallest value there (the hulls' axis
     extremes, found once for all pairs); hlen (N + 1,) the edge lengths of the hull in hx / hy; blo, bhi (d,)
-    the feature box of the leaf being prepared or decided (thinned rates).
+    the feature box of the leaf being prepared or decided (thinned rates); fscore (d,) the features' screening
+    weights (screened candidates).
     sx (d, S), sy (S, mo), sdlt (S, B): the rows of a leaf's scoring subsample (S = SUBSAMPLE),
     gathered once for its M candidates (:func:`qbsp_rl.model._kernels.posterior.gather_subsample`); bsum, bacc
     (B bins) and q_* (the 2 (B - 1) rank queries of one candidate and their order): the work space of
@@ -64,7 +66,7 @@ Window = namedtuple("Window", ["X", "Y", "pairs", "tau2", "sigma2", "base", "ama
                                "rk_mode", "rk_kappa", "rk_t0", "rk_pos", "rk_val", "rk_dlt", "wh_x", "wh_y",
                                "wh_off"])
 Config = namedtuple("Config", ["min_leaf", "min_child", "max_leaves", "use_rank", "n_candidates", "subsample",
-                               "thinned"])
+                               "thinned", "screen"])
 Particle = namedtuple("Particle", ["left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S",
                                    "logm", "pe", "rate", "zhat", "cand_p", "cand_c", "cand_s", "cand_u",
                                    "perm", "pred", "rterm", "st", "ist"])
@@ -74,7 +76,7 @@ Scratch = namedtuple("Scratch", ["bufx", "bufy", "hx", "hy", "work", "z", "zs", 
                                  "lk_z", "lk_idx", "lk_k1", "lk_k2", "lk_i2", "lk_hist", "lk_pos", "lk_val",
                                  "xt", "sx", "sy", "sdlt", "bsum", "bacc", "q_k", "q_at", "q_sign",
                                  "q_ord", "pos_pt", "pos_dlt", "g_val", "g_start", "g_of", "g_sum",
-                                 "ext_hi", "ext_lo", "hlen", "blo", "bhi"])
+                                 "ext_hi", "ext_lo", "hlen", "blo", "bhi", "fscore"])
 
 # The node fields of a particle (capacity-sized; the rest are point-sized or fixed)
 NODE_FIELDS = ("left", "right", "pair", "cc", "ss", "uu", "tsplit", "start", "end", "S", "logm", "pe", "rate", "zhat",
@@ -118,4 +120,4 @@ def make_scratch(N: int, P: int, mo: int, m: int, K: int, cap: int, n_breaks: in
         pos_dlt=np.empty(SUBSAMPLE * nb), g_val=np.empty(n_breaks), g_start=np.empty(n_breaks + 1, np.int64),
         g_of=np.empty(n_breaks, np.int64), g_sum=np.empty(n_breaks),
         ext_hi=np.zeros(d, np.int64), ext_lo=np.zeros(d, np.int64), hlen=np.empty(N + 1), blo=np.empty(d),
-        bhi=np.empty(d))
+        bhi=np.empty(d), fscore=np.empty(d))

@@ -16,7 +16,12 @@ from .grow import gather_node, gathered_hull, leaf_g, node_perimeters, pair_hull
 from .rank import local_breakpoints
 from .rng import categorical, node_stream, uniform
 from .thin import (box_rate, first_hit, first_hit_given_hit, hits, leaf_box, pair_index, pilot_rate, propose_line,
-                   split_probability_estimate, survival_estimate)
+                   split_weight_estimate, survival_estimate)
+
+SCREEN_UNIFORM = 0.25  # share of the screened candidates whose pair is drawn uniformly (q covers every pair)
+SCREEN_FLOOR = 0.05    # every varying feature's screening weight is at least this share of the best one's
+SCREEN_AXIS = 0.25     # share of screened angles drawn near each feature's axis (two windows: 0.5 in all)
+SCREEN_AXIS_HALF = 0.1  # half-width (radians) of an axis window
 
 
 @njit(cache=True, nogil=True)
@@ -97,17 +102,148 @@ def _thinned_candidates(w, cfg, perm, a, b, fixed_p, fixed_c, fixed_s, rng, sc):
 
 
 @njit(cache=True, nogil=True)
-def _select(w, cfg, perm, a, b, S_row, g_parent, M, fixed_slot, rng, sc):
-    """Score the M candidates in ``sc.cand_*`` on a subsample, select one, compute its exact Z and draw its
-    offset; returns (pair, c, s, u, log Ẑ, log Z).
+def feature_scores(m, d, sc, out):
+    """Each feature's screening score on the gathered subsample: the largest drop of the summed squared error
+    of the targets that one axis split on that feature gives (0 for a feature constant there)."""
+    mo = sc.sy.shape[1]
+    tot = np.zeros(mo)
+    for i in range(m):
+        for o in range(mo):
+            tot[o] += sc.sy[i, o]
+    base = 0.0
+    for o in range(mo):
+        base += tot[o] * tot[o] / m
+    left = np.zeros(mo)
+    for f in range(d):
+        order = np.argsort(sc.sx[f, :m])
+        for o in range(mo):
+            left[o] = 0.0
+        best = 0.0
+        for r in range(m - 1):
+            q = order[r]
+            for o in range(mo):
+                left[o] += sc.sy[q, o]
+            if sc.sx[f, order[r + 1]] <= sc.sx[f, q]:
+                continue  # no split between equal values
+            nl = r + 1
+            nr = m - nl
+            g = 0.0
+            for o in range(mo):
+                rt = tot[o] - left[o]
+                g += left[o] * left[o] / nl + rt * rt / nr
+            if g - base > best:
+                best = g - base
+        out[f] = best
 
-    Candidate j (log prior-to-proposal factor ``sc.cand_w[j]``) is selected with probability
-    π_j ∝ a_j exp((n / m) log Z̃_j), Z̃ the :func:`direction_score` on a random subsample of m <= ``cfg.subsample``
-    points; then Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the selection scores
-    (multiple-try importance sampling, docs/algorithm.md §3.2). With ``fixed_slot >= 0`` that candidate is
-    the one returned (the reference particle's cut: §3.4)."""
+
+@njit(cache=True, nogil=True)
+def _screened_candidates(w, cfg, perm, a, b, m, fixed_p, fixed_c, fixed_s, r_pilot, rng, sc):
+    """The thinned rate's data-aware candidates (docs/algorithm.md §8.2): M = ``cfg.n_candidates`` (pair, θ) from
+    q = (1 − ε) q_screen + ε q_uniform, ε = SCREEN_UNIFORM: q_screen draws i, then j ≠ i, ∝ the features'
+    screening scores on the subsample (:func:`feature_scores`, floored so that every varying feature keeps mass),
+    q_uniform a pair uniformly; θ given the pair follows its box's width. Each candidate's log factor
+    ``sc.cand_w`` = log(l_p(θ) / (r̂ q(p, θ))): the prior's density over q's, l_p(θ) the points' projection width,
+    r̂ the pilot rate (a common factor: it cancels in the selection and is undone in the weight). The sample
+    (box, subsample) must be drawn: ``sc.blo, sc.bhi``, ``sc.sx``."""
+    M = cfg.n_candidates
+    d = w.X.shape[1]
+    P = w.pairs.shape[0]
+    pi = sc.fscore
+    feature_scores(m, d, sc, pi)
+    top = 0.0
+    for f in range(d):
+        top = max(top, pi[f])
+    tot = 0.0
+    for f in range(d):
+        live = sc.bhi[f] > sc.blo[f]
+        pi[f] = (pi[f] + SCREEN_FLOOR * top + 1e-300) if live else 0.0
+        tot += pi[f]
+    for f in range(d):
+        pi[f] /= tot
+    for j in range(M):
+        if j == 0 and fixed_p >= 0:
+            pp = fixed_p
+            i1 = w.pairs[pp, 0]
+            i2 = w.pairs[pp, 1]
+            c = fixed_c
+            s = fixed_s
+        else:
+            if uniform(rng) < SCREEN_UNIFORM:
+                pp = min(int(uniform(rng) * P), P - 1)
+                i1 = w.pairs[pp, 0]
+                i2 = w.pairs[pp, 1]
+            else:
+                i1 = categorical(rng, pi, d)
+                rest = 1.0 - pi[i1]
+                if rest <= 0.0:
+                    i2 = (i1 + 1) % d
+                else:
+                    old = pi[i1]
+                    pi[i1] = 0.0
+                    i2 = categorical(rng, pi, d)
+                    pi[i1] = old
+                if i2 < i1:
+                    i1, i2 = i2, i1
+                pp = pair_index(i1, i2, d)
+            wa = sc.bhi[i1] - sc.blo[i1]
+            wb = sc.bhi[i2] - sc.blo[i2]
+            if not wa + wb > 0.0:
+                sc.cand_p[j] = pp
+                sc.cand_c[j] = 1.0
+                sc.cand_s[j] = 0.0
+                sc.cand_w[j] = -np.inf  # a pair on which the points do not vary: no line cuts them
+                continue
+            v = uniform(rng)
+            if v < SCREEN_AXIS and wa > 0.0:    # near the axis of x_i1: θ within SCREEN_AXIS_HALF of 0 (≡ π)
+                theta = (SCREEN_AXIS_HALF * (2.0 * uniform(rng) - 1.0)) % np.pi
+            elif v < 2.0 * SCREEN_AXIS and wb > 0.0:  # near the axis of x_i2: θ within it of π / 2
+                theta = 0.5 * np.pi + SCREEN_AXIS_HALF * (2.0 * uniform(rng) - 1.0)
+            else:
+                phi = np.arccos(1.0 - 2.0 * uniform(rng))
+                if uniform(rng) * (wa + wb) < wa:
+                    theta = (phi + 0.5 * np.pi) % np.pi
+                else:
+                    theta = phi
+            if theta <= 0.0:
+                theta = np.pi
+            c = np.cos(theta)
+            s = np.sin(theta)
+        wa = max(sc.bhi[i1] - sc.blo[i1], 0.0)
+        wb = max(sc.bhi[i2] - sc.blo[i2], 0.0)
+        q_scr = 0.0
+        if pi[i1] < 1.0 and pi[i2] < 1.0:
+            q_scr = pi[i1] * pi[i2] * (1.0 / (1.0 - pi[i1]) + 1.0 / (1.0 - pi[i2]))
+        # θ's proposal density given the pair: the box's width law, mixed with the two axis windows (each taken
+        # only by a varying feature; otherwise its share falls to the width law)
+        th = np.arctan2(s, c) % np.pi
+        if th <= 0.0:
+            th = np.pi
+        ga = SCREEN_AXIS if wa > 0.0 else 0.0
+        gb = SCREEN_AXIS if wb > 0.0 else 0.0
+        g = (1.0 - ga - gb) * (wa * abs(c) + wb * abs(s)) / (2.0 * (wa + wb)) if wa + wb > 0.0 else 0.0
+        if ga > 0.0 and (th <= SCREEN_AXIS_HALF or th > np.pi - SCREEN_AXIS_HALF):
+            g += ga / (2.0 * SCREEN_AXIS_HALF)
+        if gb > 0.0 and abs(th - 0.5 * np.pi) <= SCREEN_AXIS_HALF:
+            g += gb / (2.0 * SCREEN_AXIS_HALF)
+        q = ((1.0 - SCREEN_UNIFORM) * q_scr + SCREEN_UNIFORM / P) * g
+        zlo = np.inf
+        zhi = -np.inf
+        for k in range(a, b):
+            z = c * w.X[perm[k], i1] + s * w.X[perm[k], i2]
+            zlo = min(zlo, z)
+            zhi = max(zhi, z)
+        sc.cand_p[j] = pp
+        sc.cand_c[j] = c
+        sc.cand_s[j] = s
+        sc.cand_w[j] = np.log((zhi - zlo) / (r_pilot * q)) if (zhi > zlo and q > 0.0) else -np.inf
+
+
+@njit(cache=True, nogil=True)
+def _subsample(w, cfg, perm, a, b, S_row, g_parent, rng, sc):
+    """The leaf's scoring subsample (with replacement) of m <= ``cfg.subsample`` points, gathered into scratch with
+    its sufficient statistics ``sc.SS`` (and its breakpoints with the ranking tilt); returns (m, g of the
+    subsample)."""
     n = b - a
-    # the subsample (with replacement) and its sufficient statistics
     m = n if n <= cfg.subsample else cfg.subsample
     mo = S_row.shape[0]
     if m == n:
@@ -125,10 +261,27 @@ def _select(w, cfg, perm, a, b, S_row, g_parent, M, fixed_slot, rng, sc):
             for o in range(mo):
                 sc.SS[o] += w.Y[q, o]
         g_sub = leaf_g(m, sc.SS, w.lgn, w.qcoef)
-    beta = n / m
     if w.rk_kappa > 0.0:
         local_breakpoints(w, sc.sub, m, sc)
     gather_subsample(w, sc.sub, m, sc)
+    return m, g_sub
+
+
+@njit(cache=True, nogil=True)
+def _select(w, cfg, perm, a, b, S_row, g_parent, M, fixed_slot, rng, sc, m=0, g_sub=0.0):
+    """Score the M candidates in ``sc.cand_*`` on a subsample, select one, compute its exact Z and draw its
+    offset; returns (pair, c, s, u, log Ẑ, log Z).
+
+    Candidate j (log prior-to-proposal factor ``sc.cand_w[j]``) is selected with probability
+    π_j ∝ a_j exp((n / m) log Z̃_j), Z̃ the :func:`direction_score` on a random subsample of m <= ``cfg.subsample``
+    points; then Ẑ = a_k Z_k / (M π_k), an unbiased estimate of E_prior[ρ] whatever the selection scores
+    (multiple-try importance sampling, docs/algorithm.md §3.2). With ``fixed_slot >= 0`` that candidate is
+    the one returned (the reference particle's cut: §3.4). ``m > 0``: the subsample is already drawn
+    (:func:`_subsample`, with its ``g_sub``)."""
+    n = b - a
+    if m <= 0:
+        m, g_sub = _subsample(w, cfg, perm, a, b, S_row, g_parent, rng, sc)
+    beta = n / m
     for j in range(M):
         la = sc.cand_w[j]
         if la == -np.inf:
@@ -190,6 +343,16 @@ def choose_direction(w, cfg, perm, a, b, S_row, g_parent, pe_row, need_pe, fixed
     if cfg.thinned:
         if n < 2:
             return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
+        if cfg.screen:
+            W = leaf_box(w.X, perm, a, b, sc.blo, sc.bhi)
+            if not W > 0.0:
+                return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
+            rate = pilot_rate(w.X, perm, a, b, sc.blo, sc.bhi, W, rng)
+            m, g_sub = _subsample(w, cfg, perm, a, b, S_row, g_parent, rng, sc)
+            _screened_candidates(w, cfg, perm, a, b, m, fixed_p, fixed_c, fixed_s, rate, rng, sc)
+            pp, c, s, u, lzh, lz = _select(w, cfg, perm, a, b, S_row, g_parent, cfg.n_candidates,
+                                           0 if fixed_p >= 0 else -1, rng, sc, m, g_sub)
+            return pp, c, s, u, lzh, lz, rate
         W = _thinned_candidates(w, cfg, perm, a, b, fixed_p, fixed_c, fixed_s, rng, sc)
         if not W > 0.0:
             return -1, 0.0, 0.0, 0.0, -np.inf, -np.inf, 0.0
@@ -416,7 +579,7 @@ def grow_stage_posterior(w, cfg, p, t1, quota, rng, sc, prior_cuts, key, defer, 
                 p.st[3] += (np.log(e) if e > 0.0 else -np.inf) - (l_no - lw)
                 p.tsplit[k] = t1
                 continue
-            q_sp = split_probability_estimate(w.X, p.perm, a, b, sc.blo, sc.bhi, W, dt, r, rng)
+            q_sp = split_weight_estimate(w.X, p.perm, a, b, sc.blo, sc.bhi, W, dt, r, cfg.screen, rng)
             p.st[3] += (np.log(q_sp) if q_sp > 0.0 else -np.inf) + p.zhat[k] - (l_sp - lw)
             t = first_hit_given_hit(w.X, p.perm, a, b, sc.blo, sc.bhi, W, tb, t1, rng)
             pp, c, s, u = cut_from_candidates(w, cfg, p, k, rng, sc)

@@ -10,7 +10,7 @@ from numba import njit
 from .grow import node_perimeters, partition_range, post_mean, rank_total, set_leaf
 from .direction import direction_logz
 from .posterior import _logaddexp, choose_direction
-from .thin import leaf_box, pilot_rate, split_probability_estimate, survival_estimate
+from .thin import leaf_box, pilot_rate, split_weight_estimate, survival_estimate
 
 
 @njit(cache=True, nogil=True)
@@ -178,7 +178,7 @@ def reference_logw(w, cfg, f, b_prev, b_time, rng, sc):
             # (as in grow_stage_posterior: docs/algorithm.md §8.3)
             Wb = leaf_box(w.X, f.perm, a, b, sc.blo, sc.bhi)
             if splits:
-                q_sp = split_probability_estimate(w.X, f.perm, a, b, sc.blo, sc.bhi, Wb, dt, r, rng)
+                q_sp = split_weight_estimate(w.X, f.perm, a, b, sc.blo, sc.bhi, Wb, dt, r, cfg.screen, rng)
                 total += (np.log(q_sp) if q_sp > 0.0 else -np.inf) + lzh - (np.log(ps) + lzh - lw)
             else:
                 e = survival_estimate(w.X, f.perm, a, b, sc.blo, sc.bhi, Wb, dt, rng)

@@ -240,3 +240,14 @@ def first_hit_given_hit(X, perm, a, b, lo, hi, W, t0, t1, rng):
             t += exponential(rng) / RB
             if t > t1:
                 break
+
+
+@njit(cache=True, nogil=True)
+def split_weight_estimate(X, perm, a, b, lo, hi, W, dt, r_pilot, screened, rng):
+    """The factor of the split branch's weight that multiplies exp(log Ẑ), unbiased: with prior candidates Ẑ is
+    unbiased for Z, and this is :func:`split_probability_estimate` (for 1 − e^{−r dt}); with screened ones
+    Ẑ = Ŷ / r_pilot, Ŷ unbiased for Y = r Z, and this is r_pilot dt ê(U dt), unbiased for r_pilot (1 − e^{−r dt}) / r
+    (docs/algorithm.md §8.3)."""
+    if screened:
+        return r_pilot * dt * survival_estimate(X, perm, a, b, lo, hi, W, uniform(rng) * dt, rng)
+    return split_probability_estimate(X, perm, a, b, lo, hi, W, dt, r_pilot, rng)
