@@ -107,6 +107,8 @@ def main(argv=None):
     ap.add_argument("--dims", type=int, nargs="+", default=[4, 8, 16])
     ap.add_argument("--wide", type=int, nargs="+", default=None, help="the wide-state sweep over these d")
     ap.add_argument("--wide-window", type=int, default=10_000)
+    ap.add_argument("--forest", default=None, help="--wide: QBSPForest parameters as a JSON object, e.g. "
+                    "'{\"split_rate\": \"exact\"}' for the reference row")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.wide:
@@ -134,18 +136,16 @@ def main(argv=None):
     return out
 
 
-if __name__ == "__main__":
-    main()
-
 
 def wide_main(args) -> dict:
     import multiprocessing as mp
 
-    out = {"load_avg_start": os.getloadavg()[0], "wide_sweep": []}
+    out = {"load_avg_start": os.getloadavg()[0], "wide_sweep": [], "forest": args.forest}
     ctx = mp.get_context("spawn")
     for d in args.wide:
         with ctx.Pool(1) as pool:  # a fresh process per d: its own peak RSS (numba's cache keeps compile out)
-            r = pool.apply(_wide_child, ((d, args.wide_window),))
+            params = json.loads(args.forest) if args.forest else None
+            r = pool.apply(_wide_child, ((d, args.wide_window, 3, params),))
         out["wide_sweep"].append(r)
         print(f"d {d:4d}  {r['seconds']:7.3f} s per batch  peak RSS {r['peak_rss_mb']:7.0f} MB  "
               f"{r['leaves_per_action']:5.1f} leaves/action (max {r['max_leaves']})  RMSE {r['rmse']:.3f} "
@@ -161,3 +161,7 @@ def wide_main(args) -> dict:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1)
     return out
+
+
+if __name__ == "__main__":
+    main()
