@@ -155,18 +155,21 @@ def test_json_rejects_newer_wrong_and_corrupted_documents():
         from_json(42)
 
 
-def test_non_finite_statistics_survive_json():
+def test_non_finite_statistics_are_written_as_standard_json_and_refused_on_reading():
+    """A FlatForest built by hand may hold NaN or inf statistics; to_json still writes standard JSON, and
+    reading it back refuses the field by name (an impurity mass must be finite and >= 0)."""
     flat = hand_forest()
     meta, arrays = flat.to_arrays()
     arrays = dict(arrays)
     arrays["sse"] = arrays["sse"].copy()
     arrays["sse"][3] = np.nan
     arrays["sse"][4] = np.inf
-    odd = FlatForest.from_arrays(meta, arrays)
+    odd = FlatForest(**meta, **arrays)
     text = to_json(odd)
-    json.loads(text)  # still standard JSON
-    back = from_json(text)
-    assert np.isnan(back.sse[3]) and back.sse[4] == np.inf
+    doc = json.loads(text)  # still standard JSON
+    assert doc["arrays"]["sse"]["data"][3:5] == ["nan", "inf"]
+    with pytest.raises(ValueError, match=r"every entry of 'sse' must be finite and >= 0\. Got nan at index 3"):
+        from_json(text)
 
 
 # ------------------------------------------------------------------------------------------ text rules

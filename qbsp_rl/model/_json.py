@@ -12,6 +12,7 @@ import numpy as np
 
 from .._io import atomic_write
 from .._version import __version__
+from ._file_checks import check_json_array, parse_json
 from ._reading import _as_flat, env_info_of
 from .flat import FlatForest
 
@@ -34,6 +35,7 @@ def _encode_array(a: np.ndarray) -> dict:
 
 
 def _decode_array(name: str, spec) -> np.ndarray:
+    check_json_array(name, spec)  # dtype, shape and entries, before numpy sees them
     if not isinstance(spec, dict) or not {"dtype", "shape", "data"} <= set(spec):
         raise ValueError(f"Corrupted FlatForest JSON: array {name!r} must be an object with dtype, shape and data.")
     dtype = np.dtype(spec["dtype"])
@@ -113,17 +115,17 @@ def from_json(source) -> FlatForest:
         If the document is not a qbsp-rl FlatForest, comes from a newer format version, or is
         corrupted (missing or inconsistent arrays).
     """
-    if isinstance(source, (str, os.PathLike)) and not (isinstance(source, str) and source.lstrip().startswith("{")):
-        with open(source, encoding="utf-8") as fh:
-            source = fh.read()
-    elif isinstance(source, bytes):
-        source = source.decode("utf-8")
-    elif not isinstance(source, str):
-        raise TypeError(f"from_json expects a JSON string or a path. Got {type(source).__name__} instead.")
     try:
-        doc = json.loads(source)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"Corrupted FlatForest JSON: {exc}") from None
+        if isinstance(source, (str, os.PathLike)) and not (isinstance(source, str) and source.lstrip().startswith("{")):
+            with open(source, encoding="utf-8") as fh:
+                source = fh.read()
+        elif isinstance(source, bytes):
+            source = source.decode("utf-8")
+        elif not isinstance(source, str):
+            raise TypeError(f"from_json expects a JSON string or a path. Got {type(source).__name__} instead.")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"Corrupted FlatForest JSON: not UTF-8 text ({exc}).") from None
+    doc = parse_json(source, "Corrupted FlatForest JSON")
     if not isinstance(doc, dict) or doc.get("format") != JSON_FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise ValueError(f"Expected a JSON document with format {JSON_FORMAT!r}. Got {found!r} instead.")
@@ -140,7 +142,7 @@ def from_json(source) -> FlatForest:
         raise ValueError("Corrupted FlatForest JSON: 'meta' and 'arrays' must be objects.")
     try:
         decoded = {name: _decode_array(name, spec) for name, spec in arrays.items()}
-        flat = FlatForest.from_arrays(meta, decoded)
+        flat = FlatForest.from_arrays(meta, decoded, where="Corrupted FlatForest JSON")
     except KeyError as exc:
         raise ValueError(f"Corrupted FlatForest JSON: missing field {exc}.") from None
     except TypeError as exc:
@@ -148,7 +150,10 @@ def from_json(source) -> FlatForest:
     if doc.get("env_info") is not None:
         from ..env_info import EnvInfo
 
-        info = EnvInfo.from_dict(doc["env_info"]).check(n_features=flat.n_features, n_actions=flat.n_actions)
+        try:
+            info = EnvInfo.from_dict(doc["env_info"]).check(n_features=flat.n_features, n_actions=flat.n_actions)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"Corrupted FlatForest JSON: its 'env_info' is not valid: {exc}") from None
         # FlatForest is a frozen dataclass without an env_info field: the information rides along as an
         # attribute, read by env_info_of (export, importance, verify and the CLI)
         object.__setattr__(flat, "env_info", info)

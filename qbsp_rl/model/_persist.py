@@ -8,14 +8,13 @@ says so.
 """
 from __future__ import annotations
 
-import io
 import json
 import os
-import zipfile
 
 import numpy as np
 
 from . import _smc
+from ._file_checks import check_flat_file, check_forest_file, parse_json, read_npz
 from .._io import atomic_write
 from .buffer import TransitionBuffer
 from ..env_info import EnvInfo
@@ -58,20 +57,20 @@ def _read_arrays(path: str) -> tuple[dict, dict]:
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
-        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
+    except OSError as exc:
         if isinstance(exc, FileNotFoundError):
             raise
         raise ValueError(f"{path} is not a readable qbsp-rl forest file ({type(exc).__name__}: {exc}).") from exc
-    try:
-        meta = json.loads(str(arrays.pop("__meta__")))
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path} is not a qbsp-rl forest file: its metadata is missing or unreadable.") from exc
-    if meta.get("format") != FORMAT_NAME:
-        raise ValueError(f"{path} is not a qbsp-rl forest file (format {meta.get('format')!r}).")
+    arrays = read_npz(raw, path)  # (sizes checked against the zip before anything is allocated)
+    text = arrays.pop("__meta__", None)
+    if text is None or text.dtype.kind != "U" or text.ndim != 0:
+        raise ValueError(f"{path} is not a qbsp-rl forest file: its metadata is missing or unreadable.")
+    meta = parse_json(str(text), f"{path} is not a qbsp-rl forest file: its metadata is unreadable")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise ValueError(f"{path} is not a qbsp-rl forest file (format {found!r}).")
     version = meta.get("version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
+    if not isinstance(version, int) or isinstance(version, bool) or version > FORMAT_VERSION:
         raise ValueError(
             f"{path} was written by a newer qbsp-rl (format version {version}); this version reads "
             f"format versions <= {FORMAT_VERSION}. Upgrade qbsp-rl to load it."
@@ -84,6 +83,7 @@ def read_forest(cls, slot_cls, path):
     path = os.fspath(path)
     meta, arrays = _read_arrays(path)
     version = meta["version"]
+    check_forest_file(meta, arrays, path, FORMAT_VERSION)  # every field, before anything is built from them
     try:
         params = dict(meta["params"])
         if version < 2:
@@ -122,4 +122,5 @@ def read_forest(cls, slot_cls, path):
         forest._commit_structure()
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise ValueError(f"{path} is not a valid qbsp-rl forest file: {type(exc).__name__}: {exc}.") from exc
+    check_flat_file(*forest.flat_.to_arrays(), where=f"{path} (its frozen view)")  # e.g. raw-unit cuts finite
     return forest

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from ._file_checks import check_flat_file
 from ._kernels import predict as _pk
 
 __all__ = ["FlatForest"]
@@ -432,7 +433,10 @@ class FlatForest:
         return meta, arrays
 
     @classmethod
-    def from_arrays(cls, meta: dict, arrays: dict) -> "FlatForest":
+    def from_arrays(cls, meta: dict, arrays: dict, *, where: str = "FlatForest.from_arrays") -> "FlatForest":
+        """The FlatForest of :meth:`to_arrays` output, every field checked first
+        (:func:`~qbsp_rl.model._file_checks.check_flat_file`: a ValueError naming the field)."""
+        check_flat_file(meta, arrays, where)
         kw = {name: np.asarray(arrays[name]) for name in _INT_FIELDS + _FLOAT_FIELDS + ("tree_action",)}
         if "directions" in arrays:  # (written only by forests with derived features)
             kw["directions"] = np.asarray(arrays["directions"])

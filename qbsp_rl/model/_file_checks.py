@@ -1,0 +1,611 @@
+"""What a forest file may hold, checked at load before anything is built from it (both formats).
+
+A forest file is something people download and share, so opening one must not hang, crash or exhaust the
+process, nor give a forest that answers NaN. Every reader of :mod:`._persist` (the ``.qbsp`` zip) and of
+:mod:`._json` / :meth:`FlatForest.from_arrays <qbsp_rl.model.flat.FlatForest.from_arrays>` (the flat format)
+goes through this module first:
+
+* :func:`read_npz` reads the zip's arrays, checking each one's declared size against what the zip holds before
+  a byte is allocated for it;
+* :func:`check_forest_file` checks a ``.qbsp`` file's metadata (:data:`PARAMS`, :data:`FOREST_META`) and arrays
+  (:data:`FOREST_ARRAYS`, :data:`TREE_ARRAYS`), then the structure of every stored tree;
+* :func:`check_flat_file` checks a flat forest's metadata and arrays (:data:`FLAT_ARRAYS`) and the structure
+  of its trees; :func:`check_json_array` an array as the JSON format encodes it.
+
+Each array is one row of a table: its name, dtype kind, shape (sizes named by symbols bound by the file: the
+first array that uses a symbol fixes it, the others must agree) and a value rule (:data:`RULES`). A violation
+raises ``ValueError`` naming the file, the field, what was expected and what was found. Adding an array is
+adding a row.
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import zipfile
+from dataclasses import dataclass
+from numbers import Integral, Real
+
+import numpy as np
+
+from ._kernels.extend import HULL_MAX
+
+__all__ = ["read_npz", "check_forest_file", "check_flat_file", "check_json_array", "WINDOW_RING_BYTES",
+           "PARAMS", "FOREST_ARRAYS", "TREE_ARRAYS", "FLAT_ARRAYS", "RULES"]
+
+#: The window's ring (``window * (n_features + n_actions) * 8`` bytes) is allocated at load; a file whose
+#: window is not full may ask for at most this much (a full window's ring is what the file itself holds).
+WINDOW_RING_BYTES = 256 * 2 ** 20
+#: Deflate cannot expand data more than about 1032-fold: a zip member claiming more is lying about its size.
+_DEFLATE_RATIO = 1100
+_MAX_ENTROPY_DIGITS = 100
+KINDS = ("q", "advantage", "value", "shared")
+
+
+def _fail(where: str, field: str, expected: str, found) -> None:
+    raise ValueError(f"{where}: {field} must be {expected}. Got {found} instead.")
+
+
+def _show(a: np.ndarray, bad: np.ndarray) -> str:
+    """The first offending entry of ``a`` (``bad`` a boolean mask of a's shape) and its index."""
+    idx = tuple(int(i) for i in np.argwhere(bad)[0])
+    return f"{a[idx].item()!r} at index {idx[0] if len(idx) == 1 else idx}"
+
+
+# ------------------------------------------------------------------------------------------------ zip reading
+_NPZ_DTYPES = {np.dtype(t).newbyteorder(o) for t in ("f8", "f4", "i8", "i4", "i2", "i1", "u8", "u4", "u2", "u1")
+               for o in "<>"} | {np.dtype("|b1"), np.dtype("|i1"), np.dtype("|u1")}
+
+
+def read_npz(raw: bytes, where: str) -> dict:
+    """The arrays of an ``.npz`` held in ``raw``, each read only after its declared size has been checked
+    against the bytes its zip entry holds (so no header can make the reader allocate more than the file
+    inflates to); object arrays are refused (no pickle). Any defect is a ``ValueError``."""
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(raw))
+        infos = zf.infolist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError, NotImplementedError) as exc:
+        raise ValueError(f"{where} is not a readable qbsp-rl forest file ({type(exc).__name__}: {exc}).") from None
+    total = sum(i.compress_size for i in infos)
+    if total > len(raw) or any(i.file_size > _DEFLATE_RATIO * i.compress_size + 4096 for i in infos):
+        raise ValueError(f"{where} is not a readable qbsp-rl forest file: its zip directory claims more data "
+                         f"than the {len(raw)} bytes it holds can inflate to.")
+    out = {}
+    for info in infos:
+        name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+        if name in out:
+            raise ValueError(f"{where} is not a valid qbsp-rl forest file: entry {name!r} appears twice.")
+        try:
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+                elif version in ((2, 0), (3, 0)):
+                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+                else:
+                    raise ValueError(f"unsupported .npy version {version}")
+                if dtype.hasobject:
+                    raise ValueError("object arrays are refused (they need pickle)")
+                if dtype not in _NPZ_DTYPES and dtype.kind != "U":
+                    raise ValueError(f"dtype {dtype} is not one a forest file uses")
+                nbytes = math.prod(shape) * dtype.itemsize
+                room = info.file_size - fh.tell()
+                if nbytes != room:
+                    raise ValueError(f"its header declares {nbytes} bytes of data; the entry holds {room}")
+                data = fh.read(nbytes)
+                if len(data) != nbytes:
+                    raise ValueError(f"truncated: {len(data)} of {nbytes} bytes")
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, SyntaxError, TypeError) as exc:
+            raise ValueError(f"{where} is not a readable qbsp-rl forest file: entry {name!r}: "
+                             f"{type(exc).__name__}: {exc}.") from None
+        # (a writable copy: the loaded forest owns its arrays, as np.load's would be)
+        out[name] = np.frombuffer(bytearray(data), dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ value rules
+def _within(lo, hi):
+    return lambda a, n: (a >= lo) & (a < (n[hi] if isinstance(hi, str) else hi))
+
+
+#: Value rules: name -> (what it means, test returning a boolean mask of the entries that pass; ``n`` holds the
+#: sizes bound so far).
+RULES = {
+    "finite": ("finite", lambda a, n: np.isfinite(a)),
+    "positive": ("finite and > 0", lambda a, n: np.isfinite(a) & (a > 0)),
+    "nonneg": ("finite and >= 0", lambda a, n: np.isfinite(a) & (a >= 0)),
+    "count": ("a finite whole number >= 0", lambda a, n: np.isfinite(a) & (a >= 0) & (a == np.round(a))),
+    "time": ("a split time >= 0 (+inf allowed, not NaN)", lambda a, n: a >= 0),
+    "node": ("-1 or a node index in [0, C)", lambda a, n: (a == -1) | _within(0, "C")(a, n)),
+    "pair": ("-1 or a pair index in [0, P)", lambda a, n: (a == -1) | _within(0, "P")(a, n)),
+    "hull_len": (f"a hull length in [0, {HULL_MAX}]", lambda a, n: (a >= 0) & (a <= HULL_MAX)),
+    "feature": ("a cut-feature index in [0, c)", _within(0, "c")),
+    "child": ("-1 or a node index in [1, N)", lambda a, n: (a == -1) | _within(1, "N")(a, n)),
+    "action": ("-1 or an action in [0, m)", lambda a, n: (a == -1) | _within(0, "m")(a, n)),
+    "nonneg_int": ("an int >= 0", lambda a, n: a >= 0),
+    "any": ("anything", lambda a, n: np.ones(a.shape, bool)),
+}
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """One array of a forest file: ``name`` (a tree's arrays get their ``slot{i}/`` prefix), ``kind``
+    ("int": signed or unsigned integers, "float": floating point), ``shape`` (ints, or symbols bound by the
+    file), ``rule`` (a key of :data:`RULES`), ``optional`` (absent in some files), ``since`` / ``until`` (the
+    format versions that hold it)."""
+
+    name: str
+    kind: str
+    shape: tuple
+    rule: str
+    optional: bool = False
+    since: int = 1
+    until: int = 99
+
+
+#: The ``.qbsp`` file's own arrays. d: raw features, k: derived ones, c = d + k, P: dimension pairs,
+#: n: window rows, m: actions.
+FOREST_ARRAYS = (
+    ArraySpec("lo", "float", ("c",), "finite"),
+    ArraySpec("scale", "float", ("c",), "positive"),
+    ArraySpec("pairs", "int", ("P", 2), "feature"),
+    ArraySpec("directions", "float", ("k", "d"), "finite", since=4),
+    ArraySpec("window_states", "float", ("n", "d"), "finite"),
+    ArraySpec("window_q", "float", ("n", "m"), "finite"),
+    ArraySpec("window_seen", "int", (1,), "nonneg_int"),
+    ArraySpec("calibration", "float", ("R", "L"), "time", optional=True),
+)
+
+#: The arrays of slot i's stored tree and slot state (prefix ``slot{i}/``). C: nodes, mo: the tree's outputs,
+#: H: hull slot size; format 1 kept hulls in one pool of V vertices per tree (offsets ``hoff``).
+TREE_ARRAYS = (
+    ArraySpec("amap", "float", ("mo", "m"), "finite"),
+    ArraySpec("sigma2", "float", ("mo",), "positive"),
+    ArraySpec("left", "int", ("C",), "node"),
+    ArraySpec("right", "int", ("C",), "node"),
+    ArraySpec("parent", "int", ("C",), "node"),
+    ArraySpec("pair", "int", ("C",), "pair"),
+    ArraySpec("cc", "float", ("C",), "any"),  # (internal nodes: checked with the structure)
+    ArraySpec("ss", "float", ("C",), "any"),  # (internal nodes: checked with the structure)
+    ArraySpec("uu", "float", ("C",), "any"),  # (internal nodes: checked with the structure)
+    ArraySpec("tsplit", "float", ("C",), "time"),
+    ArraySpec("hx", "float", ("C", "P", "H"), "any", since=2),
+    ArraySpec("hy", "float", ("C", "P", "H"), "any", since=2),
+    ArraySpec("hlen", "int", ("C", "P"), "hull_len", since=2),
+    ArraySpec("hlen", "int", ("C", "P"), "nonneg_int", until=1),
+    ArraySpec("hoff", "int", ("C", "P"), "nonneg_int", until=1),
+    ArraySpec("poolx", "float", ("V",), "finite", until=1),
+    ArraySpec("pooly", "float", ("V",), "finite", until=1),
+    ArraySpec("mu", "float", ("C", "mo"), "finite"),
+    ArraySpec("cnt", "float", ("C",), "count"),
+    ArraySpec("sse", "float", ("C",), "nonneg"),
+    ArraySpec("tst", "int", (1,), "nonneg_int", since=2),
+    ArraySpec("tst", "int", (2,), "nonneg_int", until=1),
+)
+
+#: The flat format's arrays (:class:`~qbsp_rl.model.flat.FlatForest`). T1 = trees + 1, N: nodes.
+FLAT_ARRAYS = (
+    ArraySpec("tree_offset", "int", ("T1",), "nonneg_int"),
+    ArraySpec("left", "int", ("N",), "child"),
+    ArraySpec("f1", "int", ("N",), "any"),
+    ArraySpec("f2", "int", ("N",), "any"),
+    ArraySpec("w1", "float", ("N",), "finite"),
+    ArraySpec("w2", "float", ("N",), "finite"),
+    ArraySpec("b", "float", ("N",), "finite"),
+    ArraySpec("value", "float", ("N", "m"), "finite"),
+    ArraySpec("bias", "float", ("m",), "finite"),
+    ArraySpec("n_samples", "float", ("N",), "nonneg"),
+    ArraySpec("sse", "float", ("N",), "nonneg"),
+    ArraySpec("lo", "float", ("c",), "finite"),
+    ArraySpec("scale", "float", ("c",), "positive"),
+    ArraySpec("tree_action", "int", ("T",), "action"),
+    ArraySpec("directions", "float", ("k", "d"), "finite", optional=True),
+)
+
+
+def _check_arrays(specs, arrays: dict, sizes: dict, version: int, where: str, prefix: str = "") -> dict:
+    """Check every array of ``specs`` present in this ``version`` (dtype kind, shape, rule), binding the size
+    symbols into ``sizes``; returns the arrays found, by unprefixed name."""
+    found = {}
+    for spec in specs:
+        if not spec.since <= version <= spec.until:
+            continue
+        key = prefix + spec.name
+        if key not in arrays:
+            if spec.optional:
+                continue
+            raise ValueError(f"{where}: missing field {key!r} (an array of shape {spec.shape}).")
+        a = np.asarray(arrays[key])
+        want = "iu" if spec.kind == "int" else "f"
+        if a.dtype.kind not in want:
+            _fail(where, f"the array {key!r}", f"of {'an integer' if spec.kind == 'int' else 'a float'} dtype",
+                  f"dtype {a.dtype}")
+        if a.ndim != len(spec.shape):
+            _fail(where, f"the array {key!r}", f"{len(spec.shape)}-dimensional {spec.shape}", f"shape {a.shape}")
+        for axis, (sym, got) in enumerate(zip(spec.shape, a.shape)):
+            if isinstance(sym, str) and sym not in sizes:
+                sizes[sym] = int(got)
+            want_n = sizes[sym] if isinstance(sym, str) else sym
+            if got != want_n:
+                _fail(where, f"the array {key!r}", f"of shape {spec.shape} with {sym} = {want_n}",
+                      f"shape {a.shape}")
+        text, test = RULES[spec.rule]
+        if a.size:
+            with np.errstate(invalid="ignore", over="ignore"):
+                ok = test(a, sizes)
+            if not np.all(ok):
+                _fail(where, f"every entry of {key!r}", text, _show(a, ~ok))
+        found[spec.name] = a
+    return found
+
+
+# ------------------------------------------------------------------------------------------------ metadata
+def _is_int(v) -> bool:
+    return isinstance(v, Integral) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, Real) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True)
+class Field:
+    """A metadata value: ``kind`` "int", "real", "str", "option", "bounds" or "any"; ints and reals within
+    ``[low, high]`` (``low_open`` excludes ``low``; reals must be finite); ``options`` the strings allowed
+    (besides a number, for "int"); ``none`` whether null is allowed; ``since`` the first format version
+    whose files must hold it (older ones take the constructor's default)."""
+
+    kind: str
+    low: float | None = None
+    high: float | None = None
+    options: tuple = ()
+    none: bool = False
+    low_open: bool = False
+    since: int = 1
+
+    def describe(self) -> str:
+        parts = []
+        if self.kind in ("int", "real"):
+            rng = "" if self.low is None else (f" > {self.low}" if self.low_open else f" >= {self.low}")
+            if self.high is not None:
+                rng = f" in {'(' if self.low_open else '['}{self.low}, {self.high}]"
+            parts.append(("an int" if self.kind == "int" else "a finite number") + rng)
+        elif self.kind == "bounds":
+            parts.append("a [low, high] pair of numbers or of lists of one number per feature")
+        elif self.kind == "str":
+            parts.append("a str")
+        parts += [repr(o) for o in self.options]
+        if self.none:
+            parts.append("null")
+        return " or ".join(parts)
+
+    def ok(self, v, d: int) -> bool:
+        if v is None:
+            return self.none
+        if self.kind == "any":
+            return True
+        if isinstance(v, str):
+            return v in self.options or self.kind == "str"
+        if self.kind == "int":
+            return _is_int(v) and (self.low is None or v >= self.low) and (self.high is None or v <= self.high)
+        if self.kind == "real":
+            return (_is_real(v) and math.isfinite(v) and (self.low is None or (v > self.low if self.low_open
+                                                                                else v >= self.low))
+                    and (self.high is None or v <= self.high))
+        if self.kind == "bounds":
+            return (isinstance(v, list) and len(v) == 2
+                    and all(_is_real(b) or (isinstance(b, list) and len(b) == d and all(map(_is_real, b)))
+                            for b in v))
+        return self.kind == "any"
+
+
+_U31 = 2 ** 31 - 1
+#: The constructor parameters a ``.qbsp`` file records, and what each may be. The upper bounds keep the work
+#: and memory of the next ``partial_fit`` within reach (each is far above any setting the docs measure); a
+#: forest you construct yourself is not limited by them.
+PARAMS = {
+    "n_actions": Field("int", 1, 2 ** 16),
+    "target": Field("option", options=("advantage", "shared", "q")),
+    "trees_per_action": Field("int", 1, 2 ** 10),
+    "max_leaves": Field("int", 1, 2 ** 16, options=("auto",), none=True),
+    "budget": Field("real", 0, None, none=True, low_open=True),
+    "proposal": Field("option", options=("posterior", "prior"), since=2),
+    "n_candidates": Field("int", 1, 2 ** 10, options=("auto",), since=2),
+    "n_particles": Field("int", 1, 2 ** 10, options=("auto",)),
+    "n_stages": Field("int", 1, 2 ** 10),
+    "ranking_weight": Field("real", 0, 1),
+    "ranking_temperature": Field("real", 0, 1e6, low_open=True),
+    "ranking_loss": Field("option", options=("rank", "top1", "regret"), since=4),
+    "leaf_values": Field("option", options=("posterior", "tilted"), since=4),
+    "n_directions": Field("int", 0, 2 ** 16, options=("auto",), since=4),
+    "window": Field("int", 1, None),
+    "min_leaf_samples": Field("int", 1, _U31),
+    "min_child_samples": Field("int", 1, _U31, since=2),
+    "n_sweeps": Field("int", 1, 100),
+    "feature_bounds": Field("bounds", none=True),
+    "seed": Field("int", 0, 2 ** 128, none=True),
+    "n_jobs": Field("int", -1, 2 ** 10),
+}
+
+#: The ``.qbsp`` file's top-level metadata besides ``format``, ``version`` and ``params``.
+FOREST_META = {
+    "entropy": Field("str"),
+    "n_batches": Field("int", 1, 2 ** 62),
+    "n_features": Field("int", 1, 2 ** 20),
+    "budget": Field("real", 0, None, low_open=True),
+    "n_inserted": Field("int", 0, 2 ** 62, since=99),
+    "slots": Field("any"),
+    "env_info": Field("any", none=True, since=3),
+}
+
+
+def _check_fields(table: dict, values, version: int, where: str, what: str, d: int = 0) -> dict:
+    if not isinstance(values, dict):
+        _fail(where, what, "a JSON object", type(values).__name__)
+    extra = sorted(set(values) - set(table))
+    if extra:
+        _fail(where, what, f"made of the known fields {sorted(table)}", f"unknown field(s) {extra}")
+    for name, field in table.items():
+        if name not in values:
+            if version >= field.since:
+                _fail(where, f"{what} {name!r}", "present", "no such field")
+            continue
+        v = values[name]
+        if not field.ok(v, d):
+            _fail(where, f"{what} {name!r}", field.describe(), f"{v!r} ({type(v).__name__})")
+    return values
+
+
+def _expected_slots(target: str, M: int, m: int) -> list:
+    """(kind, action, amap) of every slot a forest of these parameters has, in order (``QBSPForest._make_slots``)."""
+    slots = []
+    if target in ("advantage", "shared"):
+        slots += [("value", -1, np.ones((1, m)))] * M
+    for _ in range(M):
+        if target == "shared":
+            slots.append(("shared", -1, np.eye(m)))
+        else:
+            slots += [(target, a, np.eye(m)[[a]]) for a in range(m)]
+    return slots
+
+
+# ------------------------------------------------------------------------------------------------ trees
+def _check_stored_tree(t: dict, C: int, P: int, version: int, where: str, prefix: str) -> None:
+    """Every node reached exactly once from the root (iteratively), leaves exactly where ``left`` says, parent
+    pointers, node counter, unit cut directions, split times increasing down the tree, hull vertices finite."""
+    left, right, parent, pair = (np.asarray(t[k], np.int64) for k in ("left", "right", "parent", "pair"))
+    if C < 1 or int(t["tst"][0]) != C:
+        _fail(where, f"{prefix}tst[0]", f"the node count {C} (>= 1)", int(t["tst"][0]) if t["tst"].size else None)
+    leaf = left < 0
+    for name, bad, text in (
+            ("right", leaf != (right < 0), "-1 exactly where left is -1"),
+            ("pair", leaf != (pair < 0), "-1 exactly at the leaves"),
+            ("tsplit", leaf != np.isinf(t["tsplit"]), "+inf exactly at the leaves")):
+        if np.any(bad):
+            _fail(where, f"{prefix}{name}", text, _show(t[name], bad))
+    if parent[0] != -1:
+        _fail(where, f"{prefix}parent[0]", "-1 (the root has no parent)", int(parent[0]))
+    seen = np.zeros(C, bool)
+    seen[0] = True
+    stack = [0]
+    while stack:
+        k = stack.pop()
+        if leaf[k]:
+            continue
+        for c in (int(left[k]), int(right[k])):
+            if seen[c]:
+                _fail(where, f"{prefix}left/right", "a tree (every node reached once from the root)",
+                      f"node {c} reached again from node {k}")
+            if parent[c] != k:
+                _fail(where, f"{prefix}parent[{c}]", f"{k} (its parent)", int(parent[c]))
+            if not leaf[c] and t["tsplit"][c] < t["tsplit"][k]:
+                _fail(where, f"{prefix}tsplit[{c}]", f">= its parent's split time {t['tsplit'][k]!r}",
+                      repr(t["tsplit"][c]))
+            seen[c] = True
+            stack.append(c)
+    if not seen.all():
+        _fail(where, f"{prefix}left/right", "a tree whose every node the root reaches",
+              f"node {int(np.flatnonzero(~seen)[0])} unreached")
+    # a leaf's cut is never read (files of format 1 hold uninitialised memory there)
+    cc, ss, uu = t["cc"][~leaf], t["ss"][~leaf], t["uu"][~leaf]
+    with np.errstate(invalid="ignore", over="ignore"):
+        bad = ~(np.abs(cc * cc + ss * ss - 1.0) <= 1e-9) | ~np.isfinite(uu)
+    if np.any(bad):
+        _fail(where, f"{prefix}cc, ss, uu", "a unit vector (cos, sin) and a finite offset at every internal node",
+              f"({cc[bad][0]!r}, {ss[bad][0]!r}, {uu[bad][0]!r}) at internal node {np.flatnonzero(~leaf)[bad][0]}")
+    if version >= 2:
+        inside = np.arange(HULL_MAX)[None, None, :] < t["hlen"][:, :, None]
+        for name in ("hx", "hy"):
+            bad = inside & ~np.isfinite(t[name])
+            if np.any(bad):
+                _fail(where, f"{prefix}{name}", "finite within each hull's length", _show(t[name], bad))
+    else:
+        if np.any(t["hoff"] + t["hlen"] > t["poolx"].shape[0]):
+            _fail(where, f"{prefix}hoff + hlen", f"within the vertex pool of {t['poolx'].shape[0]}",
+                  _show(t["hoff"] + t["hlen"], t["hoff"] + t["hlen"] > t["poolx"].shape[0]))
+
+
+def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
+    """Check a ``.qbsp`` file's metadata and arrays (``version`` already known to be in 1..``newest``)."""
+    if not isinstance(meta, dict):
+        _fail(where, "the metadata", "a JSON object", type(meta).__name__)
+    version = meta.get("version")
+    if not _is_int(version) or not 1 <= version <= newest:
+        _fail(where, "the format version", f"an int in [1, {newest}]", repr(version))
+    _check_fields({**FOREST_META, **{k: Field("any") for k in ("format", "version", "params")}}, meta, version,
+                  where, "the metadata field")
+    d = meta["n_features"]
+    params = _check_fields(PARAMS, meta["params"], version, where, "the parameter", d)
+    e = meta["entropy"]
+    if not (0 < len(e) <= _MAX_ENTROPY_DIGITS and e.isascii() and e.isdigit()):
+        _fail(where, "the metadata field 'entropy'", f"a decimal int of 1 to {_MAX_ENTROPY_DIGITS} digits",
+              repr(e[:40]))
+    m = params["n_actions"]
+    if params.get("max_leaves", 1) is None and params.get("budget") is None:
+        _fail(where, "the parameter 'max_leaves'", "an int or 'auto' when 'budget' is null", None)
+    sizes = {"d": d, "m": m, "H": HULL_MAX}
+    if version < 4:
+        sizes["k"] = 0
+    expected = {s.name for s in FOREST_ARRAYS if s.since <= version <= s.until}
+    top = _check_arrays(FOREST_ARRAYS, arrays, sizes, version, where)
+    c, k, n = sizes["c"], sizes["k"], sizes["n"]
+    if c != d + k:
+        _fail(where, "the arrays 'lo' and 'scale'", f"one entry per raw ({d}) and derived ({k}) feature", c)
+    want = (np.array([(i, j) for i in range(c) for j in range(i + 1, c)], np.int64).reshape(-1, 2)
+            if c >= 2 else np.zeros((1, 2), np.int64))
+    if top["pairs"].shape != want.shape or np.any(top["pairs"] != want):
+        _fail(where, "the array 'pairs'", f"the {want.shape[0]} pairs (i, j), i < j, of the {c} cut features",
+              f"shape {top['pairs'].shape}")
+    window, seen = params["window"], int(top["window_seen"][0])
+    if n < 1 or n != min(window, seen):
+        _fail(where, "the window", f"min(window, rows seen) = min({window}, {seen}) rows", n)
+    if window > n and window * (d + m) * 8 > WINDOW_RING_BYTES:
+        _fail(where, "the parameter 'window'", f"at most {WINDOW_RING_BYTES // ((d + m) * 8)} rows when the "
+              f"window is not full (its ring would need {window * (d + m) * 8} bytes)", window)
+    X = top["window_states"].astype(np.float64)
+    feats = np.hstack([X, X @ top["directions"].astype(np.float64).T]) if version >= 4 and k else X
+    with np.errstate(over="ignore", invalid="ignore"):
+        scaled = (feats - top["lo"]) / top["scale"]
+    if not np.all(np.isfinite(scaled)):
+        _fail(where, "the window scaled by 'lo' and 'scale'", "finite", "an overflow")
+    slots = meta["slots"]
+    M = params["trees_per_action"]
+    layout = _expected_slots(params.get("target", "advantage"), M, m)
+    if not isinstance(slots, list) or len(slots) != len(layout):
+        _fail(where, "the metadata field 'slots'", f"a list of {len(layout)} slots (target "
+              f"{params.get('target', 'advantage')!r}, {M} tree(s) per role, {m} actions)",
+              f"{type(slots).__name__} of {len(slots) if isinstance(slots, list) else '?'}")
+    for i, (s, (kind, action, amap)) in enumerate(zip(slots, layout)):
+        if not (isinstance(s, dict) and set(s) == {"kind", "action", "weight"} and s["kind"] == kind
+                and _is_int(s["action"]) and s["action"] == action and _is_real(s["weight"])
+                and s["weight"] == 1.0 / M):
+            _fail(where, f"slot {i}", f"{{'kind': {kind!r}, 'action': {action}, 'weight': {1.0 / M!r}}}", repr(s))
+        tsizes = {"m": m, "P": sizes["P"], "H": HULL_MAX}
+        t = _check_arrays(TREE_ARRAYS, arrays, tsizes, version, where, f"slot{i}/")
+        expected |= {f"slot{i}/{spec.name}" for spec in TREE_ARRAYS if spec.since <= version <= spec.until}
+        if t["amap"].shape != amap.shape or np.any(t["amap"] != amap):
+            _fail(where, f"the array 'slot{i}/amap'", f"{amap.tolist()} (a {kind} tree)", t["amap"].tolist())
+        _check_stored_tree(t, tsizes["C"], sizes["P"], version, where, f"slot{i}/")
+    extra = sorted(set(arrays) - expected - {"calibration"})
+    if extra:
+        _fail(where, "the file's arrays", "the ones this format version holds", f"unexpected {extra[:5]}")
+    if meta.get("env_info") is not None:
+        from ..env_info import EnvInfo
+
+        try:
+            EnvInfo.from_dict(meta["env_info"]).check(n_features=d, n_actions=m)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"{where}: the metadata field 'env_info' is not valid: {exc}") from None
+
+
+# ------------------------------------------------------------------------------------------------ flat format
+def check_flat_file(meta, arrays: dict, where: str = "FlatForest file") -> None:
+    """Check a flat forest's metadata and arrays (:meth:`FlatForest.to_arrays
+    <qbsp_rl.model.flat.FlatForest.to_arrays>` form): every field of :data:`FLAT_ARRAYS`, every tree reached
+    exactly once from its root with children side by side inside it, cut features in range, tree kinds and
+    actions consistent, Q-estimates that cannot overflow."""
+    if not isinstance(meta, dict):
+        _fail(where, "the metadata", "a JSON object", type(meta).__name__)
+    for name in ("n_features", "n_actions"):
+        v = meta.get(name)
+        if not (_is_int(v) and 1 <= v <= 2 ** 20):
+            _fail(where, f"the metadata field {name!r}", "an int in [1, 1048576]", repr(v))
+    if not isinstance(arrays, dict):
+        _fail(where, "the arrays", "a JSON object", type(arrays).__name__)
+    extra = sorted(set(arrays) - {s.name for s in FLAT_ARRAYS})
+    if extra:
+        _fail(where, "the arrays", f"some of {[s.name for s in FLAT_ARRAYS]}", f"unexpected {extra[:5]}")
+    d, m = meta["n_features"], meta["n_actions"]
+    sizes = {"d": d, "m": m}
+    if "directions" not in arrays:
+        sizes["k"] = 0
+    a = _check_arrays(FLAT_ARRAYS, arrays, sizes, 1, where)
+    c, T1, N = sizes["c"], sizes["T1"], sizes["N"]
+    if c != d + sizes["k"]:
+        _fail(where, "the arrays 'lo' and 'scale'", f"one entry per raw ({d}) and derived ({sizes['k']}) feature", c)
+    off = np.asarray(a["tree_offset"], np.int64)
+    if T1 < 2 or off[0] != 0 or off[-1] != N or np.any(np.diff(off) < 1):
+        _fail(where, "the array 'tree_offset'", f"strictly increasing from 0 to the node count {N}", off.tolist()[:8])
+    # a FlatForest built by hand may leave tree_kind and tree_action empty; otherwise one of each per tree
+    kinds, T = meta.get("tree_kind"), sizes["T"]
+    if T not in (0, T1 - 1) or not (isinstance(kinds, (list, tuple)) and len(kinds) == T
+                                    and all(isinstance(s, str) and s in KINDS for s in kinds)):
+        _fail(where, "the metadata field 'tree_kind' and the array 'tree_action'",
+              f"one entry per tree ({T1 - 1}; kinds of {list(KINDS)}), or both empty",
+              f"{repr(kinds)[:80]} and {T} action(s)")
+    for t, kind in enumerate(kinds):
+        act = int(a["tree_action"][t])
+        if act >= 0 and kind in ("value", "shared"):
+            _fail(where, f"tree_action[{t}]", f"-1 for a {kind!r} tree", act)
+    left = np.asarray(a["left"], np.int64)
+    internal = left >= 0
+    for name in ("f1", "f2"):
+        f = np.asarray(a[name], np.int64)
+        bad = internal & ~((f >= 0) & (f < c))
+        if np.any(bad):
+            _fail(where, f"every internal node's {name}", f"a cut-feature index in [0, {c})", _show(a[name], bad))
+    seen = np.zeros(N, bool)
+    for t in range(T1 - 1):
+        lo, hi = int(off[t]), int(off[t + 1])
+        stack = [lo]
+        seen[lo] = True
+        while stack:
+            k = stack.pop()
+            if internal[k]:
+                ch = int(left[k])
+                if not (lo < ch and ch + 1 < hi):
+                    _fail(where, f"left[{k}]", f"children {ch}, {ch + 1} inside tree {t} (rows {lo + 1}..{hi - 1})", ch)
+                for c_ in (ch, ch + 1):
+                    if seen[c_]:
+                        _fail(where, "the array 'left'", "trees (every node reached once from its root)",
+                              f"node {c_} reached again from node {k}")
+                    seen[c_] = True
+                    stack.append(c_)
+        if not seen[lo:hi].all():
+            _fail(where, "the array 'left'", f"tree {t} with every row reached from its root",
+                  f"row {lo + int(np.flatnonzero(~seen[lo:hi])[0])} unreached")
+    # Q-estimates are bias + one value per tree: bounded by these sums, so they cannot overflow
+    value = np.abs(np.asarray(a["value"], np.float64))
+    with np.errstate(over="ignore"):
+        bound = float(np.max(np.abs(a["bias"]), initial=0.0)) + sum(
+            float(value[int(off[t]):int(off[t + 1])].max(initial=0.0)) for t in range(T1 - 1))
+    if not bound < 1e300:
+        _fail(where, "the sum over trees of the largest |value| plus the largest |bias|", "below 1e300", bound)
+
+
+_JSON_DTYPES = ("float64", "float32", "int64", "int32", "int16", "int8", "uint64", "uint32", "uint16", "uint8")
+
+
+def check_json_array(name: str, spec) -> None:
+    """Check an array as the JSON format writes it (``{"dtype", "shape", "data"}``) before it is decoded: a
+    dtype a forest uses, a shape of ints >= 0 whose product is the number of entries, a flat list of numbers
+    (floats may be the strings "nan", "inf", "-inf")."""
+    where = "Corrupted FlatForest JSON"
+    if not isinstance(spec, dict) or set(spec) != {"dtype", "shape", "data"}:
+        _fail(where, f"array {name!r}", "an object with exactly dtype, shape and data",
+              sorted(spec) if isinstance(spec, dict) else type(spec).__name__)
+    dt, shape, data = spec["dtype"], spec["shape"], spec["data"]
+    if not (isinstance(dt, str) and dt in _JSON_DTYPES):
+        _fail(where, f"array {name!r}'s dtype", f"one of {list(_JSON_DTYPES)}", repr(dt)[:40])
+    if not (isinstance(shape, list) and len(shape) <= 3 and all(_is_int(s) and s >= 0 for s in shape)):
+        _fail(where, f"array {name!r}'s shape", "a list of at most 3 ints >= 0", repr(shape)[:40])
+    if not isinstance(data, list):
+        _fail(where, f"array {name!r}'s data", "a list", type(data).__name__)
+    if math.prod(shape) != len(data):
+        raise ValueError(f"{where}: array {name!r} does not match its shape: {shape} holds {math.prod(shape)} "
+                         f"entries, its data {len(data)}.")
+    floats = dt.startswith("float")
+    lim = None if floats else np.iinfo(np.dtype(dt))
+    for v in data:
+        ok = (_is_real(v) and (floats or (_is_int(v) and lim.min <= v <= lim.max))) or (
+            floats and isinstance(v, str) and v in ("nan", "inf", "-inf"))
+        if not ok:
+            _fail(where, f"every entry of array {name!r}", f"a number of dtype {dt}", repr(v)[:40])
+
+
+def parse_json(text: str, where: str):
+    """``json.loads`` whose every failure (syntax, nesting too deep, ints too long) is a ``ValueError``."""
+    try:
+        return json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"{where}: {type(exc).__name__}: {str(exc)[:200]}") from None
