@@ -390,7 +390,9 @@ def run_batch(jobs: list, as_limit: int = AS_LIMIT, time_limit: float = TIME_LIM
                     os.killpg(proc.pid, 9)
                 rc = proc.wait()
                 # the job under way (or, if the child never started one, the next) is charged with it
-                job = current or next(j for j in todo if j["id"] not in results)
+                job = current or next((j for j in todo if j["id"] not in results), None)
+                if job is None:  # every job answered: the child ended normally
+                    break
                 results[job["id"]] = {**job, "outcome": "hang" if line is None else "crash", "what": "",
                                       "detail": f"killed after {limit:.0f} s" if line is None else
                                       f"exit status {rc}"}
