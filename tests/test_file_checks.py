@@ -141,7 +141,8 @@ def test_a_zero_feature_scale_is_refused_in_both_formats(saved, tmp_path):
     (lambda m, a: a.update({"slot1/tsplit": -a["slot1/tsplit"]}), r"'slot1/tsplit' must be a split time >= 0"),
     (lambda m, a: a.update({"slot1/cc": 2 * a["slot1/cc"]}), r"slot1/cc, ss, uu must be a unit vector"),
     (lambda m, a: a.update(pairs=a["pairs"][::-1].copy()), r"'pairs' must be the 3 pairs \(i, j\), i < j"),
-    (lambda m, a: a.update(lo=a["lo"].astype(np.int64)), r"the array 'lo' must be of a float dtype. Got dtype int64"),
+    (lambda m, a: a.update(lo=a["lo"].astype(str)), r"the array 'lo' must be of a numeric dtype. Got dtype <U"),
+    (lambda m, a: a.update(pairs=a["pairs"].astype(float)), r"'pairs' must be of an integer dtype. Got dtype float64"),
     (lambda m, a: a.update(window_q=a["window_q"][:, :1].copy()), r"'window_q' must be of shape \('n', 'm'\) with "
                                                                    r"m = 2. Got shape \(500, 1\)"),
     (lambda m, a: a.update({"slot1/hx": np.where(np.arange(HULL_MAX) == 0, np.inf, a["slot1/hx"])}),
@@ -192,7 +193,8 @@ def test_json_syntax_nesting_encoding_and_entries_are_value_errors(saved):
         from_json(b'{"format": "\xff"}')
     doc = json.loads(to_json(f))
     doc["arrays"]["left"]["data"][0] = 2 ** 40
-    with pytest.raises(ValueError, match=r"every entry of array 'left' must be a number of dtype int32. Got 1099511627776"):
+    with pytest.raises(ValueError, match=r"every entry of array 'left' must be a number of dtype int32. "
+                                         r"Got 1099511627776"):
         from_json(json.dumps(doc))
     doc = json.loads(to_json(f))
     doc["arrays"]["left"]["dtype"] = "V8"

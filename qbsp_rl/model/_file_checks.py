@@ -5,12 +5,13 @@ process, nor give a forest that answers NaN. Every reader of :mod:`._persist` (t
 :mod:`._json` / :meth:`FlatForest.from_arrays <qbsp_rl.model.flat.FlatForest.from_arrays>` (the flat format)
 goes through this module first:
 
-* :func:`read_npz` reads the zip's arrays, checking each one's declared size against what the zip holds before
-  a byte is allocated for it;
+* :func:`~qbsp_rl.model._safe_read.read_npz` reads the zip's arrays, checking each one's declared size against
+  what the zip holds before a byte is allocated for it (:mod:`._safe_read` also parses the JSON text and checks
+  a JSON array's encoding);
 * :func:`check_forest_file` checks a ``.qbsp`` file's metadata (:data:`PARAMS`, :data:`FOREST_META`) and arrays
   (:data:`FOREST_ARRAYS`, :data:`TREE_ARRAYS`), then the structure of every stored tree;
 * :func:`check_flat_file` checks a flat forest's metadata and arrays (:data:`FLAT_ARRAYS`) and the structure
-  of its trees; :func:`check_json_array` an array as the JSON format encodes it.
+  of its trees.
 
 Each array is one row of a table: its name, dtype kind, shape (sizes named by symbols bound by the file: the
 first array that uses a symbol fixes it, the others must agree) and a value rule (:data:`RULES`). A violation
@@ -19,10 +20,7 @@ adding a row.
 """
 from __future__ import annotations
 
-import io
-import json
 import math
-import zipfile
 from dataclasses import dataclass
 from numbers import Integral, Real
 
@@ -30,14 +28,12 @@ import numpy as np
 
 from ._kernels.extend import HULL_MAX
 
-__all__ = ["read_npz", "check_forest_file", "check_flat_file", "check_json_array", "WINDOW_RING_BYTES",
-           "PARAMS", "FOREST_ARRAYS", "TREE_ARRAYS", "FLAT_ARRAYS", "RULES"]
+__all__ = ["check_forest_file", "check_flat_file", "WINDOW_RING_BYTES", "PARAMS", "FOREST_META", "FOREST_ARRAYS",
+           "TREE_ARRAYS", "FLAT_ARRAYS", "RULES"]
 
 #: The window's ring (``window * (n_features + n_actions) * 8`` bytes) is allocated at load; a file whose
 #: window is not full may ask for at most this much (a full window's ring is what the file itself holds).
 WINDOW_RING_BYTES = 256 * 2 ** 20
-#: Deflate cannot expand data more than about 1032-fold: a zip member claiming more is lying about its size.
-_DEFLATE_RATIO = 1100
 _MAX_ENTROPY_DIGITS = 100
 KINDS = ("q", "advantage", "value", "shared")
 
@@ -50,57 +46,6 @@ def _show(a: np.ndarray, bad: np.ndarray) -> str:
     """The first offending entry of ``a`` (``bad`` a boolean mask of a's shape) and its index."""
     idx = tuple(int(i) for i in np.argwhere(bad)[0])
     return f"{a[idx].item()!r} at index {idx[0] if len(idx) == 1 else idx}"
-
-
-# ------------------------------------------------------------------------------------------------ zip reading
-_NPZ_DTYPES = {np.dtype(t).newbyteorder(o) for t in ("f8", "f4", "i8", "i4", "i2", "i1", "u8", "u4", "u2", "u1")
-               for o in "<>"} | {np.dtype("|b1"), np.dtype("|i1"), np.dtype("|u1")}
-
-
-def read_npz(raw: bytes, where: str) -> dict:
-    """The arrays of an ``.npz`` held in ``raw``, each read only after its declared size has been checked
-    against the bytes its zip entry holds (so no header can make the reader allocate more than the file
-    inflates to); object arrays are refused (no pickle). Any defect is a ``ValueError``."""
-    try:
-        zf = zipfile.ZipFile(io.BytesIO(raw))
-        infos = zf.infolist()
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError, NotImplementedError) as exc:
-        raise ValueError(f"{where} is not a readable qbsp-rl forest file ({type(exc).__name__}: {exc}).") from None
-    total = sum(i.compress_size for i in infos)
-    if total > len(raw) or any(i.file_size > _DEFLATE_RATIO * i.compress_size + 4096 for i in infos):
-        raise ValueError(f"{where} is not a readable qbsp-rl forest file: its zip directory claims more data "
-                         f"than the {len(raw)} bytes it holds can inflate to.")
-    out = {}
-    for info in infos:
-        name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
-        if name in out:
-            raise ValueError(f"{where} is not a valid qbsp-rl forest file: entry {name!r} appears twice.")
-        try:
-            with zf.open(info) as fh:
-                version = np.lib.format.read_magic(fh)
-                if version == (1, 0):
-                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
-                elif version in ((2, 0), (3, 0)):
-                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
-                else:
-                    raise ValueError(f"unsupported .npy version {version}")
-                if dtype.hasobject:
-                    raise ValueError("object arrays are refused (they need pickle)")
-                if dtype not in _NPZ_DTYPES and dtype.kind != "U":
-                    raise ValueError(f"dtype {dtype} is not one a forest file uses")
-                nbytes = math.prod(shape) * dtype.itemsize
-                room = info.file_size - fh.tell()
-                if nbytes != room:
-                    raise ValueError(f"its header declares {nbytes} bytes of data; the entry holds {room}")
-                data = fh.read(nbytes)
-                if len(data) != nbytes:
-                    raise ValueError(f"truncated: {len(data)} of {nbytes} bytes")
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, SyntaxError, TypeError) as exc:
-            raise ValueError(f"{where} is not a readable qbsp-rl forest file: entry {name!r}: "
-                             f"{type(exc).__name__}: {exc}.") from None
-        # (a writable copy: the loaded forest owns its arrays, as np.load's would be)
-        out[name] = np.frombuffer(bytearray(data), dtype=dtype).reshape(shape, order="F" if fortran else "C")
-    return out
 
 
 # ------------------------------------------------------------------------------------------------ value rules
@@ -130,7 +75,7 @@ RULES = {
 @dataclass(frozen=True)
 class ArraySpec:
     """One array of a forest file: ``name`` (a tree's arrays get their ``slot{i}/`` prefix), ``kind``
-    ("int": signed or unsigned integers, "float": floating point), ``shape`` (ints, or symbols bound by the
+    ("int": signed or unsigned integers, "float": floating point or integers), ``shape`` (ints, or symbols bound by the
     file), ``rule`` (a key of :data:`RULES`), ``optional`` (absent in some files), ``since`` / ``until`` (the
     format versions that hold it)."""
 
@@ -216,9 +161,10 @@ def _check_arrays(specs, arrays: dict, sizes: dict, version: int, where: str, pr
                 continue
             raise ValueError(f"{where}: missing field {key!r} (an array of shape {spec.shape}).")
         a = np.asarray(arrays[key])
-        want = "iu" if spec.kind == "int" else "f"
+        # (a float field may come as integers, as a FlatForest built by hand from lists does: exact below 2**53)
+        want = "iu" if spec.kind == "int" else "fiu"
         if a.dtype.kind not in want:
-            _fail(where, f"the array {key!r}", f"of {'an integer' if spec.kind == 'int' else 'a float'} dtype",
+            _fail(where, f"the array {key!r}", f"of {'an integer' if spec.kind == 'int' else 'a numeric'} dtype",
                   f"dtype {a.dtype}")
         if a.ndim != len(spec.shape):
             _fail(where, f"the array {key!r}", f"{len(spec.shape)}-dimensional {spec.shape}", f"shape {a.shape}")
@@ -426,7 +372,27 @@ def _check_stored_tree(t: dict, C: int, P: int, version: int, where: str, prefix
 
 
 def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
-    """Check a ``.qbsp`` file's metadata and arrays (``version`` already known to be in 1..``newest``)."""
+    """Check a ``.qbsp`` file's metadata and arrays, as :func:`~qbsp_rl.model._safe_read.read_npz` read them,
+    for format versions 1..``newest``; a violation is a ``ValueError`` naming ``where`` and the field.
+
+    Examples
+    --------
+    >>> import io, json, numpy as np
+    >>> from qbsp_rl import QBSPForest
+    >>> from qbsp_rl.model._safe_read import read_npz
+    >>> X = np.random.default_rng(0).random((40, 2))
+    >>> forest = QBSPForest(2, max_leaves=4, n_particles=2, n_stages=2, seed=0, n_jobs=1)
+    >>> forest = forest.partial_fit(X, np.stack([X[:, 0], -X[:, 0]], 1))
+    >>> forest.save(path := __import__("tempfile").mkdtemp() + "/f.qbsp")
+    >>> arrays = read_npz(open(path, "rb").read(), path)
+    >>> meta = json.loads(str(arrays.pop("__meta__")))
+    >>> check_forest_file(meta, arrays, "f.qbsp", 4)
+    >>> meta["params"]["window"] = 10 ** 12
+    >>> check_forest_file(meta, arrays, "f.qbsp", 4)
+    Traceback (most recent call last):
+    ...
+    ValueError: f.qbsp: the parameter 'window' must be at most 8388608 rows when the window is not full (its ring would need 32000000000000 bytes). Got 1000000000000 instead.
+    """
     if not isinstance(meta, dict):
         _fail(where, "the metadata", "a JSON object", type(meta).__name__)
     version = meta.get("version")
@@ -503,7 +469,22 @@ def check_flat_file(meta, arrays: dict, where: str = "FlatForest file") -> None:
     """Check a flat forest's metadata and arrays (:meth:`FlatForest.to_arrays
     <qbsp_rl.model.flat.FlatForest.to_arrays>` form): every field of :data:`FLAT_ARRAYS`, every tree reached
     exactly once from its root with children side by side inside it, cut features in range, tree kinds and
-    actions consistent, Q-estimates that cannot overflow."""
+    actions consistent, Q-estimates that cannot overflow.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> meta = {"n_features": 1, "n_actions": 2, "tree_kind": ["shared"]}
+    >>> arrays = dict(tree_offset=[0, 3], left=[1, -1, -1], f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0],
+    ...               w2=[0.0, 0, 0], b=[0.5, 0, 0], value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0],
+    ...               n_samples=[4, 2, 2], sse=[1.0, 0, 0], lo=[0.0], scale=[1.0], tree_action=[-1])
+    >>> check_flat_file(meta, {k: np.asarray(v) for k, v in arrays.items()})
+    >>> arrays["left"] = [1, 1, -1]
+    >>> check_flat_file(meta, {k: np.asarray(v) for k, v in arrays.items()})
+    Traceback (most recent call last):
+    ...
+    ValueError: FlatForest file: the array 'left' must be trees (every node reached once from its root). Got node 1 reached again from node 1 instead.
+    """
     if not isinstance(meta, dict):
         _fail(where, "the metadata", "a JSON object", type(meta).__name__)
     for name in ("n_features", "n_actions"):
@@ -571,41 +552,3 @@ def check_flat_file(meta, arrays: dict, where: str = "FlatForest file") -> None:
             float(value[int(off[t]):int(off[t + 1])].max(initial=0.0)) for t in range(T1 - 1))
     if not bound < 1e300:
         _fail(where, "the sum over trees of the largest |value| plus the largest |bias|", "below 1e300", bound)
-
-
-_JSON_DTYPES = ("float64", "float32", "int64", "int32", "int16", "int8", "uint64", "uint32", "uint16", "uint8")
-
-
-def check_json_array(name: str, spec) -> None:
-    """Check an array as the JSON format writes it (``{"dtype", "shape", "data"}``) before it is decoded: a
-    dtype a forest uses, a shape of ints >= 0 whose product is the number of entries, a flat list of numbers
-    (floats may be the strings "nan", "inf", "-inf")."""
-    where = "Corrupted FlatForest JSON"
-    if not isinstance(spec, dict) or set(spec) != {"dtype", "shape", "data"}:
-        _fail(where, f"array {name!r}", "an object with exactly dtype, shape and data",
-              sorted(spec) if isinstance(spec, dict) else type(spec).__name__)
-    dt, shape, data = spec["dtype"], spec["shape"], spec["data"]
-    if not (isinstance(dt, str) and dt in _JSON_DTYPES):
-        _fail(where, f"array {name!r}'s dtype", f"one of {list(_JSON_DTYPES)}", repr(dt)[:40])
-    if not (isinstance(shape, list) and len(shape) <= 3 and all(_is_int(s) and s >= 0 for s in shape)):
-        _fail(where, f"array {name!r}'s shape", "a list of at most 3 ints >= 0", repr(shape)[:40])
-    if not isinstance(data, list):
-        _fail(where, f"array {name!r}'s data", "a list", type(data).__name__)
-    if math.prod(shape) != len(data):
-        raise ValueError(f"{where}: array {name!r} does not match its shape: {shape} holds {math.prod(shape)} "
-                         f"entries, its data {len(data)}.")
-    floats = dt.startswith("float")
-    lim = None if floats else np.iinfo(np.dtype(dt))
-    for v in data:
-        ok = (_is_real(v) and (floats or (_is_int(v) and lim.min <= v <= lim.max))) or (
-            floats and isinstance(v, str) and v in ("nan", "inf", "-inf"))
-        if not ok:
-            _fail(where, f"every entry of array {name!r}", f"a number of dtype {dt}", repr(v)[:40])
-
-
-def parse_json(text: str, where: str):
-    """``json.loads`` whose every failure (syntax, nesting too deep, ints too long) is a ``ValueError``."""
-    try:
-        return json.loads(text)
-    except (ValueError, RecursionError) as exc:
-        raise ValueError(f"{where}: {type(exc).__name__}: {str(exc)[:200]}") from None

@@ -12,7 +12,7 @@ import numpy as np
 
 from .._io import atomic_write
 from .._version import __version__
-from ._file_checks import check_json_array, parse_json
+from ._safe_read import check_json_array, parse_json
 from ._reading import _as_flat, env_info_of
 from .flat import FlatForest
 

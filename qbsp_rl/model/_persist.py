@@ -14,7 +14,8 @@ import os
 import numpy as np
 
 from . import _smc
-from ._file_checks import check_flat_file, check_forest_file, parse_json, read_npz
+from ._file_checks import check_flat_file, check_forest_file
+from ._safe_read import parse_json, read_npz
 from .._io import atomic_write
 from .buffer import TransitionBuffer
 from ..env_info import EnvInfo
