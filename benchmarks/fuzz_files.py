@@ -307,12 +307,14 @@ def _use(obj, rng) -> None:
         assert np.all(np.isfinite(P2)), "predict after partial_fit answered non-finite values"
 
 
-def child_main() -> None:
-    """Read jobs (one JSON per line) on stdin; for each write {"id", "outcome", "detail"} on stdout."""
+def child_main(jobs_path: str) -> None:
+    """Read jobs (one JSON per line) from ``jobs_path``; for each write {"id", "outcome", "detail"} on stdout."""
     import qbsp_rl
 
-    tmp = Path(tempfile.mkdtemp(prefix="qbsp-fuzz-"))
-    for line in sys.stdin:
+    tmp = Path(jobs_path).parent  # (the parent's directory: removed by it whatever becomes of this process)
+    with open(jobs_path) as fh:
+        lines = fh.readlines()
+    for line in lines:
         job = json.loads(line)
         print(json.dumps({"id": job["id"], "start": True}), flush=True)
         selftest = job["field"][0] == "selftest"  # what the harness must catch (tests/test_file_fuzz.py)
@@ -358,13 +360,14 @@ def _limit(as_limit):
     return apply
 
 
-def _spawn(as_limit):
+def _spawn(jobs_path, as_limit):
     env = dict(os.environ, OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="1", PYTHONFAULTHANDLER="")
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-    return subprocess.Popen([sys.executable, "-m", "benchmarks.fuzz_files", "--child"], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
-                            preexec_fn=_limit(as_limit), cwd=root)
+    # (the jobs go in a file: through stdin, a long batch would fill both pipes and deadlock)
+    return subprocess.Popen([sys.executable, "-m", "benchmarks.fuzz_files", "--child", jobs_path],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env=env, preexec_fn=_limit(as_limit), cwd=root)
 
 
 def run_batch(jobs: list, as_limit: int = AS_LIMIT, time_limit: float = TIME_LIMIT,
@@ -374,10 +377,11 @@ def run_batch(jobs: list, as_limit: int = AS_LIMIT, time_limit: float = TIME_LIM
     results, peaks = {}, []
     todo = list(jobs)
     while todo:
-        proc = _spawn(as_limit)
-        for job in todo:
-            proc.stdin.write(json.dumps(job) + "\n")
-        proc.stdin.close()
+        tmp = tempfile.TemporaryDirectory(prefix="qbsp-fuzz-")
+        jobs_path = os.path.join(tmp.name, "jobs.jsonl")
+        with open(jobs_path, "w") as fh:
+            fh.writelines(json.dumps(job) + "\n" for job in todo)
+        proc = _spawn(jobs_path, as_limit)
         sel = selectors.DefaultSelector()
         sel.register(proc.stdout, selectors.EVENT_READ)
         current, limit, started = None, STARTUP_LIMIT, time.monotonic()
@@ -410,6 +414,7 @@ def run_batch(jobs: list, as_limit: int = AS_LIMIT, time_limit: float = TIME_LIM
         sel.close()
         proc.stdout.close()
         proc.wait()
+        tmp.cleanup()
         todo = [j for j in todo if j["id"] not in results]
     return results, peaks
 
@@ -431,10 +436,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--show", type=int, default=5)
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--child", metavar="JOBS", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        child_main()
+        child_main(args.child)
         return {}
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
