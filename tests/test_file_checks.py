@@ -148,6 +148,8 @@ def test_a_zero_feature_scale_is_refused_in_both_formats(saved, tmp_path):
     (lambda m, a: a.update({"slot1/hx": np.where(np.arange(HULL_MAX) == 0, np.inf, a["slot1/hx"])}),
      r"slot1/hx must be finite within each hull's length"),
     (lambda m, a: a.update(scale=a["scale"] * 1e-310), r"the window scaled by 'lo' and 'scale' must be finite"),
+    (lambda m, a: a.update(directions=np.ones((1, 3))),
+     r"the array 'directions' must be at most 0 rows \(n_directions='auto'\)"),
 ])
 def test_each_kind_of_defect_is_named(saved, tmp_path, change, match):
     _, path, _ = saved

@@ -26,6 +26,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
+from ._directions import auto_directions
 from ._kernels.extend import HULL_MAX
 
 __all__ = ["check_forest_file", "check_flat_file", "WINDOW_RING_BYTES", "PARAMS", "FOREST_META", "FOREST_ARRAYS",
@@ -415,6 +416,10 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
     expected = {s.name for s in FOREST_ARRAYS if s.since <= version <= s.until}
     top = _check_arrays(FOREST_ARRAYS, arrays, sizes, version, where)
     c, k, n = sizes["c"], sizes["k"], sizes["n"]
+    nd = params.get("n_directions", 0)
+    most = auto_directions(d, m) if nd == "auto" else nd
+    if k > most:  # (the first batch fits at most that many; fewer when its linear fit has lower rank)
+        _fail(where, "the array 'directions'", f"at most {most} rows (n_directions={nd!r})", f"{k} rows")
     if c != d + k:
         _fail(where, "the arrays 'lo' and 'scale'", f"one entry per raw ({d}) and derived ({k}) feature", c)
     want = (np.array([(i, j) for i in range(c) for j in range(i + 1, c)], np.int64).reshape(-1, 2)
