@@ -1,7 +1,7 @@
 """Forest-file fuzzer: seeded mutations of saved forests, each loaded *and used* in a child process that has a
 time limit and an address-space cap, so that a hang, a crash or a huge allocation is seen as such.
 
-    python -m benchmarks.fuzz_files [--mutations N] [--seed S] [--workers W] [--show K]
+    python -m benchmarks.fuzz_files [--mutations N] [--seed S] [--workers W] [--show K] [--cost]
 
 Two base forests are fitted on synthetic data: a CartPole-sized one (4 features, 2 actions) and a
 LunarLander-sized one with derived features (8 features, 4 actions, ``n_directions=3``); each is saved as a
@@ -23,7 +23,8 @@ batch and on one state, and for a ``QBSPForest`` one more ``partial_fit`` and ``
 ``crash``    the child died on this mutation (a signal or an exit)
 
 The mutations run in batches per child process, so numba's import and cache loading are paid once per child.
-The counts per outcome are printed, with the first ``--show`` mutations of each failing outcome.
+The counts per outcome are printed, with the first ``--show`` mutations of each failing outcome; ``--cost``
+first times the checks beside a whole load of each base file.
 """
 from __future__ import annotations
 
@@ -430,12 +431,38 @@ def run(jobs: list, workers: int = 1, **kw) -> tuple[dict, list]:
     return {k: v for r, _ in parts for k, v in r.items()}, [p for _, ps in parts for p in ps]
 
 
+def check_cost(bases: dict, repeat: int = 30) -> None:
+    """Print what the checks cost beside a whole load of each base ``.qbsp`` (best of ``repeat``, one process)."""
+    from qbsp_rl import QBSPForest
+    from qbsp_rl.model import _file_checks, _safe_read
+
+    def best(f):
+        times = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            f()
+            times.append(time.perf_counter() - t)
+        return min(times)
+
+    for name in sorted(b for b in bases if b.endswith(".qbsp")):
+        path = bases[name]
+        forest = QBSPForest.load(path)
+        arrays = _safe_read.read_npz(Path(path).read_bytes(), path)
+        meta = json.loads(str(arrays.pop("__meta__")))
+        t_load = best(lambda: QBSPForest.load(path))
+        t_file = best(lambda: _file_checks.check_forest_file(meta, arrays, path, 4))
+        t_flat = best(lambda: _file_checks.check_flat_file(*forest.flat_.to_arrays()))
+        print(f"  {name}: load {t_load * 1e3:.1f} ms, of which the file's checks {t_file * 1e3:.1f} ms "
+              f"({t_file / t_load:.2f}) and the frozen view's {t_flat * 1e3:.1f} ms ({t_flat / t_load:.2f})")
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mutations", type=int, default=0, help="0: one per field of every base")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--show", type=int, default=5)
+    ap.add_argument("--cost", action="store_true", help="also time the checks beside a whole load")
     ap.add_argument("--child", metavar="JOBS", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -444,6 +471,9 @@ def main(argv=None) -> dict:
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         bases = make_bases(tmp)
+        if args.cost:
+            print(f"cost of the checks at load (load average {os.getloadavg()[0]:.2f}):")
+            check_cost(bases)
         t1 = time.monotonic()
         jobs = plan(bases, args.mutations, args.seed)
         results, peaks = run(jobs, args.workers)

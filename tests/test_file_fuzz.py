@@ -61,3 +61,12 @@ def test_the_harness_reports_a_crash_a_hang_and_a_huge_allocation(bases):
     assert [results[i]["outcome"] for i in range(4)] == ["error", "crash", "hang", results[3]["outcome"]]
     assert "MemoryError" in results[0]["detail"] and results[1]["detail"] == "exit status -11"
     assert results[3]["outcome"] in fz.ALLOWED
+
+
+def test_the_benchmark_prints_counts_per_outcome_and_the_checks_cost(capsys):
+    out = fz.main(["--mutations", "6", "--seed", "3", "--cost"])
+    text = capsys.readouterr().out
+    assert sum(out["counts"].values()) == 6 and "6 mutations (seed 3)" in text
+    for outcome in fz.OUTCOMES:
+        assert f"  {outcome:8s} {out['counts'][outcome]}" in text
+    assert "lunar.qbsp: load" in text and "of which the file's checks" in text
