@@ -42,11 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-#: Address space a child may map. A healthy child (numba, the kernels' cache, the mutated forests of one
-#: pass) peaked at 0.46 GiB of virtual memory (VmPeak, printed by ``main``); a file may make the loader
-#: allocate a window ring of up to 256 MiB (``qbsp_rl.model._file_checks.WINDOW_RING_BYTES``), so 1 GiB is a
-#: bit above the most a valid file can need, and any allocation of a GiB more fails.
-AS_LIMIT = 2 ** 30
+#: Address space a child may map. A child running the suite's pass (397 mutations) peaked at 0.46 GiB of
+#: virtual memory (VmPeak, printed by ``main``), one running 2,000 at 0.82 GiB (a file may make the loader
+#: allocate a window ring of up to 256 MiB, ``qbsp_rl.model._file_checks.WINDOW_RING_BYTES``); 1.5 GiB is a
+#: bit above that, and any allocation of a GiB or more fails.
+AS_LIMIT = 3 * 2 ** 29
 #: Seconds a mutation may take once the child is warm; the first one of each child gets FIRST_LIMIT (numba's
 #: cache loading on first calls), and the child's imports STARTUP_LIMIT.
 TIME_LIMIT = 30.0

@@ -147,7 +147,10 @@ def test_a_zero_feature_scale_is_refused_in_both_formats(saved, tmp_path):
                                                                    r"m = 2. Got shape \(500, 1\)"),
     (lambda m, a: a.update({"slot1/hx": np.where(np.arange(HULL_MAX) == 0, np.inf, a["slot1/hx"])}),
      r"slot1/hx must be finite within each hull's length"),
-    (lambda m, a: a.update(scale=a["scale"] * 1e-310), r"the window scaled by 'lo' and 'scale' must be finite"),
+    (lambda m, a: a.update(scale=a["scale"] * 1e-310),
+     r"the window scaled by 'lo' and 'scale' \(and the directions\) must be within \+-1e\+100. Got inf"),
+    (lambda m, a: a.update(lo=a["lo"] + 1e120), r"must be within \+-1e\+100. Got 5.2\d*e\+119"),
+    (lambda m, a: m["params"].update(n_jobs=0), r"parameter 'n_jobs' must be an int in \[-1, 1024\] other than 0"),
     (lambda m, a: a.update(directions=np.ones((1, 3))),
      r"the array 'directions' must be at most 0 rows \(n_directions='auto'\)"),
 ])

@@ -4,7 +4,7 @@ past the cap or answers non-finite.
 ``test_no_mutated_file_hangs_crashes_or_answers_non_finite`` runs one seeded mutation of every field of four
 base files (a CartPole-sized and a LunarLander-sized forest with derived features, each as ``.qbsp`` and as
 FlatForest JSON): 397 mutations with seed 0, each loaded and used (predict, act on a batch and on one state,
-one more ``partial_fit`` for a ``QBSPForest``) in one child process capped at 1 GiB of address space, with 30 s
+one more ``partial_fit`` for a ``QBSPForest``) in one child process capped at 1.5 GiB of address space, with 30 s
 per mutation. Measured: 23 s for the 397 mutations plus 2.5 s to fit the bases, load average 7.8 on 2 shared
 cores (329 refused at load, 68 loaded and answered finite). The same pass against the readers before
 issue 33 found 56 failures: 9 crashes (segmentation faults, aborts), 8 other exceptions at load and 39 files

@@ -37,6 +37,7 @@ __all__ = ["check_forest_file", "check_flat_file", "WINDOW_RING_BYTES", "PARAMS"
 WINDOW_RING_BYTES = 256 * 2 ** 20
 _MAX_ENTROPY_DIGITS = 100
 KINDS = ("q", "advantage", "value", "shared")
+_SCALED_MAX = 1e100
 
 
 def _fail(where: str, field: str, expected: str, found) -> None:
@@ -209,6 +210,7 @@ class Field:
     none: bool = False
     low_open: bool = False
     since: int = 1
+    exclude: tuple = ()
 
     def describe(self) -> str:
         parts = []
@@ -216,7 +218,8 @@ class Field:
             rng = "" if self.low is None else (f" > {self.low}" if self.low_open else f" >= {self.low}")
             if self.high is not None:
                 rng = f" in {'(' if self.low_open else '['}{self.low}, {self.high}]"
-            parts.append(("an int" if self.kind == "int" else "a finite number") + rng)
+            parts.append(("an int" if self.kind == "int" else "a finite number") + rng
+                         + "".join(f" other than {x}" for x in self.exclude))
         elif self.kind == "bounds":
             parts.append("a [low, high] pair of numbers or of lists of one number per feature")
         elif self.kind == "str":
@@ -234,7 +237,7 @@ class Field:
         if isinstance(v, str):
             return v in self.options or self.kind == "str"
         if self.kind == "int":
-            return _is_int(v) and (self.low is None or v >= self.low) and (self.high is None or v <= self.high)
+            return _is_int(v) and v not in self.exclude and (self.low is None or v >= self.low) and (self.high is None or v <= self.high)
         if self.kind == "real":
             return (_is_real(v) and math.isfinite(v) and (self.low is None or (v > self.low if self.low_open
                                                                                 else v >= self.low))
@@ -271,7 +274,7 @@ PARAMS = {
     "n_sweeps": Field("int", 1, 100),
     "feature_bounds": Field("bounds", none=True),
     "seed": Field("int", 0, 2 ** 128, none=True),
-    "n_jobs": Field("int", -1, 2 ** 10),
+    "n_jobs": Field("int", -1, 2 ** 10, exclude=(0,)),
 }
 
 #: The ``.qbsp`` file's top-level metadata besides ``format``, ``version`` and ``params``.
@@ -436,9 +439,12 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
     X = top["window_states"].astype(np.float64)
     feats = np.hstack([X, X @ top["directions"].astype(np.float64).T]) if version >= 4 and k else X
     with np.errstate(over="ignore", invalid="ignore"):
-        scaled = (feats - top["lo"]) / top["scale"]
-    if not np.all(np.isfinite(scaled)):
-        _fail(where, "the window scaled by 'lo' and 'scale'", "finite", "an overflow")
+        scaled = np.abs((feats - top["lo"]) / top["scale"])
+    # the scaling maps the first batch's 1 %-99 % quantiles to [0, 1]; far beyond, the next partial_fit's
+    # least-squares fits overflow (a direction or a scale off by a bit flip)
+    if not np.all(scaled <= _SCALED_MAX):
+        _fail(where, "the window scaled by 'lo' and 'scale' (and the directions)", f"within +-{_SCALED_MAX:g}",
+              f"{float(np.nanmax(np.where(np.isnan(scaled), np.inf, scaled))):g}")
     slots = meta["slots"]
     M = params["trees_per_action"]
     layout = _expected_slots(params.get("target", "advantage"), M, m)
