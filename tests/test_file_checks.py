@@ -125,9 +125,9 @@ def test_a_zero_feature_scale_is_refused_in_both_formats(saved, tmp_path):
 
 # ----------------------------------------------------------------------------------- more of what is checked
 @pytest.mark.parametrize("change, match", [
-    (lambda m, a: m["params"].update(n_particles=True), r"parameter 'n_particles' must be an int in \[1, 1024\] or "
+    (lambda m, a: m["params"].update(n_particles=True), r"parameter 'n_particles' must be an int in \[1, 256\] or "
                                                         r"'auto'. Got True \(bool\)"),
-    (lambda m, a: m["params"].update(max_leaves=10 ** 12), r"parameter 'max_leaves' must be an int in \[1, 65536\]"),
+    (lambda m, a: m["params"].update(max_leaves=10 ** 12), r"parameter 'max_leaves' must be an int in \[1, 4096\]"),
     (lambda m, a: m["params"].update(target="q"), r"'slots' must be a list of 2 slots \(target 'q'"),
     (lambda m, a: m.update(n_batches="1"), r"metadata field 'n_batches' must be an int in \[1, "),
     (lambda m, a: m.update(entropy="-5"), r"'entropy' must be a decimal int of 1 to 100 digits. Got '-5'"),
@@ -140,7 +140,8 @@ def test_a_zero_feature_scale_is_refused_in_both_formats(saved, tmp_path):
     (lambda m, a: a.update({"slot1/parent": a["slot1/parent"] * 0}), r"slot1/parent\[0\] must be -1"),
     (lambda m, a: a.update({"slot1/tsplit": -a["slot1/tsplit"]}), r"'slot1/tsplit' must be a split time >= 0"),
     (lambda m, a: a.update({"slot1/cc": 2 * a["slot1/cc"]}), r"slot1/cc, ss, uu must be a unit vector"),
-    (lambda m, a: a.update(pairs=a["pairs"][::-1].copy()), r"'pairs' must be the 3 pairs \(i, j\), i < j"),
+    (lambda m, a: a.update(pairs=a["pairs"][::-1].copy()),
+     r"'pairs' must be the 3 pairs \(i, j\), i < j, of the 3 cut features. Got 3 other pairs"),
     (lambda m, a: a.update(lo=a["lo"].astype(str)), r"the array 'lo' must be of a numeric dtype. Got dtype <U"),
     (lambda m, a: a.update(pairs=a["pairs"].astype(float)), r"'pairs' must be of an integer dtype. Got dtype float64"),
     (lambda m, a: a.update(window_q=a["window_q"][:, :1].copy()), r"'window_q' must be of shape \('n', 'm'\) with "
@@ -179,6 +180,21 @@ def test_a_header_that_claims_more_than_its_entry_holds_is_refused_before_readin
     (tmp_path / "liar.qbsp").write_bytes(buf.getvalue())
     with pytest.raises(ValueError, match=r"entry 'lo': ValueError: its header declares 8000000000000 bytes of data"):
         qbsp_rl.load(tmp_path / "liar.qbsp")
+
+
+def test_what_grows_faster_than_the_file_is_counted_before_it_is_built(saved, tmp_path):
+    """200,000 features take 1.6 MB per array in the file, but their pairs would be 2 * 10^10: the pair count
+    is compared with the file's pairs before any list of pairs is made."""
+    _, path, _ = saved
+    meta, arrays = _parts(path)
+    c = 200_000
+    meta["n_features"] = c
+    arrays.update(lo=np.zeros(c), scale=np.ones(c), window_states=np.zeros((1, c)), window_q=np.zeros((1, 2)),
+                  directions=np.zeros((0, c)))
+    t0 = time.monotonic()
+    with pytest.raises(ValueError, match=r"'pairs' must be the 19999900000 pairs \(i, j\), i < j, of the 200000"):
+        QBSPForest.load(_write(tmp_path / "wide.npz", meta, arrays))
+    assert time.monotonic() - t0 < 20
 
 
 def test_object_arrays_are_refused_without_unpickling(saved, tmp_path):

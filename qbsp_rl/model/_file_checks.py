@@ -250,18 +250,18 @@ class Field:
 
 
 _U31 = 2 ** 31 - 1
-#: The constructor parameters a ``.qbsp`` file records, and what each may be. The upper bounds keep the work
-#: and memory of the next ``partial_fit`` within reach (each is far above any setting the docs measure); a
+#: The constructor parameters a ``.qbsp`` file records, and what each may be. The upper bounds keep the memory
+#: of the next ``partial_fit`` within a few hundred MB (each is far above any setting the docs measure); a
 #: forest you construct yourself is not limited by them.
 PARAMS = {
     "n_actions": Field("int", 1, 2 ** 16),
     "target": Field("option", options=("advantage", "shared", "q")),
     "trees_per_action": Field("int", 1, 2 ** 10),
-    "max_leaves": Field("int", 1, 2 ** 16, options=("auto",), none=True),
+    "max_leaves": Field("int", 1, 2 ** 12, options=("auto",), none=True),  # calibration: 4 max_leaves P nodes
     "budget": Field("real", 0, None, none=True, low_open=True),
     "proposal": Field("option", options=("posterior", "prior"), since=2),
     "n_candidates": Field("int", 1, 2 ** 10, options=("auto",), since=2),
-    "n_particles": Field("int", 1, 2 ** 10, options=("auto",)),
+    "n_particles": Field("int", 1, 2 ** 8, options=("auto",)),  # R + 1 particles of 3 window-sized arrays
     "n_stages": Field("int", 1, 2 ** 10),
     "ranking_weight": Field("real", 0, 1),
     "ranking_temperature": Field("real", 0, 1e6, low_open=True),
@@ -306,17 +306,16 @@ def _check_fields(table: dict, values, version: int, where: str, what: str, d: i
     return values
 
 
-def _expected_slots(target: str, M: int, m: int) -> list:
-    """(kind, action, amap) of every slot a forest of these parameters has, in order (``QBSPForest._make_slots``)."""
-    slots = []
+def _expected_slots(target: str, M: int, m: int):
+    """(kind, action) of every slot a forest of these parameters has, in order (``QBSPForest._make_slots``)."""
     if target in ("advantage", "shared"):
-        slots += [("value", -1, np.ones((1, m)))] * M
+        for _ in range(M):
+            yield "value", -1
     for _ in range(M):
         if target == "shared":
-            slots.append(("shared", -1, np.eye(m)))
+            yield "shared", -1
         else:
-            slots += [(target, a, np.eye(m)[[a]]) for a in range(m)]
-    return slots
+            yield from ((target, a) for a in range(m))
 
 
 # ------------------------------------------------------------------------------------------------ trees
@@ -420,16 +419,20 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
     top = _check_arrays(FOREST_ARRAYS, arrays, sizes, version, where)
     c, k, n = sizes["c"], sizes["k"], sizes["n"]
     nd = params.get("n_directions", 0)
-    most = auto_directions(d, m) if nd == "auto" else nd
-    if k > most:  # (the first batch fits at most that many; fewer when its linear fit has lower rank)
+    # the first batch fits at most that many, and no more than the rank of its (d, m) linear fit
+    most = min(auto_directions(d, m) if nd == "auto" else nd, d, m)
+    if k > most:
         _fail(where, "the array 'directions'", f"at most {most} rows (n_directions={nd!r})", f"{k} rows")
     if c != d + k:
         _fail(where, "the arrays 'lo' and 'scale'", f"one entry per raw ({d}) and derived ({k}) feature", c)
-    want = (np.array([(i, j) for i in range(c) for j in range(i + 1, c)], np.int64).reshape(-1, 2)
-            if c >= 2 else np.zeros((1, 2), np.int64))
-    if top["pairs"].shape != want.shape or np.any(top["pairs"] != want):
-        _fail(where, "the array 'pairs'", f"the {want.shape[0]} pairs (i, j), i < j, of the {c} cut features",
-              f"shape {top['pairs'].shape}")
+    # (the pair count first: the pairs grow as c squared, and only the file's own may be allocated)
+    n_pairs = c * (c - 1) // 2 if c >= 2 else 1
+    want = None if sizes["P"] != n_pairs else (
+        np.array([(i, j) for i in range(c) for j in range(i + 1, c)], np.int64).reshape(-1, 2)
+        if c >= 2 else np.zeros((1, 2), np.int64))
+    if want is None or np.any(top["pairs"] != want):
+        _fail(where, "the array 'pairs'", f"the {n_pairs} pairs (i, j), i < j, of the {c} cut features",
+              f"{top['pairs'].shape[0]} other pairs")
     window, seen = params["window"], int(top["window_seen"][0])
     if n < 1 or n != min(window, seen):
         _fail(where, "the window", f"min(window, rows seen) = min({window}, {seen}) rows", n)
@@ -445,14 +448,13 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
     if not np.all(scaled <= _SCALED_MAX):
         _fail(where, "the window scaled by 'lo' and 'scale' (and the directions)", f"within +-{_SCALED_MAX:g}",
               f"{float(np.nanmax(np.where(np.isnan(scaled), np.inf, scaled))):g}")
-    slots = meta["slots"]
+    slots, target = meta["slots"], params["target"]
     M = params["trees_per_action"]
-    layout = _expected_slots(params.get("target", "advantage"), M, m)
-    if not isinstance(slots, list) or len(slots) != len(layout):
-        _fail(where, "the metadata field 'slots'", f"a list of {len(layout)} slots (target "
-              f"{params.get('target', 'advantage')!r}, {M} tree(s) per role, {m} actions)",
-              f"{type(slots).__name__} of {len(slots) if isinstance(slots, list) else '?'}")
-    for i, (s, (kind, action, amap)) in enumerate(zip(slots, layout)):
+    n_slots = M * ({"q": m, "advantage": m + 1, "shared": 2}[target])  # (counted before any list is built)
+    if not isinstance(slots, list) or len(slots) != n_slots:
+        _fail(where, "the metadata field 'slots'", f"a list of {n_slots} slots (target {target!r}, {M} tree(s) "
+              f"per role, {m} actions)", f"{type(slots).__name__} of {len(slots) if isinstance(slots, list) else '?'}")
+    for i, (s, (kind, action)) in enumerate(zip(slots, _expected_slots(target, M, m))):
         if not (isinstance(s, dict) and set(s) == {"kind", "action", "weight"} and s["kind"] == kind
                 and _is_int(s["action"]) and s["action"] == action and _is_real(s["weight"])
                 and s["weight"] == 1.0 / M):
@@ -460,8 +462,13 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
         tsizes = {"m": m, "P": sizes["P"], "H": HULL_MAX}
         t = _check_arrays(TREE_ARRAYS, arrays, tsizes, version, where, f"slot{i}/")
         expected |= {f"slot{i}/{spec.name}" for spec in TREE_ARRAYS if spec.since <= version <= spec.until}
-        if t["amap"].shape != amap.shape or np.any(t["amap"] != amap):
-            _fail(where, f"the array 'slot{i}/amap'", f"{amap.tolist()} (a {kind} tree)", t["amap"].tolist())
+        mo = m if kind == "shared" else 1
+        amap = None if t["amap"].shape != (mo, m) else (
+            np.eye(m) if kind == "shared" else np.ones((1, m)) if kind == "value" else np.eye(m)[[action]])
+        if amap is None or np.any(t["amap"] != amap):
+            _fail(where, f"the array 'slot{i}/amap'", f"the action map of a {kind} tree"
+                  f"{' for action ' + str(action) if action >= 0 else ''} (shape {(mo, m)})",
+                  repr(t["amap"].tolist())[:80])
         _check_stored_tree(t, tsizes["C"], sizes["P"], version, where, f"slot{i}/")
     extra = sorted(set(arrays) - expected - {"calibration"})
     if extra:
