@@ -197,6 +197,20 @@ def test_what_grows_faster_than_the_file_is_counted_before_it_is_built(saved, tm
     assert time.monotonic() - t0 < 20
 
 
+@pytest.mark.parametrize("offset, value, match", [
+    (10, 97, r"NotImplementedError: That compression method is not supported"),  # compression method 97
+    (8, 1, r"RuntimeError: File .* is encrypted"),                                 # the "encrypted" flag
+])
+def test_zip_entries_the_reader_cannot_open_are_value_errors(saved, tmp_path, offset, value, match):
+    _, path, _ = saved
+    raw = bytearray(path.read_bytes())
+    at = raw.index(b"PK\x01\x02")  # the first entry's central directory record
+    raw[at + offset] = value
+    (tmp_path / "odd.qbsp").write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=match):
+        qbsp_rl.load(tmp_path / "odd.qbsp")
+
+
 def test_object_arrays_are_refused_without_unpickling(saved, tmp_path):
     _, path, _ = saved
     meta, arrays = _parts(path)

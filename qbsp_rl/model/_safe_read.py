@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import io
 import json
+import lzma
 import math
 import zipfile
+import zlib
 from numbers import Integral, Real
 
 import numpy as np
@@ -85,7 +87,9 @@ def read_npz(raw: bytes, where: str) -> dict:
                 data = fh.read(nbytes)
                 if len(data) != nbytes:
                     raise ValueError(f"truncated: {len(data)} of {nbytes} bytes")
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, SyntaxError, TypeError) as exc:
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, SyntaxError, TypeError, zlib.error,
+                lzma.LZMAError, RuntimeError, NotImplementedError, OverflowError) as exc:
+            # (a damaged deflate stream, an encrypted entry, an unknown compression method: all the file's fault)
             raise ValueError(f"{where} is not a readable qbsp-rl forest file: entry {name!r}: "
                              f"{type(exc).__name__}: {exc}.") from None
         # (a writable copy: the loaded forest owns its arrays, as np.load's would be)
