@@ -38,6 +38,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -218,8 +219,34 @@ def _meta_op(container, key, rng) -> str:
     return f"{op} -> {v!r}"
 
 
+def _lying_header(raw: bytes, rng) -> tuple[bytes, str]:
+    """The zip with one ``.npy`` entry's header declaring a huge shape over the same data."""
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(raw)) as src, zipfile.ZipFile(out, "w") as dst:
+        infos = src.infolist()
+        victim = infos[int(rng.integers(len(infos)))].filename
+        shape = ((10 ** 12,), (2 ** 31, 2 ** 31), (7, 10 ** 9, 32))[rng.integers(3)]
+        for info in infos:
+            data = src.read(info)
+            if info.filename == victim:
+                fh = io.BytesIO(data)
+                version = np.lib.format.read_magic(fh)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                _, fortran, dtype = read(fh)
+                head = io.BytesIO()
+                np.lib.format.write_array_header_2_0(head, {"descr": np.lib.format.dtype_to_descr(dtype),
+                                                            "fortran_order": fortran, "shape": shape})
+                data = head.getvalue() + data[fh.tell():]
+            dst.writestr(info.filename, data)
+    return out.getvalue(), f"entry {victim!r} declares shape {shape}"
+
+
 def _raw_op(raw: bytes, rng, is_json: bool) -> tuple[bytes, str]:
-    op = ("truncate", "flip-bytes", "nest")[rng.integers(3 if is_json else 2)]
+    op = ("truncate", "flip-bytes", "nest")[rng.integers(3)] if is_json else (
+        ("truncate", "flip-bytes", "header")[rng.integers(3)])
+    if op == "header":
+        return _lying_header(raw, rng)
     if op == "truncate":
         n = int(rng.integers(len(raw)))
         return raw[:n], f"truncated to {n} bytes"
