@@ -80,7 +80,8 @@ def test_a_nan_leaf_value_is_refused_in_both_formats(saved, tmp_path):
     _, leaf = _internal(arrays, "slot1")
     arrays["slot1/mu"] = arrays["slot1/mu"].copy()
     arrays["slot1/mu"][leaf, 0] = np.nan
-    with pytest.raises(ValueError, match=rf"every entry of 'slot1/mu' must be finite. Got nan at index \({leaf}, 0\)"):
+    with pytest.raises(ValueError, match=rf"every entry of 'slot1/mu' must be finite and within \+-1e\+100. "
+                                         rf"Got nan at index \({leaf}, 0\)"):
         qbsp_rl.load(_write(tmp_path / "nan.npz", meta, arrays))
     doc = json.loads(to_json(f))
     doc["arrays"]["value"]["data"][3] = "nan"
@@ -151,6 +152,8 @@ def test_a_zero_feature_scale_is_refused_in_both_formats(saved, tmp_path):
     (lambda m, a: a.update(scale=a["scale"] * 1e-310),
      r"the window scaled by 'lo' and 'scale' \(and the directions\) must be within \+-1e\+100. Got inf"),
     (lambda m, a: a.update(lo=a["lo"] + 1e120), r"must be within \+-1e\+100. Got 5.2\d*e\+119"),
+    (lambda m, a: a.update(window_q=a["window_q"] * 1e299),  # (the next partial_fit divided by zero)
+     r"every entry of 'window_q' must be finite and within \+-1e\+100"),
     (lambda m, a: m["params"].update(n_jobs=0), r"parameter 'n_jobs' must be an int in \[-1, 1024\] other than 0"),
     (lambda m, a: a.update(directions=np.ones((1, 3))),
      r"the array 'directions' must be at most 0 rows \(n_directions='auto'\)"),

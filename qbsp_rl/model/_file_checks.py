@@ -38,6 +38,7 @@ WINDOW_RING_BYTES = 256 * 2 ** 20
 _MAX_ENTROPY_DIGITS = 100
 KINDS = ("q", "advantage", "value", "shared")
 _SCALED_MAX = 1e100
+_BOUNDED = 1e100
 
 
 def _fail(where: str, field: str, expected: str, found) -> None:
@@ -59,6 +60,8 @@ def _within(lo, hi):
 #: sizes bound so far).
 RULES = {
     "finite": ("finite", lambda a, n: np.isfinite(a)),
+    # Q-values and leaf means: beyond this the next partial_fit's prior variances overflow (1e299 measured)
+    "bounded": (f"finite and within +-{_BOUNDED:g}", lambda a, n: np.abs(a) <= _BOUNDED),
     "positive": ("finite and > 0", lambda a, n: np.isfinite(a) & (a > 0)),
     "nonneg": ("finite and >= 0", lambda a, n: np.isfinite(a) & (a >= 0)),
     "count": ("a finite whole number >= 0", lambda a, n: np.isfinite(a) & (a >= 0) & (a == np.round(a))),
@@ -98,7 +101,7 @@ FOREST_ARRAYS = (
     ArraySpec("pairs", "int", ("P", 2), "feature"),
     ArraySpec("directions", "float", ("k", "d"), "finite", since=4),
     ArraySpec("window_states", "float", ("n", "d"), "finite"),
-    ArraySpec("window_q", "float", ("n", "m"), "finite"),
+    ArraySpec("window_q", "float", ("n", "m"), "bounded"),
     ArraySpec("window_seen", "int", (1,), "nonneg_int"),
     ArraySpec("calibration", "float", ("R", "L"), "time", optional=True),
 )
@@ -123,7 +126,7 @@ TREE_ARRAYS = (
     ArraySpec("hoff", "int", ("C", "P"), "nonneg_int", until=1),
     ArraySpec("poolx", "float", ("V",), "finite", until=1),
     ArraySpec("pooly", "float", ("V",), "finite", until=1),
-    ArraySpec("mu", "float", ("C", "mo"), "finite"),
+    ArraySpec("mu", "float", ("C", "mo"), "bounded"),
     ArraySpec("cnt", "float", ("C",), "count"),
     ArraySpec("sse", "float", ("C",), "nonneg"),
     ArraySpec("tst", "int", (1,), "nonneg_int", since=2),
