@@ -81,9 +81,10 @@ BASES = {
 
 def make_bases(directory) -> dict:
     """Fit the two base forests (two batches each, small settings) and save each as ``.qbsp`` and ``.json``;
-    returns {name: path}."""
+    returns {name: path}. Fitting and predicting here compiles every kernel the children use into numba's cache
+    (on a fresh checkout: in the parent, without the children's cap and time limit)."""
     from qbsp_rl import EnvInfo, QBSPForest
-    from qbsp_rl.explain import to_json
+    from qbsp_rl.explain import from_json, to_json
 
     directory = Path(directory)
     out = {}
@@ -96,6 +97,9 @@ def make_bases(directory) -> dict:
                              action_names=[f"a{i}" for i in range(m)])
         f.save(directory / f"{name}.qbsp")
         to_json(f, directory / f"{name}.json")
+        # every kernel a child calls, compiled here into numba's cache: a child only loads them, under its cap
+        for policy in (f, from_json(directory / f"{name}.json")):
+            policy.predict(X[:48]), policy.act(X[:48]), policy.act(X[0])
         out[f"{name}.qbsp"] = str(directory / f"{name}.qbsp")
         out[f"{name}.json"] = str(directory / f"{name}.json")
     return out
