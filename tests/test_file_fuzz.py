@@ -5,10 +5,11 @@ past the cap or answers non-finite.
 base files (a CartPole-sized and a LunarLander-sized forest with derived features, each as ``.qbsp`` and as
 FlatForest JSON): 397 mutations with seed 0, each loaded and used (predict, act on a batch and on one state,
 one more ``partial_fit`` for a ``QBSPForest``) in one child process capped at 1.5 GiB of address space, with 30 s
-per mutation. Measured: 23 s for the 397 mutations plus 2.5 s to fit the bases, load average 7.8 on 2 shared
-cores (329 refused at load, 68 loaded and answered finite). The same pass against the readers before
-issue 33 found 56 failures: 9 crashes (segmentation faults, aborts), 8 other exceptions at load and 39 files
-that loaded and then raised or answered NaN. A longer run: ``python -m benchmarks.fuzz_files --mutations N``.
+per mutation. Measured: 35 s for the 397 mutations (323 refused at load, 74 loaded and answered finite), about
+52 s for this module with the bases, load average 7 on 2 shared cores. The same pass against the readers before
+issue 33 found 59 failures: 8 crashes (SIGSEGV, SIGABRT), 1 hang, 11 other exceptions at load and 39 files that
+loaded and then raised or answered NaN (docs/files.md). A longer run: ``python -m benchmarks.fuzz_files
+--mutations N --seed S``.
 """
 import collections
 
