@@ -76,6 +76,8 @@ def _lunar(n, seed):
 BASES = {
     "cartpole": (_cartpole, dict(n_directions=0), "CartPole-v1"),
     "lunar": (_lunar, dict(n_directions=3), "LunarLander-v3"),
+    # a thinned forest: its trees keep boxes, point ranges and a window permutation instead of hulls
+    "thinned": (_lunar, dict(n_directions=3, split_rate="thinned"), "LunarLander-v3"),
 }
 
 

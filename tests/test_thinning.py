@@ -293,3 +293,34 @@ def test_a_thinned_forest_round_trips_and_both_copies_keep_learning_identically(
     f.partial_fit(X[600:], Q[600:])
     g.partial_fit(X[600:], Q[600:])
     np.testing.assert_array_equal(f.predict(X), g.predict(X))
+
+
+def _saved_thinned(tmp_path):
+    rng = np.random.default_rng(7)
+    X = rng.uniform(-1, 1, (500, 12))
+    Q = np.stack([X[:, 0] + X[:, 3] ** 2, -X[:, 0]], 1)
+    f = qbsp_rl.QBSPForest(2, split_rate="thinned", max_leaves=6, window=300, seed=2, n_jobs=1)
+    f.partial_fit(X[:250], Q[:250]).partial_fit(X[250:], Q[250:])
+    path = tmp_path / "t.qbsp"
+    f.save(path)
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.mark.parametrize("field, change, message", [
+    ("slot1/pperm", lambda a: np.where(a == a[1], a[0], a), "a permutation of the 300 window rows"),
+    ("slot1/pend", lambda a: a + 1000, "ranges 0 <= pstart <= pend <= 300"),
+    ("slot1/bhi", lambda a: a + 1e6, "within the range of the scaled window"),
+    ("slot1/pstart", None, r"slot1/pstart must be present \(the forest's split rate is thinned\)"),
+])
+def test_a_thinned_forest_file_with_bad_ranges_or_boxes_is_refused(tmp_path, field, change, message):
+    arrays = _saved_thinned(tmp_path)
+    if change is None:
+        del arrays[field]
+    else:
+        arrays[field] = change(arrays[field])
+    bad = tmp_path / "bad.qbsp"
+    with open(bad, "wb") as fh:
+        np.savez(fh, **arrays)
+    with pytest.raises(ValueError, match=message):
+        qbsp_rl.load(bad)

@@ -119,9 +119,16 @@ TREE_ARRAYS = (
     ArraySpec("ss", "float", ("C",), "any"),  # (internal nodes: checked with the structure)
     ArraySpec("uu", "float", ("C",), "any"),  # (internal nodes: checked with the structure)
     ArraySpec("tsplit", "float", ("C",), "time"),
-    ArraySpec("hx", "float", ("C", "P", "H"), "any", since=2),
-    ArraySpec("hy", "float", ("C", "P", "H"), "any", since=2),
-    ArraySpec("hlen", "int", ("C", "P"), "hull_len", since=2),
+    # Ph: the hull slots' pairs, P for a tree with exact rates, 0 for a thinned one (format 5: no hull at all)
+    ArraySpec("hx", "float", ("C", "Ph", "H"), "any", since=2),
+    ArraySpec("hy", "float", ("C", "Ph", "H"), "any", since=2),
+    ArraySpec("hlen", "int", ("C", "Ph"), "hull_len", since=2),
+    # a thinned tree's node boxes and its fit-time points' ranges in its permutation of the n window rows
+    ArraySpec("blo", "float", ("C", "c"), "finite", optional=True, since=5),
+    ArraySpec("bhi", "float", ("C", "c"), "finite", optional=True, since=5),
+    ArraySpec("pstart", "int", ("C",), "nonneg_int", optional=True, since=5),
+    ArraySpec("pend", "int", ("C",), "nonneg_int", optional=True, since=5),
+    ArraySpec("pperm", "int", ("n",), "nonneg_int", optional=True, since=5),
     ArraySpec("hlen", "int", ("C", "P"), "nonneg_int", until=1),
     ArraySpec("hoff", "int", ("C", "P"), "nonneg_int", until=1),
     ArraySpec("poolx", "float", ("V",), "finite", until=1),
@@ -264,6 +271,8 @@ PARAMS = {
     "budget": Field("real", 0, None, none=True, low_open=True),
     "proposal": Field("option", options=("posterior", "prior"), since=2),
     "n_candidates": Field("int", 1, 2 ** 10, options=("auto",), since=2),
+    "split_rate": Field("option", options=("auto", "exact", "thinned"), since=5),
+    "candidate_pairs": Field("option", options=("screened", "prior"), since=5),
     "n_particles": Field("int", 1, 2 ** 8, options=("auto",)),  # R + 1 particles of 3 window-sized arrays
     "n_stages": Field("int", 1, 2 ** 10),
     "ranking_weight": Field("real", 0, 1),
@@ -377,6 +386,47 @@ def _check_stored_tree(t: dict, C: int, P: int, version: int, where: str, prefix
                   _show(t["hoff"] + t["hlen"], t["hoff"] + t["hlen"] > t["poolx"].shape[0]))
 
 
+def _thinned_rates(params: dict, c: int) -> bool:
+    """Whether a forest of these parameters keeps thinned trees (``QBSPForest._resolve_thinned``)."""
+    from .forest import _AUTO_THINNED_PAIRS  # (lazily: forest imports the file code that imports this module)
+
+    rate = params.get("split_rate", "exact")
+    return rate == "thinned" or (rate == "auto" and c * (c - 1) // 2 > _AUTO_THINNED_PAIRS)
+
+
+def _check_thinned_tree(t: dict, thinned: bool, C: int, n: int, where: str, prefix: str, scaled) -> None:
+    """A thinned tree has all of its boxes and ranges, and its permutation is one of the n window rows with every
+    node's range inside it (online expansion reads pperm[pstart:pend] as rows of that window); every box lies
+    within the scaled window's range (a wider one would set online expansion's clock of box lines running far
+    faster than any tree's); a tree with exact rates has none of them."""
+    names = ("blo", "bhi", "pstart", "pend", "pperm")
+    have = [k for k in names if k in t]
+    if not thinned:
+        if have:
+            _fail(where, f"{prefix}{have[0]}", "absent (the forest's split rate is exact: its trees keep hulls)",
+                  "present")
+        return
+    missing = [k for k in names if k not in t]
+    if missing:
+        _fail(where, f"{prefix}{missing[0]}", "present (the forest's split rate is thinned)", "no such field")
+    perm = np.asarray(t["pperm"], np.int64)
+    if perm.shape[0] != n or np.any(np.bincount(np.clip(perm, 0, n), minlength=n + 1)[:n] != 1):
+        _fail(where, f"{prefix}pperm", f"a permutation of the {n} window rows", "a repeated or missing row")
+    ps, pe = np.asarray(t["pstart"], np.int64), np.asarray(t["pend"], np.int64)
+    bad = (ps > pe) | (pe > n)
+    if np.any(bad):
+        _fail(where, f"{prefix}pstart, pend", f"ranges 0 <= pstart <= pend <= {n}", _show(pe, bad))
+    bad = ~(t["blo"] <= t["bhi"]) & (pe > ps)[:, None]
+    if np.any(bad):
+        _fail(where, f"{prefix}blo, bhi", "a box (blo <= bhi) at every node that holds points", _show(t["blo"], bad))
+    lo, hi = scaled.min(axis=0), scaled.max(axis=0)
+    slack = 1e-9 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+    for name, bad in (("blo", t["blo"] < lo - slack), ("bhi", t["bhi"] > hi + slack)):
+        if np.any(bad):
+            _fail(where, f"{prefix}{name}", "within the range of the scaled window the tree was fitted on",
+                  _show(t[name], bad))
+
+
 def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
     """Check a ``.qbsp`` file's metadata and arrays, as :func:`~qbsp_rl.model._safe_read.read_npz` read them,
     for format versions 1..``newest``; a violation is a ``ValueError`` naming ``where`` and the field.
@@ -445,7 +495,8 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
     X = top["window_states"].astype(np.float64)
     feats = np.hstack([X, X @ top["directions"].astype(np.float64).T]) if version >= 4 and k else X
     with np.errstate(over="ignore", invalid="ignore"):
-        scaled = np.abs((feats - top["lo"]) / top["scale"])
+        signed = (feats - top["lo"]) / top["scale"]
+        scaled = np.abs(signed)
     # the scaling maps the first batch's 1 %-99 % quantiles to [0, 1]; far beyond, the next partial_fit's
     # least-squares fits overflow (a direction or a scale off by a bit flip)
     if not np.all(scaled <= _SCALED_MAX):
@@ -462,9 +513,11 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
                 and _is_int(s["action"]) and s["action"] == action and _is_real(s["weight"])
                 and s["weight"] == 1.0 / M):
             _fail(where, f"slot {i}", f"{{'kind': {kind!r}, 'action': {action}, 'weight': {1.0 / M!r}}}", repr(s))
-        tsizes = {"m": m, "P": sizes["P"], "H": HULL_MAX}
+        thinned = version >= 5 and _thinned_rates(params, c)
+        tsizes = {"m": m, "P": sizes["P"], "H": HULL_MAX, "Ph": 0 if thinned else sizes["P"], "c": c, "n": n}
         t = _check_arrays(TREE_ARRAYS, arrays, tsizes, version, where, f"slot{i}/")
         expected |= {f"slot{i}/{spec.name}" for spec in TREE_ARRAYS if spec.since <= version <= spec.until}
+        _check_thinned_tree(t, thinned, tsizes["C"], n, where, f"slot{i}/", signed)
         mo = m if kind == "shared" else 1
         amap = None if t["amap"].shape != (mo, m) else (
             np.eye(m) if kind == "shared" else np.ones((1, m)) if kind == "value" else np.eye(m)[[action]])

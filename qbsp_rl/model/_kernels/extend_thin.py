@@ -19,6 +19,11 @@ from numba import njit
 from .rng import exponential
 from .thin import box_rate, pair_index, propose_line
 
+# Box lines drawn at one node for one new point at most (the clock stops there, as if no line came in time): on a
+# valid tree the expected count is R_B (t_k - t_parent), the prior's expected number of cuts of the node's box in
+# its lifetime; this bound only stops a stored tree whose boxes or times were made to run the clock for ever.
+MAX_LINES_PER_VISIT = 1 << 14
+
 
 @njit(cache=True, nogil=True)
 def persist_boxes(X, p_left, p_right, p_start, p_end, p_perm, n_nodes, blo, bhi, pstart, pend, pperm):
@@ -116,7 +121,9 @@ def extend_batch_thinned(Xold, Xnew, order, start, budget, rng, left, right, par
             empty = pend[k] <= pstart[k] and ehead[k] < 0
             if RB > 0.0 and not empty:
                 t = t_par + exponential(rng) / RB
-                while t < t_k:
+                n_lines = 0
+                while t < t_k and n_lines < MAX_LINES_PER_VISIT:
+                    n_lines += 1
                     i, j, c, s, u = propose_line(lo_s, hi_s, W, rng)
                     if separates(Xold, pperm, pstart[k], pend[k], Xnew, ehead[k], enext, epoint, x, i, j, c, s, u):
                         inserted = True
