@@ -1,12 +1,13 @@
 """The forest-file fuzzer (benchmarks/fuzz_files.py) in the suite: no mutated file hangs, crashes, allocates
 past the cap or answers non-finite.
 
-``test_no_mutated_file_hangs_crashes_or_answers_non_finite`` runs one seeded mutation of every field of four
-base files (a CartPole-sized and a LunarLander-sized forest with derived features, each as ``.qbsp`` and as
-FlatForest JSON): 397 mutations with seed 0, each loaded and used (predict, act on a batch and on one state,
-one more ``partial_fit`` for a ``QBSPForest``) in one child process capped at 1.5 GiB of address space, with 30 s
-per mutation. Measured: 35 s for the 397 mutations (323 refused at load, 74 loaded and answered finite), about
-52 s for this module with the bases, load average 7 on 2 shared cores. The same pass against the readers before
+``test_no_mutated_file_hangs_crashes_or_answers_non_finite`` runs one seeded mutation of every field of six
+base files (a CartPole-sized and a LunarLander-sized forest with derived features, and a thinned forest of the
+LunarLander size, each as ``.qbsp`` and as FlatForest JSON): 650 mutations with seed 0, each loaded and used
+(predict, act on a batch and on one state, one more ``partial_fit`` for a ``QBSPForest``) in one child process
+capped at 1.5 GiB of address space, with 30 s per mutation. Measured: 42 s for this test (load average 7 on 2
+shared cores); with the two first bases alone, 397 mutations: 35 s, 323 refused at load, 74 loaded and answered
+finite. The same pass against the readers before
 issue 33 found 59 failures: 8 crashes (SIGSEGV, SIGABRT), 1 hang, 11 other exceptions at load and 39 files that
 loaded and then raised or answered NaN (docs/files.md). A longer run: ``python -m benchmarks.fuzz_files
 --mutations N --seed S``.
