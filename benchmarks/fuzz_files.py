@@ -467,7 +467,7 @@ def run(jobs: list, workers: int = 1, **kw) -> tuple[dict, list]:
 def check_cost(bases: dict, repeat: int = 30) -> None:
     """Print what the checks cost beside a whole load of each base ``.qbsp`` (best of ``repeat``, one process)."""
     from qbsp_rl import QBSPForest
-    from qbsp_rl.model import _file_checks, _safe_read
+    from qbsp_rl.model import _file_checks, _persist, _safe_read
 
     def best(f):
         times = []
@@ -483,7 +483,7 @@ def check_cost(bases: dict, repeat: int = 30) -> None:
         arrays = _safe_read.read_npz(Path(path).read_bytes(), path)
         meta = json.loads(str(arrays.pop("__meta__")))
         t_load = best(lambda: QBSPForest.load(path))
-        t_file = best(lambda: _file_checks.check_forest_file(meta, arrays, path, 4))
+        t_file = best(lambda: _file_checks.check_forest_file(meta, arrays, path, _persist.FORMAT_VERSION))
         t_flat = best(lambda: _file_checks.check_flat_file(*forest.flat_.to_arrays()))
         print(f"  {name}: load {t_load * 1e3:.1f} ms, of which the file's checks {t_file * 1e3:.1f} ms "
               f"({t_file / t_load:.2f}) and the frozen view's {t_flat * 1e3:.1f} ms ({t_flat / t_load:.2f})")

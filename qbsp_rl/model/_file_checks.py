@@ -28,6 +28,7 @@ import numpy as np
 
 from ._directions import auto_directions
 from ._kernels.extend import HULL_MAX
+from ._rates import thinned_rates
 
 __all__ = ["check_forest_file", "check_flat_file", "WINDOW_RING_BYTES", "PARAMS", "FOREST_META", "FOREST_ARRAYS",
            "TREE_ARRAYS", "FLAT_ARRAYS", "RULES"]
@@ -388,10 +389,7 @@ def _check_stored_tree(t: dict, C: int, P: int, version: int, where: str, prefix
 
 def _thinned_rates(params: dict, c: int) -> bool:
     """Whether a forest of these parameters keeps thinned trees (``QBSPForest._resolve_thinned``)."""
-    from .forest import _AUTO_THINNED_PAIRS  # (lazily: forest imports the file code that imports this module)
-
-    rate = params.get("split_rate", "exact")
-    return rate == "thinned" or (rate == "auto" and c * (c - 1) // 2 > _AUTO_THINNED_PAIRS)
+    return thinned_rates(params.get("split_rate", "exact"), c)
 
 
 def _check_thinned_tree(t: dict, thinned: bool, C: int, n: int, where: str, prefix: str, scaled) -> None:
@@ -442,9 +440,9 @@ def check_forest_file(meta, arrays: dict, where: str, newest: int) -> None:
     >>> forest.save(path := __import__("tempfile").mkdtemp() + "/f.qbsp")
     >>> arrays = read_npz(open(path, "rb").read(), path)
     >>> meta = json.loads(str(arrays.pop("__meta__")))
-    >>> check_forest_file(meta, arrays, "f.qbsp", 4)
+    >>> check_forest_file(meta, arrays, "f.qbsp", 5)
     >>> meta["params"]["window"] = 10 ** 12
-    >>> check_forest_file(meta, arrays, "f.qbsp", 4)
+    >>> check_forest_file(meta, arrays, "f.qbsp", 5)
     Traceback (most recent call last):
     ...
     ValueError: f.qbsp: the parameter 'window' must be at most 8388608 rows when the window is not full (its ring would need 32000000000000 bytes). Got 1000000000000 instead.

@@ -22,6 +22,7 @@ from .._validation import check_float, check_int, check_option, param_message, P
 from .buffer import TransitionBuffer
 from ..env_info import EnvInfo
 from .flat import FlatForest
+from ._rates import thinned_rates
 
 __all__ = ["QBSPForest", "NotFittedError"]
 
@@ -36,9 +37,8 @@ _AUTO_PARTICLES = {"posterior": 1, "prior": 20}  # n_particles="auto" (docs/algo
 _AUTO_CANDIDATE_BUDGET = 96
 _SPLIT_RATES = ("auto", "exact", "thinned")
 _CANDIDATE_PAIRS = ("screened", "prior")
-# split_rate="auto": thinned rates above this many feature pairs (docs/algorithm.md §8.4), with this many
+# with thinned rates (split_rate="auto": above _rates.AUTO_THINNED_PAIRS pairs, docs/algorithm.md §8.4), this many
 # candidates per leaf in all when n_candidates="auto"
-_AUTO_THINNED_PAIRS = 55
 _AUTO_THINNED_CANDIDATES = 96
 # max_leaves="auto" never passes this: a policy a person can read, at any number of features (§8.4)
 _AUTO_LEAVES_MAX = 64
@@ -313,9 +313,7 @@ class QBSPForest:
         return int(self.n_particles)
 
     def _resolve_thinned(self, n_features) -> bool:
-        if self.split_rate == "auto":
-            return int(n_features) * (int(n_features) - 1) // 2 > _AUTO_THINNED_PAIRS
-        return self.split_rate == "thinned"
+        return thinned_rates(self.split_rate, n_features)
 
     @property
     def split_rate_(self) -> str:
