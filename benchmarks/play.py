@@ -1,7 +1,8 @@
 """Play after distillation: ``qbsp_rl.distill`` per seed, then 100 episodes on two sets of env seeds.
 
 The protocol of docs/algorithm.md §7.1's play tables: for every seed s, ``distill(teacher, env, seed=s,
-forest_params=..., **distill_kwargs)`` on the bundled zoo teacher (the library's defaults unless overridden),
+forest_params=..., **distill_kwargs)`` on the teacher (``--teacher``, default the bundled zoo teacher; see
+``benchmarks.teachers`` for the benchmark teachers; the library's defaults unless overridden),
 then the returned forest plays ``--episodes`` episodes on env seeds 10,000 + k (the *first set*, the same
 for every run) and on the run's final seeds 100,000 + s + k (what ``qbsp-rl distill --seed s`` reports).
 Rewards do not depend on the machine's load; ``distill_s`` does. Prints one line per run, then the mean over
@@ -12,6 +13,7 @@ Examples::
     python -m benchmarks.play --env LunarLander-v3 --seeds 0 1 2 3 4 5 6 7 8 9
     python -m benchmarks.play --env CartPole-v1 --seeds 0 1 2 --distill '{"mode": "teacher", "epsilon": 0.2}'
     python -m benchmarks.play --env LunarLander-v3 --seeds 0 1 --forest '{"leaf_values": "tilted"}'
+    python -m benchmarks.play --teacher CartPole-v1/b2 --seeds 0 1 2 3 4 --floor 475
 """
 from __future__ import annotations
 

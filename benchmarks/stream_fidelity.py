@@ -2,7 +2,8 @@
 
 The regression half of the paper protocol (``benchmarks.paper``'s Tables I-II rows "Q-BSP tree" and
 "sklearn CART regressor per action"), for one system and any forest settings, without the rest of the
-reproduction: for every seed s the bundled zoo teacher plays greedily (``qbsp_rl.collect_states``, seed s),
+reproduction: for every seed s the teacher (``--teacher``, default the bundled zoo teacher; see
+``benchmarks.teachers`` for the benchmark teachers) plays greedily (``qbsp_rl.collect_states``, seed s),
 its first ``--train`` transitions train ``QBSPForest(m, seed=s, **forest)`` in batches of ``--batch``, the
 next ``--test`` are scored (RMSE as the paper's eq. (4), greedy agreement); one sklearn
 ``DecisionTreeRegressor(max_leaf_nodes=L)`` per action, L = the forest's mean leaves per action rounded, is
@@ -13,6 +14,7 @@ Examples::
 
     python -m benchmarks.stream_fidelity --env MountainCar-v0 --seeds 0 1 2 3 4
     python -m benchmarks.stream_fidelity --env MountainCar-v0 --seeds 0 1 2 --forest '{"n_candidates": 4}'
+    python -m benchmarks.stream_fidelity --teacher MountainCar-v0/b1 --seeds 0 1 2
 """
 from __future__ import annotations
 
