@@ -48,9 +48,6 @@ SOLVED = {
 #: hyper-parameter; ``why`` says which. Net widths are smaller than the zoo's 256x256 on purpose: a differently
 #: shaped Q-function is what the defaults were not tuned on, and a smaller net trains in a fraction of the time.
 REGISTRY = {
-    "CartPole-v1/b1": {"env": "CartPole-v1", "seed": 1, "steps": 50_000,
-                       "overrides": {"policy_kwargs": {"net_arch": [64, 64]}},
-                       "why": "narrower net (64x64)"},
     "CartPole-v1/b2": {"env": "CartPole-v1", "seed": 2, "steps": 50_000,
                        "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.001,
                                      "exploration_fraction": 0.25},
@@ -59,6 +56,10 @@ REGISTRY = {
                        "overrides": {"policy_kwargs": {"net_arch": [64, 64]}, "learning_rate": 0.0015,
                                      "exploration_final_eps": 0.02, "batch_size": 128},
                        "why": "64x64 net, lower learning rate, less final exploration, larger batch, 60k steps"},
+    "CartPole-v1/b4": {"env": "CartPole-v1", "seed": 4, "steps": 50_000,
+                       "overrides": {"policy_kwargs": {"net_arch": [64, 64]}, "learning_rate": 0.001,
+                                     "exploration_fraction": 0.25},
+                       "why": "64x64 net, lower learning rate, longer exploration (replaces b1)"},
     "MountainCar-v0/b1": {"env": "MountainCar-v0", "seed": 1, "steps": 120_000,
                           "overrides": {"policy_kwargs": {"net_arch": [128, 128]}},
                           "why": "narrower net (128x128)"},
@@ -67,18 +68,29 @@ REGISTRY = {
                                         "exploration_fraction": 0.3},
                           "why": "128x128 net, half the learning rate, longer exploration"},
     "LunarLander-v3/b1": {"env": "LunarLander-v3", "seed": 1, "steps": 200_000,
-                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}},
-                          "why": "narrower net (128x128), 200k steps"},
+                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "gradient_steps": 2},
+                          "why": "128x128 net, half the gradient steps per environment step, 200k steps"},
     "LunarLander-v3/b2": {"env": "LunarLander-v3", "seed": 2, "steps": 200_000,
-                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.0005,
-                                        "target_update_interval": 500},
-                          "why": "128x128 net, lower learning rate, slower target updates, 200k steps"},
+                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "gradient_steps": 2,
+                                        "learning_rate": 0.001, "exploration_fraction": 0.2},
+                          "why": "128x128 net, half the gradient steps, higher learning rate, longer exploration, "
+                                 "200k steps"},
 }
 
-#: Teachers trained and then dropped because they did not solve their task: name -> what was measured.
-DROPPED: dict[str, str] = {}
+#: Teachers trained and then dropped because they did not solve their task: name -> recipe and what was
+#: measured (``python -m benchmarks.teachers train``, zoo evaluation protocol). Their names are not reused.
+DROPPED = {
+    "CartPole-v1/b1": {"env": "CartPole-v1", "seed": 1, "steps": 50_000,
+                       "overrides": {"policy_kwargs": {"net_arch": [64, 64]}},
+                       "measured": "18.2 ± 5.5 over 100 episodes (the zoo's aggressive learning rate and "
+                                   "10-step target updates on a 64x64 net: the final policy had collapsed)"},
+}
 
 ENV_ORDER = ("CartPole-v1", "MountainCar-v0", "LunarLander-v3")
+#: The order ``train`` works in when no names are given: LunarLander's first teacher takes longest, so it
+#: starts right after CartPole's (minutes), and its evaluation can run while the others train.
+TRAIN_ORDER = ("CartPole-v1/b2", "CartPole-v1/b3", "CartPole-v1/b4", "LunarLander-v3/b1", "MountainCar-v0/b1",
+               "MountainCar-v0/b2", "LunarLander-v3/b2")
 
 
 def cache_dir(cache: str | os.PathLike | None = None) -> Path:
@@ -335,6 +347,7 @@ def main(argv=None) -> int:
     if args.command == "train":
         import torch
 
+        chosen = [n for n in TRAIN_ORDER if n in chosen] + [n for n in chosen if n not in TRAIN_ORDER]
         torch.set_num_threads(1)
         for name in chosen:
             if metadata(name, args.cache) is not None:
@@ -342,7 +355,7 @@ def main(argv=None) -> int:
                 continue
             print(f"{name}: training ({_fmt_overrides(REGISTRY[name]['overrides'])}, seed "
                   f"{REGISTRY[name]['seed']}, {REGISTRY[name]['steps']} steps)", flush=True)
-            meta = train(name, args.cache)
+            meta = train(name, args.cache, progress=True)
             ev = meta["evaluation"]
             print(f"{name}: {ev['mean_reward']:.1f} ± {ev['std_reward']:.1f} over {ev['n_episodes']} episodes, "
                   f"{meta['training']['wall_time_s']:.0f} s, {'solves' if solves(meta) else 'DOES NOT SOLVE'}",
