@@ -62,7 +62,7 @@ def default_teachers(envs=None) -> list[str]:
     """
     out = []
     for env_id in envs or registry.ENV_ORDER:
-        out += [f"{env_id}/zoo"] + registry.names(env_id)
+        out += [f"{env_id}/zoo"] + [n for n in registry.names() if n.split("/")[0] == env_id]
     return out
 
 
