@@ -372,10 +372,13 @@ def main(argv=None) -> int:
         else:
             print(f"{r['name']:20} {'not trained':>16} {'':7} {r['steps']:7d} {'':7}  {'':6}  seed {r['seed']}, "
                   f"{_fmt_overrides(r['overrides'])}")
+    dropped = {n: d for n, d in DROPPED.items() if n.split("/")[0] in {r["env"] for r in table}}
+    for n, d in dropped.items():
+        print(f"{n:20} dropped: {d['measured']} (seed {d['seed']}, {_fmt_overrides(d['overrides'])})")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"cache": str(cache_dir(args.cache)), "teachers": table, "command": " ".join(sys.argv)},
-                      fh, indent=2)
+            json.dump({"cache": str(cache_dir(args.cache)), "teachers": table, "dropped": dropped,
+                       "command": " ".join(sys.argv)}, fh, indent=2)
     return 0
 
 
