@@ -35,13 +35,16 @@ DEFAULT_CACHE = Path("~/.cache/qbsp-rl/benchmark-teachers")
 
 #: What "solves its task" means here, on the zoo's evaluation (100 greedy episodes, env seeds from 100,000):
 #: gymnasium's reward thresholds for CartPole-v1 (475) and LunarLander-v3 (200). MountainCar-v0's threshold
-#: (-110) is missed by the zoo's own teacher (-127.1), so for it solving is reaching the flag in every one of
-#: the 100 episodes (no episode at the -200 time limit) with a mean of at least -150.
+#: (-110) is missed by the zoo's own teacher (-127.1, 15 of 100 episodes at the -200 time limit), so for it
+#: solving is a mean of at least -150 with at least 75 of 100 episodes reaching the flag (above -200), which
+#: the zoo's teacher meets and a policy that rarely reaches the flag does not.
 SOLVED = {
-    "CartPole-v1": {"min_mean": 475.0, "min_episode": None},
-    "MountainCar-v0": {"min_mean": -150.0, "min_episode": -199.0},
-    "LunarLander-v3": {"min_mean": 200.0, "min_episode": None},
+    "CartPole-v1": {"min_mean": 475.0, "min_reached": None},
+    "MountainCar-v0": {"min_mean": -150.0, "min_reached": 0.75},
+    "LunarLander-v3": {"min_mean": 200.0, "min_reached": None},
 }
+#: MountainCar-v0's return when the car never reaches the flag (the time limit, -1 per step).
+_MOUNTAINCAR_TIMEOUT = -200.0
 
 #: name -> recipe: the zoo recipe of ``env`` with ``overrides`` (keys of its ``hyperparams``), ``seed`` and
 #: ``steps``. Every teacher differs from the zoo's in its seed (the zoo uses 0) and in at least one
@@ -199,8 +202,9 @@ def solves(meta: dict) -> bool:
     if ev is None or rule is None:
         return False
     ok = ev["mean_reward"] >= rule["min_mean"]
-    if rule["min_episode"] is not None:
-        ok = ok and min(ev["episode_rewards"]) >= rule["min_episode"]
+    if rule["min_reached"] is not None:
+        rewards = ev["episode_rewards"]
+        ok = ok and sum(r > _MOUNTAINCAR_TIMEOUT for r in rewards) >= rule["min_reached"] * len(rewards)
     return bool(ok)
 
 

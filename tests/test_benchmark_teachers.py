@@ -63,9 +63,10 @@ def test_solves_rules():
 
     assert teachers.solves(meta("CartPole-v1", [480.0, 470.0]))
     assert not teachers.solves(meta("CartPole-v1", [470.0, 470.0]))
-    assert teachers.solves(meta("MountainCar-v0", [-120.0, -140.0]))
-    # a mean above -150 that hides one episode stuck at the time limit does not solve MountainCar
-    assert not teachers.solves(meta("MountainCar-v0", [-100.0] * 9 + [-200.0]))
+    assert teachers.solves(meta("MountainCar-v0", [-120.0] * 8 + [-200.0] * 2))  # like the zoo's teacher
+    # a mean above -150 that hides many episodes stuck at the time limit does not solve MountainCar
+    assert not teachers.solves(meta("MountainCar-v0", [-90.0] * 7 + [-200.0] * 3))
+    assert not teachers.solves(meta("MountainCar-v0", [-160.0] * 10))
     assert not teachers.solves({"env_id": "LunarLander-v3", "evaluation": None})
 
 
