@@ -120,8 +120,8 @@ def _mean_std(xs) -> list[float]:
     return [float(xs.mean()), float(xs.std())]
 
 
-def measure(name: str, args) -> dict:
-    """Fidelity and play of one teacher (see the module docstring)."""
+def measure(name: str, args, save=None) -> dict:
+    """Fidelity and play of one teacher (see the module docstring); ``save(row)`` after each of the two."""
     from benchmarks import play, stream_fidelity
     from qbsp_rl import evaluate
 
@@ -153,6 +153,8 @@ def measure(name: str, args) -> dict:
             "leaves_per_action": [r["leaves_per_action"] for r in rows],
             "target_ratio": target["rmse_ratio"], "met": bool(rmse / cart <= target["rmse_ratio"]),
             "runtime_s": time.perf_counter() - t0}
+        if save is not None:
+            save(out)
     t1 = time.perf_counter()
     seeds = args.play_seeds if args.play_seeds is not None else list(range(target["play_seeds"]))
     if seeds:
@@ -179,7 +181,6 @@ def measure(name: str, args) -> dict:
             "met": bool(all(f >= floor for f in firsts)),
             "max_leaves_per_action": max(max(r["leaves_per_action"]) for r in rows),
             "runtime_s": time.perf_counter() - t1}
-    out["runtime_s"] = time.perf_counter() - t0
     return out
 
 
@@ -241,7 +242,7 @@ def main(argv=None) -> dict:
     path = Path(args.json)
     kept = []
     if args.merge and path.is_file():
-        kept = [r for r in json.loads(path.read_text())["teachers"] if r["teacher"] not in args.teachers]
+        kept = json.loads(path.read_text())["teachers"]
     from qbsp_rl import __version__
 
     doc = {"format": "qbsp-rl-per-teacher", "format_version": 1,
@@ -251,18 +252,30 @@ def main(argv=None) -> dict:
            "distill": args.distill,
            "load_start": list(os.getloadavg()), "load_end": list(os.getloadavg()), "teachers": list(kept)}
     order = {n: i for i, n in enumerate(default_teachers())}
-    for name in args.teachers:
-        print(f"{name}:", flush=True)
-        load = os.getloadavg()
-        row = measure(name, args)
-        # Merged rows may come from other runs: each keeps the commit, forest, date and load it was measured at.
-        row["measured"] = {"date": doc["date"], "commit": doc["commit"], "forest": args.forest,
-                           "distill": args.distill,
-                           "load_start": list(load), "load_end": list(os.getloadavg())}
-        doc["teachers"] = sorted([r for r in doc["teachers"] if r["teacher"] != name] + [row],
+    previous = {r["teacher"]: r for r in kept}
+
+    def save(row):
+        # Merged rows may come from other runs: each section keeps the commit, forest, date and load it was
+        # measured at, and a section this run does not measure (no seeds) is kept from the file with --merge.
+        stamp = {"date": doc["date"], "commit": doc["commit"], "forest": args.forest, "distill": args.distill,
+                 "load_start": list(load), "load_end": list(os.getloadavg())}
+        for section in ("fidelity", "play"):
+            if section in row:
+                row[section].setdefault("measured", stamp)
+            elif section in previous.get(row["teacher"], {}):
+                row[section] = previous[row["teacher"]][section]
+        row["measured"] = stamp
+        row["runtime_s"] = sum(row[k]["runtime_s"] for k in ("fidelity", "play") if k in row)
+        doc["teachers"] = sorted([r for r in doc["teachers"] if r["teacher"] != row["teacher"]] + [row],
                                  key=lambda r: order.get(r["teacher"], len(order)))
         doc["load_end"] = list(os.getloadavg())
         _write(doc, path)
+
+    for name in args.teachers:
+        print(f"{name}:", flush=True)
+        load = os.getloadavg()
+        row = measure(name, args, save)
+        save(row)
         print(f"{name}: {row['runtime_s']:.0f} s"
               + (f", RMSE {row['fidelity']['ratio']:.2f}x CART" if "fidelity" in row else "")
               + (f", play {row['play']['first_set'][0]:.1f} ({row['play']['n_at_floor']} of "

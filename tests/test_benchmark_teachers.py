@@ -149,3 +149,19 @@ def test_per_teacher_refuses_bad_names():
         per_teacher.parse_args(["--teachers", "CartPole-v1/b99"])
     with pytest.raises(SystemExit):
         per_teacher.parse_args(["--forest", "[1]"])
+
+
+def test_per_teacher_merge_keeps_the_section_a_run_does_not_measure(tiny, tmp_path):
+    out = tmp_path / "pt.json"
+    common = ["--teachers", "CartPole-v1/t1", "--cache", str(tiny), "--episodes", "2", "--train", "600",
+              "--test", "300", "--batch", "300", "--forest", json.dumps({"max_leaves": 8, "n_stages": 3}),
+              "--distill", json.dumps({"n_transitions": 600, "batch_size": 300, "eval_every": None}),
+              "--json", str(out)]
+    first = per_teacher.main(common + ["--fidelity-seeds", "0", "--play-seeds"])
+    assert "play" not in first["teachers"][0]
+    second = per_teacher.main(common + ["--fidelity-seeds", "--play-seeds", "1", "--merge"])
+    (row,) = second["teachers"]
+    assert row["fidelity"] == first["teachers"][0]["fidelity"] and row["play"]["seeds"] == [1]
+    # without --merge the file holds this run only
+    third = per_teacher.main(common + ["--fidelity-seeds", "--play-seeds", "1"])
+    assert "fidelity" not in third["teachers"][0]
