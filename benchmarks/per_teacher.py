@@ -222,7 +222,8 @@ def markdown(doc: dict) -> str:
             play_cols = ("not run",) * 3
         m = r.get("measured", {})
         at = f"{m.get('commit', '?')}, load {m['load_start'][0]:.1f}-{m['load_end'][0]:.1f}" if m else "?"
-        lines.append(f"| {r['teacher']} | {tz} | {' | '.join(fid)} | {' | '.join(play_cols)} | "
+        label = r["teacher"] + (" (dropped: does not solve its task)" if r["teacher"] in registry.DROPPED else "")
+        lines.append(f"| {label} | {tz} | {' | '.join(fid)} | {' | '.join(play_cols)} | "
                      f"{r['runtime_s']:.0f} s | {at} |")
     return "\n".join(lines) + "\n"
 

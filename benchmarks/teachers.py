@@ -70,14 +70,13 @@ REGISTRY = {
                           "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.002,
                                         "exploration_fraction": 0.3},
                           "why": "128x128 net, half the learning rate, longer exploration"},
-    "LunarLander-v3/b1": {"env": "LunarLander-v3", "seed": 1, "steps": 200_000,
-                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "gradient_steps": 2},
-                          "why": "128x128 net, half the gradient steps per environment step, 200k steps"},
-    "LunarLander-v3/b2": {"env": "LunarLander-v3", "seed": 2, "steps": 200_000,
-                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "gradient_steps": 2,
-                                        "learning_rate": 0.001, "exploration_fraction": 0.2},
-                          "why": "128x128 net, half the gradient steps, higher learning rate, longer exploration, "
-                                 "200k steps"},
+    "LunarLander-v3/b2": {"env": "LunarLander-v3", "seed": 2, "steps": 250_000,
+                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.0005},
+                          "why": "128x128 net, lower learning rate (replaces b1's half-update recipe, never trained "
+                                 "with it)"},
+    "LunarLander-v3/b3": {"env": "LunarLander-v3", "seed": 3, "steps": 250_000,
+                          "overrides": {"exploration_final_eps": 0.05, "target_update_interval": 500},
+                          "why": "less final exploration, slower target updates (replaces b1)"},
 }
 
 #: Teachers trained and then dropped because they did not solve their task: name -> recipe and what was
@@ -87,13 +86,17 @@ DROPPED = {
                        "overrides": {"policy_kwargs": {"net_arch": [64, 64]}},
                        "measured": "18.2 ± 5.5 over 100 episodes (the zoo's aggressive learning rate and "
                                    "10-step target updates on a 64x64 net: the final policy had collapsed)"},
+    "LunarLander-v3/b1": {"env": "LunarLander-v3", "seed": 1, "steps": 200_000,
+                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "gradient_steps": 2},
+                          "measured": "196.7 ± 69.0 over 100 episodes, 39 min (half the zoo's gradient steps "
+                                      "per environment step, 200k steps: just short of 200)"},
 }
 
 ENV_ORDER = ("CartPole-v1", "MountainCar-v0", "LunarLander-v3")
 #: The order ``train`` works in when no names are given: LunarLander's first teacher takes longest, so it
 #: starts right after CartPole's (minutes), and its evaluation can run while the others train.
-TRAIN_ORDER = ("CartPole-v1/b2", "CartPole-v1/b3", "CartPole-v1/b4", "LunarLander-v3/b1", "MountainCar-v0/b1",
-               "MountainCar-v0/b2", "LunarLander-v3/b2")
+TRAIN_ORDER = ("CartPole-v1/b2", "CartPole-v1/b3", "CartPole-v1/b4", "LunarLander-v3/b2", "MountainCar-v0/b1",
+               "MountainCar-v0/b2", "LunarLander-v3/b3")
 
 
 def cache_dir(cache: str | os.PathLike | None = None) -> Path:
