@@ -63,16 +63,15 @@ REGISTRY = {
                        "overrides": {"policy_kwargs": {"net_arch": [64, 64]}, "learning_rate": 0.001,
                                      "exploration_fraction": 0.25},
                        "why": "64x64 net, lower learning rate, longer exploration (replaces b1)"},
-    "MountainCar-v0/b2": {"env": "MountainCar-v0", "seed": 2, "steps": 120_000,
-                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.002,
-                                        "exploration_fraction": 0.3},
-                          "why": "128x128 net, half the learning rate, longer exploration"},
     "MountainCar-v0/b3": {"env": "MountainCar-v0", "seed": 3, "steps": 120_000,
                           "overrides": {"exploration_fraction": 0.25},
                           "why": "longer exploration (replaces b1)"},
     "MountainCar-v0/b4": {"env": "MountainCar-v0", "seed": 4, "steps": 120_000,
                           "overrides": {"learning_rate": 0.003, "exploration_final_eps": 0.05},
                           "why": "lower learning rate, less final exploration"},
+    "MountainCar-v0/b5": {"env": "MountainCar-v0", "seed": 5, "steps": 120_000,
+                          "overrides": {"exploration_fraction": 0.3, "exploration_final_eps": 0.1},
+                          "why": "longer and more final exploration"},
     "LunarLander-v3/b2": {"env": "LunarLander-v3", "seed": 2, "steps": 250_000,
                           "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.0005},
                           "why": "128x128 net, lower learning rate (replaces b1's half-update recipe, never trained "
@@ -93,6 +92,11 @@ DROPPED = {
                           "overrides": {"policy_kwargs": {"net_arch": [128, 128]}},
                           "measured": "-200.0 ± 0.0 over 100 episodes, 4 min (the zoo's recipe on a 128x128 net: "
                                       "never reaches the flag)"},
+    "MountainCar-v0/b2": {"env": "MountainCar-v0", "seed": 2, "steps": 120_000,
+                          "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.002,
+                                        "exploration_fraction": 0.3},
+                          "measured": "-200.0 ± 0.0 over 100 episodes, 4 min (128x128 net, half the learning rate, "
+                                      "longer exploration: never reaches the flag either)"},
     "LunarLander-v3/b1": {"env": "LunarLander-v3", "seed": 1, "steps": 200_000,
                           "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "gradient_steps": 2},
                           "measured": "196.7 ± 69.0 over 100 episodes, 39 min (half the zoo's gradient steps "
@@ -102,8 +106,8 @@ DROPPED = {
 ENV_ORDER = ("CartPole-v1", "MountainCar-v0", "LunarLander-v3")
 #: The order ``train`` works in when no names are given: LunarLander's first teacher takes longest, so it
 #: starts right after CartPole's (minutes), and its evaluation can run while the others train.
-TRAIN_ORDER = ("CartPole-v1/b2", "CartPole-v1/b3", "CartPole-v1/b4", "LunarLander-v3/b2", "MountainCar-v0/b2",
-               "MountainCar-v0/b3", "MountainCar-v0/b4", "LunarLander-v3/b3")
+TRAIN_ORDER = ("CartPole-v1/b2", "CartPole-v1/b3", "CartPole-v1/b4", "LunarLander-v3/b2", "MountainCar-v0/b3",
+               "MountainCar-v0/b4", "MountainCar-v0/b5", "LunarLander-v3/b3")
 
 
 def cache_dir(cache: str | os.PathLike | None = None) -> Path:
