@@ -99,7 +99,17 @@ def parse_args(argv=None):
                     f"got {name!r}")
         if short != "zoo" and name not in registry.REGISTRY:
             p.error(f"{name!r} is not a benchmark teacher: expected one of {registry.names()}")
-    args.teachers = [n for n in chosen if args.env is None or n.split("/")[0] in args.env]
+    chosen = [n for n in chosen if args.env is None or n.split("/")[0] in args.env]
+    # A teacher not in the cache yet: an error when named, skipped (and said so) in the default list, so that
+    # rerunning the report measures every teacher there is.
+    missing = [n for n in chosen if not n.endswith("/zoo") and registry.metadata(n, args.cache) is None]
+    if missing and args.teachers:
+        p.error(f"not trained yet (in {registry.cache_dir(args.cache)}): {missing}; run "
+                f"`python -m benchmarks.teachers train --only {' '.join(missing)}` first")
+    if missing:
+        print(f"skipping teachers not trained yet: {', '.join(missing)} "
+              f"(python -m benchmarks.teachers train --only {' '.join(missing)})", flush=True)
+    args.teachers = [n for n in chosen if n not in missing]
     return args
 
 

@@ -142,6 +142,17 @@ def test_per_teacher_writes_targets_per_teacher(tiny, tmp_path):
     assert "| CartPole-v1/t1 |" in table and "a smoke run, not the report" in table
 
 
+def test_per_teacher_skips_untrained_teachers_unless_named(tiny, tmp_path, capsys):
+    args = per_teacher.parse_args(["--env", "CartPole-v1", "--cache", str(tmp_path)])
+    assert args.teachers == ["CartPole-v1/zoo"] and "skipping teachers not trained yet: CartPole-v1/t1" in \
+        capsys.readouterr().out
+    assert per_teacher.parse_args(["--env", "CartPole-v1", "--cache", str(tiny)]).teachers == \
+        ["CartPole-v1/zoo", "CartPole-v1/t1"]
+    with pytest.raises(SystemExit):
+        per_teacher.parse_args(["--teachers", "CartPole-v1/t1", "--cache", str(tmp_path)])
+    assert "not trained yet" in capsys.readouterr().err
+
+
 def test_per_teacher_refuses_bad_names():
     with pytest.raises(SystemExit):
         per_teacher.parse_args(["--teachers", "CartPole-v1"])
