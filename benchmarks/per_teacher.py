@@ -97,12 +97,13 @@ def parse_args(argv=None):
         if env_id not in TARGETS or not short:
             p.error(f"--teachers expects names like CartPole-v1/zoo or CartPole-v1/b1 on {sorted(TARGETS)}, "
                     f"got {name!r}")
-        if short != "zoo" and name not in registry.REGISTRY:
-            p.error(f"{name!r} is not a benchmark teacher: expected one of {registry.names()}")
+        if short != "zoo" and name not in _known():
+            p.error(f"{name!r} is not a benchmark teacher: expected one of {registry.names()} (or a dropped one, "
+                    f"{sorted(registry.DROPPED)})")
     chosen = [n for n in chosen if args.env is None or n.split("/")[0] in args.env]
     # A teacher not in the cache yet: an error when named, skipped (and said so) in the default list, so that
     # rerunning the report measures every teacher there is.
-    missing = [n for n in chosen if not n.endswith("/zoo") and registry.metadata(n, args.cache) is None]
+    missing = [n for n in chosen if not n.endswith("/zoo") and registry.metadata(n, args.cache, _known()) is None]
     if missing and args.teachers:
         p.error(f"not trained yet (in {registry.cache_dir(args.cache)}): {missing}; run "
                 f"`python -m benchmarks.teachers train --only {' '.join(missing)}` first")
@@ -113,15 +114,20 @@ def parse_args(argv=None):
     return args
 
 
+def _known() -> dict:
+    """The registry and the dropped teachers: a dropped one is measured only when named (its row is marked)."""
+    return {**registry.DROPPED, **registry.REGISTRY}
+
+
 def _load(name, cache):
     env_id, short = name.split("/", 1)
-    teacher, _, _ = registry.resolve(None if short == "zoo" else name, env_id, cache)
+    teacher, _, _ = registry.resolve(None if short == "zoo" else name, env_id, cache, _known())
     if short == "zoo":
         from qbsp_rl.zoo import info
 
         meta = info(env_id)
     else:
-        meta = registry.metadata(name, cache)
+        meta = registry.metadata(name, cache, _known())
     return teacher, env_id, meta
 
 
