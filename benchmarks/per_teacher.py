@@ -22,7 +22,7 @@ Examples::
 
     python -m benchmarks.per_teacher
     python -m benchmarks.per_teacher --env CartPole-v1 --fidelity-seeds 0 1 2 --play-seeds 0 1 2 3 4
-    python -m benchmarks.per_teacher --teachers LunarLander-v3/b1 --forest '{"max_leaves": 64}' \\
+    python -m benchmarks.per_teacher --teachers MountainCar-v0/b3 --forest '{"max_leaves": 64}' \\
         --json /tmp/ll.json --merge
 """
 from __future__ import annotations
@@ -58,7 +58,7 @@ def default_teachers(envs=None) -> list[str]:
     Examples
     --------
     >>> default_teachers(["MountainCar-v0"])
-    ['MountainCar-v0/zoo', 'MountainCar-v0/b1', 'MountainCar-v0/b2']
+    ['MountainCar-v0/zoo', 'MountainCar-v0/b3', 'MountainCar-v0/b4', 'MountainCar-v0/b5']
     """
     out = []
     for env_id in envs or registry.ENV_ORDER:
@@ -95,7 +95,7 @@ def parse_args(argv=None):
     for name in chosen:
         env_id, _, short = name.partition("/")
         if env_id not in TARGETS or not short:
-            p.error(f"--teachers expects names like CartPole-v1/zoo or CartPole-v1/b1 on {sorted(TARGETS)}, "
+            p.error(f"--teachers expects names like CartPole-v1/zoo or CartPole-v1/b2 on {sorted(TARGETS)}, "
                     f"got {name!r}")
         if short != "zoo" and name not in _known():
             p.error(f"{name!r} is not a benchmark teacher: expected one of {registry.names()} (or a dropped one, "

@@ -14,7 +14,7 @@ Examples::
 
     python -m benchmarks.stream_fidelity --env MountainCar-v0 --seeds 0 1 2 3 4
     python -m benchmarks.stream_fidelity --env MountainCar-v0 --seeds 0 1 2 --forest '{"n_candidates": 4}'
-    python -m benchmarks.stream_fidelity --teacher MountainCar-v0/b1 --seeds 0 1 2
+    python -m benchmarks.stream_fidelity --teacher MountainCar-v0/b3 --seeds 0 1 2
 """
 from __future__ import annotations
 

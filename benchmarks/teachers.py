@@ -5,7 +5,7 @@ them says little about a DQN a user brings. This registry names more teachers pe
 another seed *and* other hyper-parameters than the zoo's recipe, trained by the zoo's own
 :func:`qbsp_rl.zoo.train_teacher` (same environment construction, one torch thread, the checkpoint format of
 :func:`qbsp_rl.zoo.save_teacher`, 100 evaluation episodes on the zoo's evaluation seeds). A teacher is named
-``ENV/bN`` (``CartPole-v1/b1``) and lives in the cache as ``<cache>/<ENV>/bN.json`` + ``.npz``; the cache is
+``ENV/bN`` (``CartPole-v1/b2``) and lives in the cache as ``<cache>/<ENV>/bN.json`` + ``.npz``; the cache is
 ``--cache DIR``, else ``$QBSP_BENCH_TEACHERS``, else ``~/.cache/qbsp-rl/benchmark-teachers``. A cached
 checkpoint whose recorded recipe (seed, steps, overrides) differs from the registry's is refused as stale
 rather than used under a name it does not match. Every benchmark that takes ``--teacher`` accepts these names
@@ -19,7 +19,7 @@ Examples::
     python -m benchmarks.teachers train --env CartPole-v1
     python -m benchmarks.teachers train            # every missing teacher, one at a time
     python -m benchmarks.teachers list
-    python -m benchmarks.stream_fidelity --teacher CartPole-v1/b1 --seeds 0 1 2
+    python -m benchmarks.stream_fidelity --teacher CartPole-v1/b2 --seeds 0 1 2
 """
 from __future__ import annotations
 
@@ -131,7 +131,7 @@ def names(env_id: str | None = None, registry: dict | None = None) -> list[str]:
     Examples
     --------
     >>> names("MountainCar-v0")
-    ['MountainCar-v0/b1', 'MountainCar-v0/b2']
+    ['MountainCar-v0/b3', 'MountainCar-v0/b4', 'MountainCar-v0/b5']
     """
     registry = REGISTRY if registry is None else registry
     order = {e: i for i, e in enumerate(ENV_ORDER)}
@@ -147,7 +147,7 @@ def names(env_id: str | None = None, registry: dict | None = None) -> list[str]:
 def _entry(name, registry):
     registry = REGISTRY if registry is None else registry
     if not isinstance(name, str):
-        raise TypeError(f"A benchmark teacher name must be a str like 'CartPole-v1/b1'. Got {type(name).__name__}.")
+        raise TypeError(f"A benchmark teacher name must be a str like 'CartPole-v1/b2'. Got {type(name).__name__}.")
     if name not in registry:
         raise ValueError(f"No benchmark teacher {name!r}: expected one of {names(registry=registry)}.")
     return registry[name]
@@ -158,8 +158,8 @@ def stem(name: str, cache=None, registry: dict | None = None) -> Path:
 
     Examples
     --------
-    >>> stem("CartPole-v1/b1", "/tmp/t").as_posix()
-    '/tmp/t/CartPole-v1/b1'
+    >>> stem("CartPole-v1/b2", "/tmp/t").as_posix()
+    '/tmp/t/CartPole-v1/b2'
     """
     _entry(name, registry)
     env_id, short = name.split("/", 1)
@@ -231,7 +231,7 @@ def train(name: str, cache=None, *, registry: dict | None = None, progress: bool
 
     Examples
     --------
-    >>> meta = train("CartPole-v1/b1")  # doctest: +SKIP
+    >>> meta = train("CartPole-v1/b2")  # doctest: +SKIP
     >>> meta["evaluation"]["mean_reward"]  # doctest: +SKIP
     500.0
     """
@@ -268,7 +268,7 @@ def resolve(spec: str | None, env_id: str | None, cache=None, registry: dict | N
     Parameters
     ----------
     spec : str or None
-        ``None`` / ``"zoo"`` (the bundled teacher of ``env_id``), a registry name (``CartPole-v1/b1``), a
+        ``None`` / ``"zoo"`` (the bundled teacher of ``env_id``), a registry name (``CartPole-v1/b2``), a
         bundled env id, an SB3 ``.zip`` or a qbsp-rl checkpoint path.
     env_id : str or None
         The environment asked for (``--env``); ``None`` takes the teacher's own.
@@ -286,10 +286,10 @@ def resolve(spec: str | None, env_id: str | None, cache=None, registry: dict | N
 
     Examples
     --------
-    >>> resolve("CartPole-v1/b1", "MountainCar-v0")
+    >>> resolve("CartPole-v1/b2", "MountainCar-v0")
     Traceback (most recent call last):
     ...
-    ValueError: --teacher 'CartPole-v1/b1' plays CartPole-v1, but --env is 'MountainCar-v0'.
+    ValueError: --teacher 'CartPole-v1/b2' plays CartPole-v1, but --env is 'MountainCar-v0'.
     """
     from qbsp_rl.zoo import read_metadata, resolve_teacher
 

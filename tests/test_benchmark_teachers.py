@@ -176,3 +176,11 @@ def test_per_teacher_merge_keeps_the_section_a_run_does_not_measure(tiny, tmp_pa
     # without --merge the file holds this run only
     third = per_teacher.main(common + ["--fidelity-seeds", "--play-seeds", "1"])
     assert "fidelity" not in third["teachers"][0]
+
+
+def test_docstring_examples_match_the_registry():
+    import doctest
+
+    for module in (teachers, per_teacher):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
