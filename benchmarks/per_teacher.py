@@ -23,7 +23,7 @@ Examples::
     python -m benchmarks.per_teacher
     python -m benchmarks.per_teacher --env CartPole-v1 --fidelity-seeds 0 1 2 --play-seeds 0 1 2 3 4
     python -m benchmarks.per_teacher --teachers MountainCar-v0/b3 --forest '{"max_leaves": 64}' \\
-        --json /tmp/ll.json --merge
+        --json /tmp/mc.json --merge
 """
 from __future__ import annotations
 
