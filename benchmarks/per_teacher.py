@@ -58,7 +58,7 @@ def default_teachers(envs=None) -> list[str]:
     Examples
     --------
     >>> default_teachers(["MountainCar-v0"])
-    ['MountainCar-v0/zoo', 'MountainCar-v0/b3', 'MountainCar-v0/b4', 'MountainCar-v0/b5']
+    ['MountainCar-v0/zoo', 'MountainCar-v0/b3', 'MountainCar-v0/b4']
     """
     out = []
     for env_id in envs or registry.ENV_ORDER:

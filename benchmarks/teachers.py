@@ -69,9 +69,6 @@ REGISTRY = {
     "MountainCar-v0/b4": {"env": "MountainCar-v0", "seed": 4, "steps": 120_000,
                           "overrides": {"learning_rate": 0.003, "exploration_final_eps": 0.05},
                           "why": "lower learning rate, less final exploration"},
-    "MountainCar-v0/b5": {"env": "MountainCar-v0", "seed": 5, "steps": 120_000,
-                          "overrides": {"exploration_fraction": 0.3, "exploration_final_eps": 0.1},
-                          "why": "longer and more final exploration"},
     "LunarLander-v3/b2": {"env": "LunarLander-v3", "seed": 2, "steps": 250_000,
                           "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "learning_rate": 0.0005},
                           "why": "128x128 net, lower learning rate (replaces b1's half-update recipe, never trained "
@@ -97,6 +94,10 @@ DROPPED = {
                                         "exploration_fraction": 0.3},
                           "measured": "-200.0 ± 0.0 over 100 episodes, 4 min (128x128 net, half the learning rate, "
                                       "longer exploration: never reaches the flag either)"},
+    "MountainCar-v0/b5": {"env": "MountainCar-v0", "seed": 5, "steps": 120_000,
+                          "overrides": {"exploration_fraction": 0.3, "exploration_final_eps": 0.1},
+                          "measured": "-158.2 ± 47.2 over 100 episodes, 8 min (longer and more final "
+                                      "exploration: a mean below -150)"},
     "LunarLander-v3/b1": {"env": "LunarLander-v3", "seed": 1, "steps": 200_000,
                           "overrides": {"policy_kwargs": {"net_arch": [128, 128]}, "gradient_steps": 2},
                           "measured": "196.7 ± 69.0 over 100 episodes, 39 min (half the zoo's gradient steps "
@@ -107,7 +108,7 @@ ENV_ORDER = ("CartPole-v1", "MountainCar-v0", "LunarLander-v3")
 #: The order ``train`` works in when no names are given: LunarLander's first teacher takes longest, so it
 #: starts right after CartPole's (minutes), and its evaluation can run while the others train.
 TRAIN_ORDER = ("CartPole-v1/b2", "CartPole-v1/b3", "CartPole-v1/b4", "LunarLander-v3/b2", "MountainCar-v0/b3",
-               "MountainCar-v0/b4", "MountainCar-v0/b5", "LunarLander-v3/b3")
+               "MountainCar-v0/b4", "LunarLander-v3/b3")
 
 
 def cache_dir(cache: str | os.PathLike | None = None) -> Path:
@@ -131,7 +132,7 @@ def names(env_id: str | None = None, registry: dict | None = None) -> list[str]:
     Examples
     --------
     >>> names("MountainCar-v0")
-    ['MountainCar-v0/b3', 'MountainCar-v0/b4', 'MountainCar-v0/b5']
+    ['MountainCar-v0/b3', 'MountainCar-v0/b4']
     """
     registry = REGISTRY if registry is None else registry
     order = {e: i for i, e in enumerate(ENV_ORDER)}
