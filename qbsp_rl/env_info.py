@@ -15,7 +15,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-__all__ = ["EnvInfo", "KNOWN_FEATURE_NAMES", "KNOWN_ACTION_NAMES"]
+__all__ = ["EnvInfo", "KNOWN_FEATURE_NAMES", "KNOWN_ACTION_NAMES", "HIGHWAY_ACTION_NAMES", "ensure_registered",
+           "kinematics_feature_names"]
 
 
 def _names(value, what):
@@ -174,3 +175,97 @@ KNOWN_ACTION_NAMES = {
     "MountainCar-v0": ("accelerate left", "no acceleration", "accelerate right"),
     "LunarLander-v3": ("noop", "fire left", "fire main", "fire right"),
 }
+
+
+# ------------------------------------------------------------------------------------ highway-env
+#: The environment ids highway-env 1.12 registers when ``highway_env`` is imported (gymnasium only knows them
+#: after that import, so a bare ``gym.make("highway-fast-v0")`` fails without it).
+HIGHWAY_ENV_IDS = (
+    "exit-v0", "exit-v1", "highway-fast-v0", "highway-v0", "intersection-multi-agent-v0",
+    "intersection-multi-agent-v1", "intersection-multi-agent-v2", "intersection-v0", "intersection-v1",
+    "intersection-v2", "lane-keeping-v0", "merge-generic-v0", "merge-generic-v1", "merge-v0", "merge-v1",
+    "parking-ActionRepeat-v0", "parking-parked-v0", "parking-v0", "racetrack-large-v0", "racetrack-large-v1",
+    "racetrack-oval-v0", "racetrack-oval-v1", "racetrack-v0", "racetrack-v1", "roundabout-generic-v0",
+    "roundabout-generic-v1", "roundabout-v0", "roundabout-v1", "two-way-v0", "u-turn-v0", "u-turn-v1",
+)
+#: highway-env's ``DiscreteMetaAction`` with lateral and longitudinal actions (its ``ACTIONS_ALL``, in index order).
+HIGHWAY_ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+
+
+def ensure_registered(env_id):
+    """Make ``env_id`` resolvable by ``gymnasium.make``: import the package that registers it, if one is known.
+
+    highway-env registers its environments as a side effect of ``import highway_env``; every place qbsp-rl
+    builds an environment from an id calls this first, so ``distill(teacher, "highway-fast-v0")`` works without
+    the user importing it. Ids gymnasium already knows, and ids of no known package, are left alone (gymnasium
+    then raises its own error).
+
+    Parameters
+    ----------
+    env_id : str
+        A gymnasium id.
+
+    Returns
+    -------
+    str
+        ``env_id``, unchanged.
+
+    Raises
+    ------
+    ImportError
+        If ``env_id`` is a highway-env id and highway-env is not installed (the message says how to install it).
+
+    Examples
+    --------
+    >>> ensure_registered("CartPole-v1")
+    'CartPole-v1'
+    """
+    if not isinstance(env_id, str) or env_id.split(":", 1)[0] != env_id:
+        return env_id  # gymnasium's own "module:Id" form imports the module itself
+    if env_id in HIGHWAY_ENV_IDS:
+        import gymnasium as gym
+
+        if env_id not in gym.registry:
+            try:
+                import highway_env  # noqa: F401  (registers the highway-env ids)
+            except ImportError as exc:
+                raise ImportError(f"{env_id!r} is a highway-env environment; install it with "
+                                  f"pip install \"qbsp-rl[highway]\" (highway-env is not installed).") from exc
+    return env_id
+
+
+def kinematics_feature_names(n_vehicles, features=("presence", "x", "y", "vx", "vy")):
+    """Names of a flattened highway-env ``Kinematics`` observation: ``vehicle i <feature>``, vehicle-major.
+
+    Row ``i`` of the ``(n_vehicles, len(features))`` observation is vehicle ``i`` (``vehicle 0`` is the ego
+    vehicle; the others are the nearest ones, relative to it unless the observation is absolute), so the
+    flattened index of ``vehicle i f`` is ``i * len(features) + features.index(f)``.
+
+    Parameters
+    ----------
+    n_vehicles : int
+        The observation's ``vehicles_count``.
+    features : sequence of str, default highway-env's default features
+        The observation's ``features`` in order.
+
+    Returns
+    -------
+    tuple of str
+
+    Examples
+    --------
+    >>> kinematics_feature_names(2, ("presence", "x"))
+    ('vehicle 0 presence', 'vehicle 0 x', 'vehicle 1 presence', 'vehicle 1 x')
+    """
+    if isinstance(features, str):
+        raise TypeError(f"features must be a sequence of str. Got the single str {features!r} instead.")
+    n = int(n_vehicles)
+    if n < 1:
+        raise ValueError(f"n_vehicles must be >= 1. Got {n_vehicles!r} instead.")
+    return tuple(f"vehicle {i} {f}" for i in range(n) for f in features)
+
+
+KNOWN_FEATURE_NAMES["highway-fast-v0"] = kinematics_feature_names(5)
+KNOWN_FEATURE_NAMES["highway-v0"] = kinematics_feature_names(5)
+KNOWN_ACTION_NAMES["highway-fast-v0"] = HIGHWAY_ACTION_NAMES
+KNOWN_ACTION_NAMES["highway-v0"] = HIGHWAY_ACTION_NAMES

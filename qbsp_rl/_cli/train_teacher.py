@@ -29,6 +29,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--eval-episodes", type=int, default=None, help="evaluation episodes after training (default: 100; 0 skips)"
     )
+    p.add_argument("--checkpoint-every", type=int, default=None,
+                   help="also save the network every N steps to OUT-partial (a cut-off run leaves a teacher)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
     return p
@@ -49,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         out=out,
         progress=not args.no_progress,
         eval_episodes=args.eval_episodes,
+        checkpoint_every=args.checkpoint_every,
     )
     print(f"trained in {meta['training']['wall_time_s']:.1f} s")
     ev = meta["evaluation"]
@@ -56,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"reward over {ev['n_episodes']} episodes (seed {ev['seed']}, deterministic): "
             f"{ev['mean_reward']:.1f} +- {ev['std_reward']:.1f}"
+            + (f", crashed in {100 * ev['crash_rate']:.0f} %" if "crash_rate" in ev else "")
         )
     stem = zoo._stem(out)
     for suffix in (".npz", ".json"):

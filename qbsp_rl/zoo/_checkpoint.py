@@ -333,7 +333,9 @@ def load_checkpoint(path: str | os.PathLike, *, env=None) -> "DQN":
     hyper = dict(rec.get("hyperparams", {}))
     hyper["policy_kwargs"] = _policy_kwargs_from_json(hyper.get("policy_kwargs", {}))
     if env is None:
-        env = make_vec_env(meta["env_id"], n_envs=1)
+        from ..env_info import ensure_registered
+
+        env = make_vec_env(ensure_registered(meta["env_id"]), n_envs=1)
     model = DQN(rec.get("policy", "MlpPolicy"), env, device="cpu", verbose=0, **hyper)
     obs_shape = list(model.observation_space.shape)
     if "observation_shape" in meta and obs_shape != meta["observation_shape"]:

@@ -45,7 +45,7 @@ def recipes() -> list[str]:
     --------
     >>> from qbsp_rl import zoo
     >>> zoo.recipes()
-    ['Acrobot-v1', 'CartPole-v1', 'LunarLander-v3', 'MountainCar-v0']
+    ['Acrobot-v1', 'CartPole-v1', 'LunarLander-v3', 'MountainCar-v0', 'highway-fast-v0']
     """
     return sorted(_recipes_doc()["recipes"])
 
@@ -88,6 +88,7 @@ def recipe(env_id: str) -> dict:
     doc = _recipes_doc()
     _check_env_id(env_id, sorted(doc["recipes"]), "recipe")
     out = copy.deepcopy(doc["recipes"][env_id])
-    out["source"] = copy.deepcopy(doc["source"])
+    # A recipe that is not rl-baselines3-zoo's (highway-env's own example) names its source itself.
+    out["source"] = copy.deepcopy(out.get("source", doc["source"]))
     out["evaluation"] = copy.deepcopy(doc["evaluation"])
     return out

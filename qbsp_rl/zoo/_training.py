@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import check_int
+from ..env_info import ensure_registered
 from ._checkpoint import _INSTALL_HINT, _policy_kwargs_from_json, save_teacher
 from ._recipes import recipe
 
@@ -45,21 +46,36 @@ def evaluate_teacher(model, env_id: str, *, n_episodes: int = 100, seed: int = 1
     -------
     dict
         ``mean_reward``, ``std_reward`` (population std), ``n_episodes``, ``seed``, ``deterministic``,
-        ``episode_rewards`` (in episode order) and ``protocol`` (the call above, recorded in checkpoints).
+        ``episode_rewards`` (in episode order) and ``protocol`` (the call above, recorded in checkpoints). For an
+        environment whose final ``info`` says whether the episode ended in a collision (highway-env's
+        ``info["crashed"]``), also ``crashed`` (one bool per episode) and ``crash_rate``.
     """
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
 
     _check_int("n_episodes", n_episodes, 1, "evaluate_teacher")
     _check_int("seed", seed, 0, "evaluate_teacher")
-    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    env = make_vec_env(ensure_registered(env_id), n_envs=1, seed=seed)
+    crashed: list = []
+
+    def record_crash(local_vars, _globals):
+        # evaluate_policy calls this once per step with the step's `done` and `info`; an env that reports
+        # collisions (highway-env's info["crashed"]) says in its last info whether the episode ended in one.
+        info = local_vars["info"]
+        if local_vars["done"] and "crashed" in info:
+            crashed.append(bool(info["crashed"]))
+
     try:
         rewards, _ = evaluate_policy(
-            model, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True
+            model, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True,
+            callback=record_crash,
         )
     finally:
         env.close()
     rewards = np.asarray(rewards, dtype=float)
+    extra = {}
+    if len(crashed) == len(rewards):
+        extra = {"crashed": crashed, "crash_rate": float(np.mean(crashed))}
     return {
         "mean_reward": float(rewards.mean()),
         "std_reward": float(rewards.std()),
@@ -71,6 +87,7 @@ def evaluate_teacher(model, env_id: str, *, n_episodes: int = 100, seed: int = 1
             f"stable_baselines3.common.evaluation.evaluate_policy(model, make_vec_env({env_id!r}, n_envs=1, "
             f"seed={seed}), n_eval_episodes={n_episodes}, deterministic=True)"
         ),
+        **extra,
     }
 
 
@@ -101,6 +118,29 @@ def _progress_callback(total: int):
     return _TqdmCallback()
 
 
+def _checkpoint_callback(every: int, out, env_id: str, rec: dict, seed: int, steps: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    stem = f"{os.fspath(out)}-partial"
+    t0 = time.perf_counter()
+
+    class _Checkpoint(BaseCallback):
+        """Save the Q-network every ``every`` steps to ``<out>-partial``, so a run cut off leaves a teacher.
+
+        Saving reads the weights only (no random draw, no optimizer step), so the run is the same as without it.
+        """
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps % every == 0:
+                training = {"steps": steps, "steps_done": int(self.num_timesteps), "seed": seed, "completed": False,
+                            "wall_time_s": round(time.perf_counter() - t0, 1), "torch_num_threads": 1,
+                            "device": "cpu"}
+                save_teacher(self.model, stem, env_id=env_id, recipe=rec, seed=seed, training=training)
+            return True
+
+    return _Checkpoint()
+
+
 def _train(
     env_id: str,
     *,
@@ -110,6 +150,7 @@ def _train(
     progress: bool = True,
     eval_episodes: int | None = None,
     overrides: dict | None = None,
+    checkpoint_every: int | None = None,
 ):
     """:func:`train_teacher`, also returning the metadata it records (used by the CLI)."""
     rec = recipe(env_id)
@@ -120,6 +161,10 @@ def _train(
     eval_episodes = (
         rec["evaluation"]["n_episodes"] if eval_episodes is None else _check_int("eval_episodes", eval_episodes, 0)
     )
+    if checkpoint_every is not None:
+        _check_int("checkpoint_every", checkpoint_every, 1)
+        if out is None:
+            raise ValueError("checkpoint_every needs out= (the partial checkpoints go to <out>-partial). Got out=None.")
     if overrides is not None:
         if not isinstance(overrides, dict):
             raise TypeError(f"overrides must be a dict of DQN keyword arguments. Got {type(overrides).__name__}.")
@@ -144,10 +189,13 @@ def _train(
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        env = make_vec_env(env_id, n_envs=1, seed=seed)
+        env = make_vec_env(ensure_registered(env_id), n_envs=1, seed=seed)
         model = DQN(rec["policy"], env, seed=seed, device="cpu", verbose=0, **hyper)
+        callbacks = [_progress_callback(steps)] if progress else []
+        if checkpoint_every is not None:
+            callbacks.append(_checkpoint_callback(checkpoint_every, out, env_id, copy.deepcopy(rec), seed, steps))
         t0 = time.perf_counter()
-        model.learn(total_timesteps=steps, callback=_progress_callback(steps) if progress else None)
+        model.learn(total_timesteps=steps, callback=callbacks or None)
         wall = time.perf_counter() - t0
         model.policy.set_training_mode(False)
         evaluation = None
@@ -182,6 +230,7 @@ def train_teacher(
     progress: bool = True,
     eval_episodes: int | None = None,
     overrides: dict | None = None,
+    checkpoint_every: int | None = None,
 ):
     """Train a DQN teacher from the zoo recipe of ``env_id``.
 
@@ -208,6 +257,9 @@ def train_teacher(
     overrides : dict, optional
         Replace some recipe hyper-parameters (recorded in the checkpoint as ``recipe["overrides"]``), e.g.
         ``{"learning_starts": 50}`` for a quick experiment. Only keys of the recipe are accepted.
+    checkpoint_every : int, optional
+        Also save the Q-network every this many steps to ``<out>-partial`` (needs ``out``; no evaluation), so
+        a long run that is cut off still leaves a teacher. The run itself is unchanged.
 
     Returns
     -------
@@ -227,6 +279,7 @@ def train_teacher(
     300
     """
     model, _ = _train(
-        env_id, steps=steps, seed=seed, out=out, progress=progress, eval_episodes=eval_episodes, overrides=overrides
+        env_id, steps=steps, seed=seed, out=out, progress=progress, eval_episodes=eval_episodes, overrides=overrides,
+        checkpoint_every=checkpoint_every,
     )
     return model
