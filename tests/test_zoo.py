@@ -64,7 +64,8 @@ def _copy_bundled(env_id, dest):
 
 
 def test_recipes_are_the_rl_zoo_ones():
-    assert zoo.recipes() == ENVS
+    # highway-fast-v0's recipe is highway-env's own (tests/test_highway_zoo.py)
+    assert zoo.recipes() == sorted(ENVS + ["highway-fast-v0"])
     for env_id in ENVS:
         r = zoo.recipe(env_id)
         assert r["algo"] == "DQN" and r["policy"] == "MlpPolicy"

@@ -167,8 +167,10 @@ def resolve_env(args, env_id: str | None) -> EnvSpec:
         raise UsageError("ENV is required: the forest file carries no environment id.")
     import gymnasium as gym
 
+    from ..env_info import ensure_registered
+
     try:
-        gym.spec(env_id)
+        gym.spec(ensure_registered(env_id))
     except gym.error.Error as exc:
         hint = "" if getattr(args, "env_module", None) else (
             " If it is your own environment, pass the module that registers it: --env-module MODULE.")

@@ -40,7 +40,7 @@ from ..env_info import EnvInfo
 
 __all__ = ["MAX_FEATURES", "PreflightError", "PreflightTypeError", "preflight", "check_q_value_teacher",
            "check_env_kind", "check_spaces", "check_width", "env_spaces", "env_id_of", "env_info_for",
-           "fill_env_info"]
+           "fill_env_info", "highway_names"]
 
 #: Widest flat observation accepted (64 features are 2,016 feature pairs, about 4 minutes per batch of 1,000 on
 #: one core at a window of 3,000; ``docs/own-dqn.md``). Raise it deliberately if you accept that cost.
@@ -136,8 +136,10 @@ def check_env_kind(env, owner: str = "distill") -> None:
 def _make(env_id: str, owner: str):
     import gymnasium as gym
 
+    from ..env_info import ensure_registered
+
     try:
-        return gym.make(env_id)
+        return gym.make(ensure_registered(env_id))
     except gym.error.Error as exc:
         raise PreflightError(
             f"{owner}: {env_id!r} is not a registered gymnasium environment ({exc}). If it is your own, import the "
@@ -272,14 +274,77 @@ def check_teacher_width(teacher, owner: str = "distill") -> None:
         check_width(space, owner)
 
 
+# ------------------------------------------------------------------------------------- highway-env
+_HIGHWAY_WAY_OUT = (
+    "A forest reads one flat vector of named features and picks one of a few discrete actions: configure the "
+    "environment with the Kinematics observation and discrete meta-actions, e.g. gym.make(id, config={"
+    "\"observation\": {\"type\": \"Kinematics\"}, \"action\": {\"type\": \"DiscreteMetaAction\"}}), and train "
+    "the DQN on that environment (docs/highway.md).")
+
+
+def _highway_unwrapped(env):
+    """The highway-env ``AbstractEnv`` behind a gymnasium env or an SB3 VecEnv of them, else ``None``."""
+    inner = getattr(env, "venv", None)  # VecEnvWrapper (VecNormalize, ...)
+    if inner is not None:
+        return _highway_unwrapped(inner)
+    envs = getattr(env, "envs", None)  # DummyVecEnv
+    if envs:
+        return _highway_unwrapped(envs[0])
+    base = getattr(env, "unwrapped", None)
+    if base is None or not (type(base).__module__ or "").startswith("highway_env"):
+        return None
+    return base
+
+
+def highway_names(env, owner: str = "distill"):
+    """``(feature_names, action_names)`` of a highway-env environment, or ``None`` for any other env.
+
+    The names come from the environment's own configuration: a ``Kinematics`` observation of ``V`` vehicles
+    and features ``F`` is named ``vehicle i f`` (vehicle 0 is the ego vehicle), row by row, which is both the
+    order of the raw ``(V, F)`` observation read row-major and the order of ``FlattenObservation``; the actions
+    are the ``DiscreteMetaAction`` labels in index order (``LANE_LEFT``, ``IDLE``, ...). Any other observation
+    type (``OccupancyGrid``, ``GrayscaleObservation``, ``TimeToCollision``, ``Lidar``, ...) and any other
+    action type (``ContinuousAction``, ...) is refused here, before anything is collected.
+
+    Examples
+    --------
+    >>> highway_names("CartPole-v1") is None
+    True
+    """
+    from ..env_info import kinematics_feature_names
+
+    base = _highway_unwrapped(env)
+    if base is None:
+        return None
+    obs_type, act_type = getattr(base, "observation_type", None), getattr(base, "action_type", None)
+    cfg = getattr(base, "config", {}) or {}
+    obs_name = cfg.get("observation", {}).get("type", type(obs_type).__name__)
+    act_name = cfg.get("action", {}).get("type", type(act_type).__name__)
+    if not hasattr(obs_type, "features") or not hasattr(obs_type, "vehicles_count") or obs_name != "Kinematics":
+        raise PreflightTypeError(
+            f"{owner}: the highway-env environment {getattr(base.spec, 'id', type(base).__name__)} observes "
+            f"{obs_name!r} ({base.observation_space}); qbsp-rl distils the Kinematics observation (one row of "
+            f"named features per vehicle). {_HIGHWAY_WAY_OUT}")
+    actions = getattr(act_type, "actions", None)
+    if act_name != "DiscreteMetaAction" or not isinstance(actions, dict):
+        raise PreflightTypeError(
+            f"{owner}: the highway-env environment {getattr(base.spec, 'id', type(base).__name__)} acts with "
+            f"{act_name!r} ({base.action_space}); a Q-value teacher and a forest need discrete meta-actions "
+            f"(DiscreteMetaAction: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER). {_HIGHWAY_WAY_OUT}")
+    features = tuple(str(f) for f in obs_type.features)
+    return kinematics_feature_names(int(obs_type.vehicles_count), features), tuple(actions[i] for i in sorted(actions))
+
+
 # ----------------------------------------------------------------------------------------- env info
-def env_info_for(env_id, observation_space, action_space=None) -> EnvInfo:
-    """The :class:`~qbsp_rl.EnvInfo` for an env: its id, the known names of the zoo envs, the Box bounds."""
+def env_info_for(env_id, observation_space, action_space=None, *, feature_names=None,
+                 action_names=None) -> EnvInfo:
+    """The :class:`~qbsp_rl.EnvInfo` for an env: its id, the known names of the zoo envs (or the
+    ``feature_names`` / ``action_names`` read from the env itself), the Box bounds."""
     from ..env_info import KNOWN_ACTION_NAMES, KNOWN_FEATURE_NAMES
 
     d = _n_features(observation_space) if observation_space is not None else None
-    fnames = KNOWN_FEATURE_NAMES.get(env_id) if env_id else None
-    anames = KNOWN_ACTION_NAMES.get(env_id) if env_id else None
+    fnames = feature_names or (KNOWN_FEATURE_NAMES.get(env_id) if env_id else None)
+    anames = action_names or (KNOWN_ACTION_NAMES.get(env_id) if env_id else None)
     if fnames is not None and d is not None and len(fnames) != d:
         fnames = None
     n = getattr(action_space, "n", None)
@@ -368,7 +433,34 @@ def preflight(teacher, env, owner: str = "distill", *, eval_env=None) -> EnvInfo
     """
     if eval_env is not None and eval_env is not env:
         preflight(teacher, eval_env, f"{owner} (eval_env)")
-    obs_space, act_space = env_spaces(env, owner)
+    check_env_kind(env, owner)
+    made = _make(env, owner) if isinstance(env, str) else env
+    try:
+        names = highway_names(made, owner)  # refuses non-Kinematics / continuous highway configurations
+        obs_space, act_space = made.observation_space, made.action_space
+    finally:
+        if made is not env:
+            made.close()
     env_id = env_id_of(env)
+    _check_flattened(teacher, obs_space, owner, env_id or type(env).__name__)
     check_spaces(teacher, obs_space, act_space, owner, env_name=env_id or type(env).__name__)
-    return env_info_for(env_id, obs_space, act_space)
+    fnames, anames = names if names is not None else (None, None)
+    return env_info_for(env_id, obs_space, act_space, feature_names=fnames, action_names=anames)
+
+
+def _check_flattened(teacher, observation_space, owner, env_name) -> None:
+    """A teacher trained behind FlattenObservation, given the unflattened env (or the reverse): the same numbers
+    in another shape, so the message names the wrapper rather than "another environment"."""
+    t_space = getattr(teacher, "observation_space", None)
+    t_shape = tuple(getattr(t_space, "shape", None) or ())
+    e_shape = tuple(getattr(observation_space, "shape", None) or ())
+    if not t_shape or not e_shape or t_shape == e_shape or int(np.prod(t_shape)) != int(np.prod(e_shape)):
+        return
+    if len(t_shape) == 1:
+        raise PreflightError(
+            f"{owner}: the teacher was trained on flat observations {t_shape} but the environment {env_name} gives "
+            f"them as {e_shape}, the same {int(np.prod(e_shape))} numbers unflattened. Pass the env as the teacher "
+            f"saw it: gymnasium.wrappers.FlattenObservation(gymnasium.make({env_name!r})).")
+    raise PreflightError(
+        f"{owner}: the teacher was trained on observations of shape {t_shape} but the environment {env_name} gives "
+        f"them flattened to {e_shape}. Pass the env without gymnasium.wrappers.FlattenObservation.")

@@ -65,7 +65,9 @@ def make_env(env):
     if isinstance(env, str):
         import gymnasium as gym
 
-        return gym.make(env), True
+        from ..env_info import ensure_registered
+
+        return gym.make(ensure_registered(env)), True
     if not (hasattr(env, "reset") and hasattr(env, "step")):
         raise TypeError(
             f"Expected a gymnasium env id, a gymnasium.Env or an SB3 VecEnv. Got {type(env).__name__} instead."
@@ -177,7 +179,9 @@ def evaluate(policy, env, n_episodes: int = 100, seed: int = 0, *, max_steps: in
         if isinstance(env, str):
             import gymnasium as gym
 
-            envs = [gym.make(env) for _ in range(min(n_envs, n_episodes))]
+            from ..env_info import ensure_registered
+
+            envs = [gym.make(ensure_registered(env)) for _ in range(min(n_envs, n_episodes))]
             owned = True
         else:
             envs, owned = [make_env(env)[0]], False
