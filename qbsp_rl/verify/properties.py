@@ -1,0 +1,610 @@
+"""Policy properties without a dynamics model: "in this region of states, the action is never in A".
+
+A region is a polytope over named features (bounds, linear constraints, and features that take only a few
+values); the property says that for **every** state in it the forest's greedy action avoids a set of
+forbidden actions. The forest's policy is piecewise constant over polyhedra (each cut is a linear
+inequality over the raw state), so the question is one formula of linear real arithmetic: is there a state
+in the region, on the domain, whose greedy action is forbidden? :func:`check_property` asks Z3.
+
+* ``unsat``: the property is **proved** for the exact rational forest (every float64 constant taken as the
+  rational it denotes). float64 prediction can differ from it only within rounding distance of a cut or of an
+  argmax tie.
+* ``sat``: the model is a **counterexample** state. It is replayed through ``forest.act`` (float64) before it
+  is returned; if it sits on a boundary where float64 takes another branch, the query is repeated with every
+  cut and the argmax kept a relative margin (1e-9, then 1e-6) away from their boundaries, so the returned
+  state violates the property in float64 too.
+
+Nothing here knows about an environment: the region and the domain (the box the other features range over,
+by default the forest's training range) are the caller's. :func:`highway_properties` writes the natural ones
+for highway-env's Kinematics observation, and :func:`property_in_simulation` measures how often a refuted
+property's states occur when the forest drives, and how often those episodes end in a crash.
+
+z3 is imported only inside the functions (``pip install "qbsp-rl[verify]"``).
+
+Examples
+--------
+>>> from qbsp_rl.model.flat import FlatForest
+>>> flat = FlatForest(n_features=1, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+...     f1=[0, 0, 0], f2=[0, 0, 0], w1=[1.0, 0, 0], w2=[0.0, 0, 0], b=[0.0, 0, 0],
+...     value=[[0, 0], [1.0, 0], [0, 1.0]], bias=[0.0, 0.0], n_samples=[2, 1, 1], sse=[0, 0, 0],
+...     lo=[-1.0], scale=[2.0], tree_kind=("shared",), tree_action=[-1])
+>>> check_property(flat, ActionProperty("left of 0 never 1", Region(bounds={"x": (-1, -0.1)}), [1]),
+...                feature_names=["x"]).status
+'proved'
+>>> r = check_property(flat, ActionProperty("never 1", Region(bounds={"x": (-1, 0.5)}), [1]), feature_names=["x"])
+>>> r.status, r.action, bool(r.counterexample[0] >= 0)
+('refuted', 1, True)
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from fractions import Fraction
+
+import numpy as np
+
+from ..model._reading import _as_flat
+from ._common import _ExactForest
+
+__all__ = ["Region", "ActionProperty", "PropertyResult", "check_property", "highway_properties",
+           "property_in_simulation"]
+
+_MARGINS = (0.0, 1e-9, 1e-6)
+_OPS = ("<=", ">=", "<", ">", "==")
+
+
+def _index(name, names, what):
+    if isinstance(name, (int, np.integer)) and not isinstance(name, bool):
+        if not 0 <= int(name) < len(names):
+            raise ValueError(f"{what}: feature index {name} is out of range for {len(names)} features.")
+        return int(name)
+    if name not in names:
+        raise ValueError(f"{what}: unknown feature {name!r}. Expected one of the forest's feature names: "
+                         f"{list(names)!r}.")
+    return names.index(name)
+
+
+@dataclass(frozen=True)
+class Region:
+    """A polytope of states over named features (every part optional; an empty region is the whole domain).
+
+    Parameters
+    ----------
+    bounds : dict, optional
+        ``{feature: (low, high)}``; ``None`` for an open side. Inclusive.
+    linear : sequence of (dict, str, float), optional
+        ``({feature: coefficient}, op, bound)`` with op one of ``<=``, ``>=``, ``<``, ``>``, ``==``.
+    one_of : dict, optional
+        ``{feature: values}``: the feature takes one of these values only (e.g. a presence flag ``(0, 1)``).
+
+    Features are names (resolved against the forest's ``feature_names``) or column indices.
+
+    Examples
+    --------
+    >>> r = Region(bounds={"x": (0, 1)}, linear=[({"x": 1.0, "v": -1.0}, "<", 0.0)])
+    >>> r.contains([[0.5, 1.0], [0.5, 0.0]], ["x", "v"]).tolist()
+    [True, False]
+    """
+
+    bounds: dict = field(default_factory=dict)
+    linear: tuple = ()
+    one_of: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.bounds, dict) or not isinstance(self.one_of, dict):
+            raise TypeError(f"Region bounds and one_of must be dicts. Got {type(self.bounds).__name__} and "
+                            f"{type(self.one_of).__name__}.")
+        for f, lh in self.bounds.items():
+            if not (isinstance(lh, (tuple, list)) and len(lh) == 2):
+                raise ValueError(f"Region bounds[{f!r}] must be (low, high). Got {lh!r} instead.")
+            lo, hi = lh
+            if lo is not None and hi is not None and float(lo) > float(hi):
+                raise ValueError(f"Region bounds[{f!r}] has low {lo} > high {hi}.")
+        lin = tuple(self.linear)
+        for row in lin:
+            if not (isinstance(row, (tuple, list)) and len(row) == 3 and isinstance(row[0], dict)
+                    and row[1] in _OPS):
+                raise ValueError(f"Region linear constraints must be ({{feature: coefficient}}, op, bound) with op "
+                                 f"in {_OPS}. Got {row!r} instead.")
+        object.__setattr__(self, "linear", lin)
+        for f, vals in self.one_of.items():
+            if len(tuple(vals)) == 0:
+                raise ValueError(f"Region one_of[{f!r}] must list at least one value.")
+
+    def resolved(self, names):
+        """``(bounds, linear, one_of)`` with features as column indices of ``names``."""
+        b = {_index(f, names, "Region"): lh for f, lh in self.bounds.items()}
+        lin = [({_index(f, names, "Region"): float(c) for f, c in coef.items()}, op, float(bd))
+               for coef, op, bd in self.linear]
+        one = {_index(f, names, "Region"): tuple(float(v) for v in vals) for f, vals in self.one_of.items()}
+        return b, lin, one
+
+    def contains(self, X, names) -> np.ndarray:
+        """Which rows of ``X`` (states, one column per name) lie in the region."""
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        b, lin, one = self.resolved(list(names))
+        ok = np.ones(X.shape[0], dtype=bool)
+        for j, (lo, hi) in b.items():
+            if lo is not None:
+                ok &= X[:, j] >= lo
+            if hi is not None:
+                ok &= X[:, j] <= hi
+        for coef, op, bd in lin:
+            e = sum(c * X[:, j] for j, c in coef.items())
+            ok &= {"<=": e <= bd, ">=": e >= bd, "<": e < bd, ">": e > bd, "==": e == bd}[op]
+        for j, vals in one.items():
+            ok &= np.isin(X[:, j], vals)
+        return ok
+
+
+@dataclass(frozen=True)
+class ActionProperty:
+    """For every state in ``region`` (or in any of several regions), the greedy action is never in ``forbidden``.
+
+    Parameters
+    ----------
+    name : str
+    region : Region or sequence of Region
+        Several regions mean their union (the property must hold on each).
+    forbidden : sequence of int or str
+        Action indices or action names.
+    description : str, optional
+    """
+
+    name: str
+    region: object
+    forbidden: tuple
+    description: str = ""
+
+    def __post_init__(self):
+        regions = (self.region,) if isinstance(self.region, Region) else tuple(self.region)
+        if not regions or not all(isinstance(r, Region) for r in regions):
+            raise TypeError(f"ActionProperty {self.name!r}: region must be a Region or a non-empty sequence of "
+                            f"Regions. Got {self.region!r} instead.")
+        object.__setattr__(self, "region", regions)
+        forb = (self.forbidden,) if isinstance(self.forbidden, (str, int, np.integer)) else tuple(self.forbidden)
+        if not forb:
+            raise ValueError(f"ActionProperty {self.name!r}: forbidden must name at least one action.")
+        object.__setattr__(self, "forbidden", forb)
+
+    def action_indices(self, action_names, n_actions) -> list:
+        out = []
+        for a in self.forbidden:
+            if isinstance(a, str):
+                if action_names is None or a not in action_names:
+                    raise ValueError(f"ActionProperty {self.name!r}: unknown action {a!r}. Expected one of "
+                                     f"{list(action_names) if action_names else list(range(n_actions))}.")
+                out.append(list(action_names).index(a))
+            else:
+                if not 0 <= int(a) < n_actions:
+                    raise ValueError(f"ActionProperty {self.name!r}: action {a} is out of range for {n_actions} "
+                                     "actions.")
+                out.append(int(a))
+        return sorted(set(out))
+
+    def contains(self, X, names) -> np.ndarray:
+        """Which states lie in the property's region (the union of its regions)."""
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        ok = np.zeros(X.shape[0], dtype=bool)
+        for r in self.region:
+            ok |= r.contains(X, names)
+        return ok
+
+
+@dataclass
+class PropertyResult:
+    """The verdict on one :class:`ActionProperty`.
+
+    Attributes
+    ----------
+    name : str
+    status : str
+        ``"proved"``, ``"refuted"`` or ``"unknown"`` (Z3 timed out or gave up; ``reason`` says why).
+    holds : bool
+        True iff proved.
+    counterexample : ndarray (d,) or None
+        A state in the region whose float64 greedy action (``forest.act``) is forbidden.
+    action : int or None
+        ``forest.act(counterexample)``.
+    region_index : int or None
+        Which region of the property the counterexample lies in.
+    margin : float
+        0 if Z3's first model replayed in float64, else the relative margin that was needed.
+    seconds : float
+    reason : str
+    """
+
+    name: str
+    status: str
+    counterexample: np.ndarray | None = None
+    action: int | None = None
+    region_index: int | None = None
+    margin: float = 0.0
+    seconds: float = 0.0
+    reason: str = ""
+
+    @property
+    def holds(self) -> bool:
+        return self.status == "proved"
+
+    def describe(self, feature_names=None, action_names=None, *, only=None) -> str:
+        """One line (plus the counterexample's named features when refuted; ``only``: those features)."""
+        if self.status == "proved":
+            return f"{self.name}: proved ({self.seconds:.2f} s)"
+        if self.status == "unknown":
+            return f"{self.name}: unknown, {self.reason} ({self.seconds:.2f} s)"
+        a = self.action if action_names is None else action_names[self.action]
+        x = self.counterexample
+        names = feature_names or [f"x[{j}]" for j in range(len(x))]
+        show = [j for j in range(len(x)) if only is None or names[j] in only]
+        state = ", ".join(f"{names[j]}={x[j]:.4g}" for j in show)
+        return f"{self.name}: refuted ({self.seconds:.2f} s): the forest plays {a} at {state}"
+
+
+def _q(v, cache):
+    import z3
+
+    v = Fraction(v)
+    r = cache.get(v)
+    if r is None:
+        r = cache[v] = z3.RealVal(f"{v.numerator}/{v.denominator}")
+    return r
+
+
+def _domain(flat, domain):
+    d = flat.n_features
+    if domain is None:
+        lo = np.asarray(flat.lo[:d], dtype=np.float64)
+        return lo, lo + np.asarray(flat.scale[:d], dtype=np.float64)
+    b = np.asarray(domain, dtype=np.float64)
+    if b.shape != (d, 2) or np.any(np.isnan(b)) or not np.all(b[:, 0] <= b[:, 1]):
+        raise ValueError(f"'domain' must have shape ({d}, 2) with low <= high per feature (±inf allowed). Got "
+                         f"{b.tolist()} instead.")
+    return b[:, 0].copy(), b[:, 1].copy()
+
+
+def _encode(ef, X, lo, hi, region, forbidden, margin, cache):
+    """Constraints: X in the domain and the region, and the greedy action (ties to the lowest index) forbidden.
+
+    Each policy tree's contribution to ``Q_a - Q_b`` is an If-chain over its cuts (exact rationals); with
+    ``margin > 0`` every cut and every pairwise Q difference must clear its boundary by that relative margin.
+    """
+    import z3
+
+    fl = ef.flat
+    d, m = fl.n_features, fl.n_actions
+    cons = []
+    for j in range(d):
+        if np.isfinite(lo[j]):
+            cons.append(X[j] >= _q(lo[j], cache))
+        if np.isfinite(hi[j]):
+            cons.append(X[j] <= _q(hi[j], cache))
+    b, lin, one = region
+    for j, (l, h) in b.items():
+        if l is not None:
+            cons.append(X[j] >= _q(float(l), cache))
+        if h is not None:
+            cons.append(X[j] <= _q(float(h), cache))
+    for coef, op, bd in lin:
+        e = z3.Sum([_q(c, cache) * X[j] for j, c in coef.items()] + [_q(0, cache)])
+        rhs = _q(bd, cache)
+        cons.append({"<=": e <= rhs, ">=": e >= rhs, "<": e < rhs, ">": e > rhs, "==": e == rhs}[op])
+    for j, vals in one.items():
+        cons.append(z3.Or([X[j] == _q(v, cache) for v in vals]))
+    mag = [Fraction(max(1.0, abs(lo[j]) if np.isfinite(lo[j]) else 1.0, abs(hi[j]) if np.isfinite(hi[j]) else 1.0))
+           for j in range(d)]
+    M = Fraction(margin)
+    cond = {}
+    for t in ef.policy_trees:
+        for k in range(fl.tree_nodes(t).start, fl.tree_nodes(t).stop):
+            if fl.left[k] < 0:
+                continue
+            e = z3.Sum([_q(c, cache) * X[i] for i, c in ef.coef[k].items() if c != 0] + [_q(0, cache)])
+            cond[k] = e < _q(ef.b[k], cache)
+            if margin > 0:
+                eps = M * (sum((abs(c) * mag[i] for i, c in ef.coef[k].items()), Fraction(0)) + abs(ef.b[k]))
+                cons.append(z3.Or(e <= _q(ef.b[k] - eps, cache), e >= _q(ef.b[k] + eps, cache)))
+    qmag = sum((abs(v) for v in ef.bias), Fraction(0)) + sum(
+        (max(abs(v) for k in range(fl.tree_nodes(t).start, fl.tree_nodes(t).stop) for v in ef.value[k])
+         for t in ef.policy_trees), Fraction(0))
+    Q = []
+    for a in range(m):
+        total = _q(ef.bias[a], cache)
+        for t in ef.policy_trees:
+            memo = {}
+            sl = fl.tree_nodes(t)
+            for k in reversed(range(sl.start, sl.stop)):  # children after parents in the node order
+                if fl.left[k] < 0:
+                    memo[k] = _q(ef.value[k][a], cache)
+                else:
+                    memo[k] = z3.If(cond[k], memo[int(fl.left[k])], memo[int(fl.left[k]) + 1])
+            total = total + memo[sl.start]
+        qa = z3.Real(f"q_{a}")
+        cons.append(qa == total)
+        Q.append(qa)
+    eps_q = _q(M * max(qmag, Fraction(1)), cache)
+    greedy = []
+    for a in forbidden:
+        terms = []
+        for c in range(m):
+            if c == a:
+                continue
+            # ties go to the lowest index: a beats a lower-indexed action only strictly
+            gap = Q[a] - Q[c]
+            terms.append(gap >= eps_q if margin > 0 else (gap > 0 if c < a else gap >= 0))
+        greedy.append(z3.And(terms) if terms else z3.BoolVal(True))
+    cons.append(z3.Or(greedy))
+    return cons
+
+
+def check_property(forest, prop: ActionProperty, *, feature_names=None, action_names=None, domain=None,
+                   timeout: float = 60.0) -> PropertyResult:
+    """Decide ``prop`` exactly on the forest's regions: prove it or return a state that violates it.
+
+    Parameters
+    ----------
+    forest : QBSPForest or FlatForest
+    prop : ActionProperty
+    feature_names, action_names : sequence of str, optional
+        Default: the forest's ``env_info`` names (a QBSPForest distilled on a known env carries them).
+    domain : (d, 2) array, optional
+        The box every feature ranges over (the region cuts it further); default the forest's training range
+        ``[lo, lo + scale]``. ``±inf`` leaves a side open.
+    timeout : float, default 60
+        Seconds for the whole call (shared by the regions and the margin retries); then ``"unknown"``.
+
+    Returns
+    -------
+    PropertyResult
+
+    Examples
+    --------
+    >>> from qbsp_rl.model.flat import FlatForest
+    >>> flat = FlatForest(n_features=2, n_actions=2, tree_offset=[0, 3], left=[1, -1, -1],
+    ...     f1=[0, 0, 0], f2=[1, 0, 0], w1=[1.0, 0, 0], w2=[-1.0, 0, 0], b=[0.0, 0, 0],
+    ...     value=[[0, 0], [1.0, 0], [0, 2.0]], bias=[0.0, 0.0], n_samples=[10, 4, 6],
+    ...     sse=[5, 1, 1], lo=[0, 0], scale=[1, 1], tree_kind=("shared",), tree_action=[-1])
+    >>> p = ActionProperty("x below v never 1", Region(linear=[({"x": 1, "v": -1}, "<", 0)]), [1])
+    >>> check_property(flat, p, feature_names=["x", "v"]).status
+    'proved'
+    """
+    try:
+        import z3
+    except ImportError as exc:  # pragma: no cover - exercised only without the extra
+        raise ImportError('check_property needs z3: pip install "qbsp-rl[verify]".') from exc
+    if not isinstance(prop, ActionProperty):
+        raise TypeError(f"prop must be an ActionProperty. Got {type(prop).__name__} instead.")
+    if not (isinstance(timeout, (int, float)) and timeout > 0):
+        raise ValueError(f"timeout must be a positive number of seconds. Got {timeout!r} instead.")
+    t0 = time.perf_counter()
+    flat = _as_flat(forest)
+    info = getattr(forest, "env_info", None)
+    names = list(feature_names) if feature_names is not None else list(
+        getattr(info, "feature_names", None) or [f"x[{j}]" for j in range(flat.n_features)])
+    if len(names) != flat.n_features:
+        raise ValueError(f"feature_names must have one name per feature ({flat.n_features}). Got {len(names)}.")
+    anames = action_names if action_names is not None else getattr(info, "action_names", None)
+    forbidden = prop.action_indices(anames, flat.n_actions)
+    regions = [r.resolved(names) for r in prop.region]
+    lo, hi = _domain(flat, domain)
+    ef = _ExactForest(flat)
+    X = [z3.Real(f"x_{j}") for j in range(flat.n_features)]
+    reasons = []
+    for ri, region in enumerate(regions):
+        for margin in _MARGINS:
+            left = timeout - (time.perf_counter() - t0)
+            if left <= 0:
+                return PropertyResult(prop.name, "unknown", seconds=time.perf_counter() - t0,
+                                      reason=f"timeout after {timeout:g} s")
+            solver = z3.Solver()
+            solver.set("timeout", max(1, int(left * 1000)))
+            solver.add(_encode(ef, X, lo, hi, region, forbidden, margin, {}))
+            res = solver.check()
+            if res == z3.unsat:
+                if margin == 0.0:
+                    break  # this region is proved; the next one
+                # unsat only with a margin: every violating state sits on a float boundary
+                reasons.append(f"region {ri}: violating states only within rounding of a cut or tie")
+                break
+            if res != z3.sat:
+                return PropertyResult(prop.name, "unknown", seconds=time.perf_counter() - t0,
+                                      reason=f"z3: {solver.reason_unknown()}")
+            model = solver.model()
+            x = np.array([_model_value(model, v) for v in X], dtype=np.float64)
+            a = int(flat.act(x))
+            if a in forbidden:
+                return PropertyResult(prop.name, "refuted", counterexample=x, action=a, region_index=ri,
+                                      margin=margin, seconds=time.perf_counter() - t0)
+        else:
+            return PropertyResult(prop.name, "unknown", seconds=time.perf_counter() - t0,
+                                  reason=f"region {ri}: no model replayed in float64 even with margin "
+                                         f"{_MARGINS[-1]:g}")
+    return PropertyResult(prop.name, "proved", seconds=time.perf_counter() - t0, reason="; ".join(reasons))
+
+
+def _model_value(model, v) -> float:
+    import z3
+
+    val = model.eval(v, model_completion=True)
+    if z3.is_rational_value(val):
+        return float(Fraction(val.numerator_as_long(), val.denominator_as_long()))
+    return float(val.approx(20).as_fraction())
+
+
+# ------------------------------------------------------------------------------------- highway-env
+def highway_properties(*, n_vehicles: int = 5, ahead_m: float = 15.0, alongside_m: float = 10.0,
+                       x_range_m: float = 200.0, y_range_m: float = 12.0, vx_range: float = 80.0):
+    """The natural safety properties of highway-env's default Kinematics observation, and its domain.
+
+    The observation (highway-env's defaults: ``normalize=True``, ``clip=True``, ``absolute=False``) holds per
+    vehicle ``presence, x, y, vx, vy``; vehicle 0 is the ego vehicle, the others are relative to it and scaled
+    to [-1, 1] by the feature ranges (x over ±200 m, i.e. ``5 * MAX_SPEED``; y over ±12 m on three lanes of
+    4 m; vx, vy over ±80 m/s). Every property is a union over vehicles 1 .. n-1 of a region where that
+    vehicle is present:
+
+    * ``close ahead, closing => never FASTER``: 0 < x <= ``ahead_m``, |y| <= 2 m (the ego lane), vx < 0;
+    * ``alongside left => never LANE_LEFT``: |x| <= ``alongside_m``, y in [-6, -2] m (the lane to the left);
+    * ``alongside right => never LANE_RIGHT``: |x| <= ``alongside_m``, y in [2, 6] m.
+
+    Parameters
+    ----------
+    n_vehicles : int, default 5
+    ahead_m, alongside_m : float
+        Distances in metres.
+    x_range_m, y_range_m, vx_range : float
+        The observation's normalisation ranges (half-widths), highway-env's defaults for ``highway-fast-v0``.
+
+    Returns
+    -------
+    properties : list of ActionProperty
+    domain : ndarray (5 * n_vehicles, 2)
+        Every feature in [-1, 1] (the clipped normalised range), presences in [0, 1]; each region also
+        restricts every presence to {0, 1} and the ego's to 1.
+
+    Examples
+    --------
+    >>> props, domain = highway_properties()
+    >>> [p.name for p in props]
+    ['close ahead, closing => never FASTER', 'alongside left => never LANE_LEFT', 'alongside right => never LANE_RIGHT']
+    >>> domain.shape
+    (25, 2)
+    """
+    from ..env_info import kinematics_feature_names
+
+    names = kinematics_feature_names(n_vehicles)
+    domain = np.tile([-1.0, 1.0], (len(names), 1))
+    presences = {f"vehicle {i} presence": (0.0, 1.0) for i in range(1, n_vehicles)}
+
+    def region(i, **bounds):
+        one = dict(presences)
+        one["vehicle 0 presence"] = (1.0,)
+        one[f"vehicle {i} presence"] = (1.0,)
+        return Region(bounds={f"vehicle {i} {k}": v for k, v in bounds.items() if k != "linear"},
+                      linear=[({f"vehicle {i} {f}": c for f, c in coef.items()}, op, bd)
+                              for coef, op, bd in bounds.get("linear", ())],
+                      one_of=one)
+
+    x, y, vx = 1.0 / x_range_m, 1.0 / y_range_m, 1.0 / vx_range
+    others = range(1, n_vehicles)
+    props = [
+        ActionProperty(
+            "close ahead, closing => never FASTER",
+            [region(i, x=(0.0, ahead_m * x), y=(-2.0 * y, 2.0 * y), linear=[({"vx": 1.0}, "<", 0.0)])
+             for i in others],
+            ["FASTER"],
+            f"a vehicle in the ego lane (|y| <= 2 m) less than {ahead_m:g} m ahead and slower than the ego "
+            "vehicle: accelerating closes the gap faster"),
+        ActionProperty(
+            "alongside left => never LANE_LEFT",
+            [region(i, x=(-alongside_m * x, alongside_m * x), y=(-6.0 * y, -2.0 * y)) for i in others],
+            ["LANE_LEFT"],
+            f"a vehicle in the lane to the left within {alongside_m:g} m longitudinally: moving left hits it"),
+        ActionProperty(
+            "alongside right => never LANE_RIGHT",
+            [region(i, x=(-alongside_m * x, alongside_m * x), y=(2.0 * y, 6.0 * y)) for i in others],
+            ["LANE_RIGHT"],
+            f"a vehicle in the lane to the right within {alongside_m:g} m longitudinally: moving right hits it"),
+    ]
+    return props, domain
+
+
+def property_in_simulation(forest, env, prop: ActionProperty, *, n_episodes: int = 20, seed: int = 0,
+                           counterexample=None, feature_names=None, action_names=None, crash_window: int = 3):
+    """How often a property's region is visited when the forest drives, how often the forest then plays a
+    forbidden action, and how often such episodes end in a crash (highway-env's ``info["crashed"]``).
+
+    Episode ``k`` is reset with ``seed + k`` and driven greedily by ``forest.act`` on the flattened observation.
+    With a ``counterexample`` (a state, e.g. from :func:`check_property`), the visited state nearest to it is
+    found and **replayed**: its episode is re-run from its seed to that step (the observation must come back
+    bit for bit, since highway-env and the forest are deterministic), then the counterexample's forbidden
+    action is forced there and the forest drives on; the result says whether that ends in a crash.
+
+    Parameters
+    ----------
+    forest : QBSPForest or FlatForest
+    env : str or callable
+        A gymnasium id or a zero-argument factory of a fresh env.
+    prop : ActionProperty
+    n_episodes, seed : int
+    counterexample : array (d,), optional
+    feature_names, action_names : sequence of str, optional
+        Default: the forest's ``env_info`` names.
+    crash_window : int, default 3
+        A crash counts as following a forbidden action when it ends the episode at most this many steps later.
+
+    Returns
+    -------
+    dict
+        ``states`` (visited), ``in_region``, ``forbidden`` (in the region and a forbidden action played),
+        ``episodes``, ``episodes_in_region``, ``episodes_forbidden``, ``crashed_episodes``,
+        ``forbidden_then_crash`` (episodes crashing within ``crash_window`` steps of a forbidden action), and
+        with a counterexample ``nearest`` (the replay: episode, step, distance, state, forest action, whether
+        the replay reproduced the state, and the forced action's outcome).
+    """
+    import gymnasium as gym
+
+    from ..env_info import ensure_registered
+
+    flat = _as_flat(forest)
+    info = getattr(forest, "env_info", None)
+    names = list(feature_names or getattr(info, "feature_names", None) or range(flat.n_features))
+    anames = action_names if action_names is not None else getattr(info, "action_names", None)
+    forbidden = prop.action_indices(anames, flat.n_actions)
+
+    def make():
+        return gym.make(ensure_registered(env)) if isinstance(env, str) else env()
+
+    e = make()
+    S, A, E, T, crashed = [], [], [], [], []
+    try:
+        for k in range(int(n_episodes)):
+            obs, _ = e.reset(seed=int(seed) + k)
+            done, t, inf = False, 0, {}
+            while not done:
+                x = np.asarray(obs, dtype=np.float64).reshape(-1)
+                a = int(flat.act(x))
+                S.append(x), A.append(a), E.append(k), T.append(t)
+                obs, _, term, trunc, inf = e.step(a)
+                done, t = term or trunc, t + 1
+            crashed.append(bool(inf.get("crashed", False)))
+    finally:
+        e.close()
+    S, A, E, T = np.array(S), np.array(A), np.array(E), np.array(T)
+    lengths = np.bincount(E, minlength=int(n_episodes))
+    inside = prop.contains(S, names)
+    bad = inside & np.isin(A, forbidden)
+    then_crash = {int(E[i]) for i in np.flatnonzero(bad)
+                  if crashed[E[i]] and lengths[E[i]] - T[i] <= int(crash_window)}
+    out = {
+        "states": int(len(S)), "in_region": int(inside.sum()), "forbidden": int(bad.sum()),
+        "episodes": int(n_episodes), "episodes_in_region": int(len(set(E[inside].tolist()))),
+        "episodes_forbidden": int(len(set(E[bad].tolist()))), "crashed_episodes": int(sum(crashed)),
+        "forbidden_then_crash": len(then_crash),
+    }
+    if counterexample is not None:
+        cx = np.asarray(counterexample, dtype=np.float64).reshape(-1)
+        i = int(np.argmin(np.linalg.norm(S - cx, axis=1)))
+        forced = int(flat.act(cx))
+        out["nearest"] = _replay(make, flat, int(seed) + int(E[i]), int(T[i]), S[i], forced)
+        out["nearest"].update(episode=int(E[i]), step=int(T[i]), distance=float(np.linalg.norm(S[i] - cx)),
+                              state=S[i].tolist(), forest_action=int(A[i]), in_region=bool(inside[i]),
+                              episode_crashed=bool(crashed[E[i]]))
+    return out
+
+
+def _replay(make, flat, episode_seed, step, state, forced):
+    e = make()
+    try:
+        obs, _ = e.reset(seed=episode_seed)
+        for _ in range(step):
+            obs, *_ = e.step(int(flat.act(np.asarray(obs, dtype=np.float64).reshape(-1))))
+        same = bool(np.array_equal(np.asarray(obs, dtype=np.float64).reshape(-1), state))
+        a, t, inf, done = forced, 0, {}, False
+        while not done:
+            obs, _, term, trunc, inf = e.step(a)
+            done, t = term or trunc, t + 1
+            a = int(flat.act(np.asarray(obs, dtype=np.float64).reshape(-1)))
+    finally:
+        e.close()
+    return {"replay_matches": same, "forced_action": forced, "forced_crashed": bool(inf.get("crashed", False)),
+            "forced_steps_to_end": t}
