@@ -14,7 +14,7 @@ import highway_env  # noqa: E402,F401  (registers the ids for the gym.make calls
 
 import qbsp_rl  # noqa: E402
 from qbsp_rl.env_info import HIGHWAY_ACTION_NAMES, kinematics_feature_names  # noqa: E402
-from qbsp_rl.online.preflight import PreflightError, PreflightTypeError  # noqa: E402
+from qbsp_rl.online.preflight import PreflightError, PreflightTypeError, preflight  # noqa: E402
 from qbsp_rl.online.teachers import CallableTeacher  # noqa: E402
 from qbsp_rl.verify.properties import (ActionProperty, Region, check_property, highway_properties,  # noqa: E402
                                        property_in_simulation)
@@ -67,9 +67,9 @@ def test_raw_and_flattened_teachers_both_distill_with_highway_names():
     # the names come from the env's configuration, not from a table keyed by id
     env = gym.make("highway-fast-v0", config={"observation": {"type": "Kinematics", "vehicles_count": 3,
                                                                "features": ["presence", "x", "vx"]}})
-    f3 = qbsp_rl.distill(CallableTeacher(lambda X: np.zeros((len(X), 5)), 5), env, seed=0, **TINY)
-    assert f3.env_info.feature_names[:4] == ("vehicle 0 presence", "vehicle 0 x", "vehicle 0 vx", "vehicle 1 presence")
-    assert len(f3.env_info.feature_names) == 9
+    info = preflight(CallableTeacher(lambda X: np.zeros((len(X), 5)), 5), env)
+    assert info.feature_names[:4] == ("vehicle 0 presence", "vehicle 0 x", "vehicle 0 vx", "vehicle 1 presence")
+    assert len(info.feature_names) == 9
 
 
 def test_flat_teacher_on_the_raw_env_names_the_wrapper():
@@ -102,15 +102,11 @@ def test_highway_ids_resolve_without_importing_highway_env():
 
 
 # -------------------------------------------------------------------------------------------- properties
-def _box(forest_like_names=NAMES, **bounds):
-    return Region(bounds=bounds)
-
-
 @pytest.fixture(scope="module")
 def rule_forest():
     """A forest distilled from the hand-written rule (its own teacher plays): small, real, seeded."""
     return qbsp_rl.distill(CallableTeacher(_q_rule, 5, observation_space=gym.make("highway-fast-v0").observation_space),
-                           "highway-fast-v0", seed=1, mode="teacher", **{**TINY, "n_transitions": 300,
+                           "highway-fast-v0", seed=1, mode="teacher", **{**TINY, "n_transitions": 200,
                                                                           "batch_size": 100})
 
 
@@ -149,23 +145,21 @@ def test_properties_are_decided_and_counterexamples_really_violate(rule_forest):
 
 
 def test_one_property_proved_and_one_refuted_on_the_same_forest(rule_forest):
-    """Where the forest plays FASTER and where it does not, read off its own action on two probe states."""
+    """'never a, anywhere on the domain' for each action: the rule makes FASTER win somewhere and the lane
+    changes nowhere, so both verdicts occur; each is checked against forest.act."""
     _, domain = highway_properties()
-    X = _sample(Region(one_of={f"vehicle {i} presence": (0.0, 1.0) for i in range(5)}), domain, 20000, 7)
-    acts = rule_forest.act(X)
-    assert (acts == FASTER).any() and (acts != FASTER).any()
-    everywhere = ActionProperty("never FASTER anywhere", Region(), ["FASTER"])
-    refuted = check_property(rule_forest, everywhere, domain=domain)
-    assert refuted.status == "refuted" and rule_forest.act(refuted.counterexample) == FASTER
-    played = sorted(set(acts.tolist()))
-    never = [a for a in range(5) if a not in set(rule_forest.act(X).tolist())]
-    unused = ActionProperty("an action no leaf prefers", Region(), [HIGHWAY_ACTION_NAMES[a] for a in never] or [0])
-    r = check_property(rule_forest, unused, domain=domain)
-    if never:  # an action that wins nowhere in 20,000 samples: proved exactly, or a real counterexample
-        assert r.status in ("proved", "refuted")
+    everywhere = Region(one_of={f"vehicle {i} presence": (0.0, 1.0) for i in range(5)})
+    X = _sample(everywhere, domain, 20000, 7)
+    played = set(rule_forest.act(X).tolist())
+    verdicts = {}
+    for a, name in enumerate(HIGHWAY_ACTION_NAMES):
+        r = check_property(rule_forest, ActionProperty(f"never {name}", everywhere, [name]), domain=domain)
+        verdicts[name] = r.status
         if r.status == "refuted":
-            assert rule_forest.act(r.counterexample) in never
-    assert played
+            assert rule_forest.act(r.counterexample) == a == r.action
+        else:
+            assert r.status == "proved" and a not in played  # no sampled state plays a proved-never action
+    assert verdicts["FASTER"] == "refuted" and "proved" in verdicts.values()
 
 
 def test_region_and_property_validation_name_what_was_expected():
