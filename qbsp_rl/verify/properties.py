@@ -3,16 +3,19 @@
 A region is a polytope over named features (bounds, linear constraints, and features that take only a few
 values); the property says that for **every** state in it the forest's greedy action avoids a set of
 forbidden actions. The forest's policy is piecewise constant over polyhedra (each cut is a linear
-inequality over the raw state), so the question is one formula of linear real arithmetic: is there a state
-in the region, on the domain, whose greedy action is forbidden? :func:`check_property` asks Z3.
+inequality over the raw state), so the question is whether some cell of the overlay of the policy trees
+meets the region and prefers a forbidden action. :func:`check_property` answers it by branch and bound:
+the trees' leaf values bound every action's margin over a cell, and only the cells where a forbidden action
+can still win are split further, each split kept only if Z3 (exact rational linear arithmetic, incremental)
+finds the smaller cell non-empty.
 
-* ``unsat``: the property is **proved** for the exact rational forest (every float64 constant taken as the
-  rational it denotes). float64 prediction can differ from it only within rounding distance of a cut or of an
-  argmax tie.
-* ``sat``: the model is a **counterexample** state. It is replayed through ``forest.act`` (float64) before it
-  is returned; if it sits on a boundary where float64 takes another branch, the query is repeated with every
-  cut and the argmax kept a relative margin (1e-9, then 1e-6) away from their boundaries, so the returned
-  state violates the property in float64 too.
+* **proved**: no cell meeting the region prefers a forbidden action, for the exact rational forest (every
+  float64 constant taken as the rational it denotes). float64 prediction can differ from it only within
+  rounding distance of a cut or of an argmax tie.
+* **refuted**: a counterexample state, replayed through ``forest.act`` (float64) before it is returned. If
+  Z3's state sits on a boundary where float64 takes another branch, a state at least a relative 1e-9 (then
+  1e-6) inside every cut of the cell is asked for instead; a cell with no such state only touches the region
+  on a boundary (measure zero) and is not counted as a violation.
 
 Nothing here knows about an environment: the region and the domain (the box the other features range over,
 by default the forest's training range) are the caller's. :func:`highway_properties` writes the natural ones
@@ -49,7 +52,6 @@ from ._common import _ExactForest
 __all__ = ["Region", "ActionProperty", "PropertyResult", "check_property", "highway_properties",
            "property_in_simulation"]
 
-_MARGINS = (0.0, 1e-9, 1e-6)
 _OPS = ("<=", ">=", "<", ">", "==")
 
 
@@ -263,18 +265,12 @@ def _domain(flat, domain):
     return b[:, 0].copy(), b[:, 1].copy()
 
 
-def _encode(ef, X, lo, hi, region, forbidden, margin, cache):
-    """Constraints: X in the domain and the region, and the greedy action (ties to the lowest index) forbidden.
-
-    Each policy tree's contribution to ``Q_a - Q_b`` is an If-chain over its cuts (exact rationals); with
-    ``margin > 0`` every cut and every pairwise Q difference must clear its boundary by that relative margin.
-    """
+def _base(X, lo, hi, region, cache):
+    """The domain box and the region as Z3 constraints over the state variables ``X`` (exact rationals)."""
     import z3
 
-    fl = ef.flat
-    d, m = fl.n_features, fl.n_actions
     cons = []
-    for j in range(d):
+    for j in range(len(X)):
         if np.isfinite(lo[j]):
             cons.append(X[j] >= _q(lo[j], cache))
         if np.isfinite(hi[j]):
@@ -291,55 +287,179 @@ def _encode(ef, X, lo, hi, region, forbidden, margin, cache):
         cons.append({"<=": e <= rhs, ">=": e >= rhs, "<": e < rhs, ">": e > rhs, "==": e == rhs}[op])
     for j, vals in one.items():
         cons.append(z3.Or([X[j] == _q(v, cache) for v in vals]))
-    mag = [Fraction(max(1.0, abs(lo[j]) if np.isfinite(lo[j]) else 1.0, abs(hi[j]) if np.isfinite(hi[j]) else 1.0))
-           for j in range(d)]
-    M = Fraction(margin)
-    cond = {}
-    for t in ef.policy_trees:
-        for k in range(fl.tree_nodes(t).start, fl.tree_nodes(t).stop):
-            if fl.left[k] < 0:
-                continue
-            e = z3.Sum([_q(c, cache) * X[i] for i, c in ef.coef[k].items() if c != 0] + [_q(0, cache)])
-            cond[k] = e < _q(ef.b[k], cache)
-            if margin > 0:
-                eps = M * (sum((abs(c) * mag[i] for i, c in ef.coef[k].items()), Fraction(0)) + abs(ef.b[k]))
-                cons.append(z3.Or(e <= _q(ef.b[k] - eps, cache), e >= _q(ef.b[k] + eps, cache)))
-    qmag = sum((abs(v) for v in ef.bias), Fraction(0)) + sum(
-        (max(abs(v) for k in range(fl.tree_nodes(t).start, fl.tree_nodes(t).stop) for v in ef.value[k])
-         for t in ef.policy_trees), Fraction(0))
-    Q = []
-    for a in range(m):
-        total = _q(ef.bias[a], cache)
-        for t in ef.policy_trees:
-            memo = {}
-            sl = fl.tree_nodes(t)
-            for k in reversed(range(sl.start, sl.stop)):  # children after parents in the node order
-                if fl.left[k] < 0:
-                    memo[k] = _q(ef.value[k][a], cache)
-                else:
-                    memo[k] = z3.If(cond[k], memo[int(fl.left[k])], memo[int(fl.left[k]) + 1])
-            total = total + memo[sl.start]
-        qa = z3.Real(f"q_{a}")
-        cons.append(qa == total)
-        Q.append(qa)
-    eps_q = _q(M * max(qmag, Fraction(1)), cache)
-    greedy = []
-    for a in forbidden:
-        terms = []
-        for c in range(m):
-            if c == a:
-                continue
-            # ties go to the lowest index: a beats a lower-indexed action only strictly
-            gap = Q[a] - Q[c]
-            terms.append(gap >= eps_q if margin > 0 else (gap > 0 if c < a else gap >= 0))
-        greedy.append(z3.And(terms) if terms else z3.BoolVal(True))
-    cons.append(z3.Or(greedy))
     return cons
+
+
+class _Search:
+    """Branch and bound over the policy trees' cuts, one exact Z3 solver kept incremental with push / pop.
+
+    A search node fixes, in every policy tree, the node reached so far (roots first); its cell is the region
+    cut by the sides taken. The subtree extremes of each tree's ``Q_a - Q_b`` bound the greedy action over the
+    cell: when no forbidden action can win anywhere in it, the cell is proved; when one wins everywhere in it,
+    any state of the cell is a counterexample; otherwise the tree with the widest spread on a forbidden
+    action descends one cut, each side kept only if Z3 finds the cell non-empty. When every tree is at a
+    leaf, the cell's greedy action is computed exactly (rational sums, ties to the lowest index).
+    """
+
+    def __init__(self, flat, ef, X, forbidden, deadline, cache):
+        self.flat, self.ef, self.X, self.cache = flat, ef, X, cache
+        self.forbidden, self.deadline = list(forbidden), deadline
+        self.m = flat.n_actions
+        self.trees = [int(flat.tree_offset[t]) for t in ef.policy_trees]
+        n = flat.left.shape[0]
+        V = np.asarray(flat.value, dtype=np.float64)
+        D = V[:, :, None] - V[:, None, :]
+        self.dmin, self.dmax = D.copy(), D.copy()
+        for k in range(n - 1, -1, -1):  # children come after their parent: fold subtree extremes upwards
+            lk = int(flat.left[k])
+            if lk >= 0:
+                self.dmin[k] = np.minimum(self.dmin[lk], self.dmin[lk + 1])
+                self.dmax[k] = np.maximum(self.dmax[lk], self.dmax[lk + 1])
+        self.bias = np.asarray(flat.bias, dtype=np.float64)
+        qmag = float(np.abs(self.bias).sum()) + sum(float(np.abs(V[flat.tree_nodes(t)]).max())
+                                                     for t in ef.policy_trees)
+        self.qtol = 1e-9 * max(qmag, 1e-300)
+        self.checks = 0
+        self.cells = 0
+
+    def _cut(self, k):
+        import z3
+
+        e = z3.Sum([_q(c, self.cache) * self.X[i] for i, c in self.ef.coef[k].items() if c != 0] + [_q(0, self.cache)])
+        return e < _q(self.ef.b[k], self.cache)
+
+    def _bounds(self, nodes):
+        B = self.bias[:, None] - self.bias[None, :]
+        return B + sum(self.dmin[k] for k in nodes), B + sum(self.dmax[k] for k in nodes)
+
+    def _exact_action(self, nodes):
+        q = list(self.ef.bias)
+        for k in nodes:
+            q = [qa + v for qa, v in zip(q, self.ef.value[k])]
+        best = 0
+        for a in range(1, len(q)):
+            if q[a] > q[best]:
+                best = a
+        return best
+
+    def run(self, solver):
+        """``("proved", None)``, ``("refuted", state)`` or ``("unknown", reason)``."""
+        import z3
+
+        self.solver = solver
+        self.checks += 1
+        res = solver.check()
+        if res == z3.unsat:
+            return "proved", None  # the region is empty on the domain
+        if res != z3.sat:
+            return "unknown", f"z3: {solver.reason_unknown()}"
+        return self._visit(list(self.trees), solver.model())
+
+    def _witness(self, model):
+        x = np.array([_model_value(model, v) for v in self.X], dtype=np.float64)
+        return x if int(self.flat.act(x)) in self.forbidden else None
+
+    def _visit(self, nodes, model):
+        import z3
+
+        if time.perf_counter() > self.deadline:
+            return "unknown", "timeout"
+        lo, hi = self._bounds(nodes)
+        others = [[b for b in range(self.m) if b != a] for a in range(self.m)]
+        possible = [a for a in self.forbidden if all(hi[a, b] >= -self.qtol for b in others[a])]
+        if not possible:
+            self.cells += 1
+            return "proved", None
+        left = self.flat.left
+        internal = [i for i, k in enumerate(nodes) if left[k] >= 0]
+        certain = any(all(lo[a, b] > self.qtol for b in others[a]) for a in possible)
+        if not internal or certain:
+            if not internal and self._exact_action(nodes) not in self.forbidden:
+                self.cells += 1
+                return "proved", None
+            x = self._witness(model)
+            if x is not None:
+                return "refuted", x
+            if not internal:
+                # the model sits on a cut where float64 goes the other way: look for a state strictly inside
+                x = self._interior(nodes)
+                if x is not None:
+                    return "refuted", x
+                self.cells += 1
+                return "proved", None  # only boundary states (measure zero) violate; see PropertyResult.reason
+        # descend the tree whose current node spreads the forbidden actions' margins the most
+        spread = lambda i: max(float((self.dmax[nodes[i]][a] - self.dmin[nodes[i]][a]).max()) for a in possible)
+        i = max(internal, key=spread)
+        k = int(nodes[i])
+        cut = self._cut(k)
+        for side, atom in ((int(left[k]), cut), (int(left[k]) + 1, z3.Not(cut))):
+            self.solver.push()
+            try:
+                self.solver.add(atom)
+                self.checks += 1
+                res = self.solver.check()
+                if res == z3.unknown:
+                    return "unknown", f"z3: {self.solver.reason_unknown()}"
+                if res == z3.sat:
+                    child = list(nodes)
+                    child[i] = side
+                    status, val = self._visit(child, self.solver.model())
+                    if status != "proved":
+                        return status, val
+            finally:
+                self.solver.pop()
+        return "proved", None
+
+    def _interior(self, nodes):
+        """A state of the current cell at least a relative 1e-9, then 1e-6, away from every cut on its path."""
+        import z3
+
+        for margin in (1e-9, 1e-6):
+            self.solver.push()
+            try:
+                for c in self._path_margins(nodes, margin):
+                    self.solver.add(c)
+                self.checks += 1
+                if self.solver.check() == z3.sat:
+                    x = self._witness(self.solver.model())
+                    if x is not None:
+                        return x
+            finally:
+                self.solver.pop()
+        return None
+
+    def _path_margins(self, nodes, margin):
+        import z3
+
+        fl, ef = self.flat, self.ef
+        parent = {}
+        for root in self.trees:
+            stack = [root]
+            while stack:
+                k = stack.pop()
+                if fl.left[k] >= 0:
+                    for c in (int(fl.left[k]), int(fl.left[k]) + 1):
+                        parent[c] = k
+                        stack.append(c)
+        out = []
+        for k in nodes:
+            while k in parent:
+                p = parent[k]
+                e = z3.Sum([_q(c, self.cache) * self.X[i] for i, c in ef.coef[p].items() if c != 0] + [_q(0, self.cache)])
+                eps = Fraction(margin) * (sum((abs(c) for c in ef.coef[p].values()), Fraction(0)) + abs(ef.b[p]) + 1)
+                out.append(e <= _q(ef.b[p] - eps, self.cache) if k == int(fl.left[p]) else e >= _q(ef.b[p] + eps, self.cache))
+                k = p
+        return out
 
 
 def check_property(forest, prop: ActionProperty, *, feature_names=None, action_names=None, domain=None,
                    timeout: float = 60.0) -> PropertyResult:
     """Decide ``prop`` exactly on the forest's regions: prove it or return a state that violates it.
+
+    The cells of the overlay of the policy trees are explored by branch and bound (see :class:`_Search`):
+    the trees' leaf values bound the greedy action over a cell, and Z3 (exact rational linear arithmetic,
+    kept incremental) says whether a cell meets the region. Only the cells where a forbidden action can win
+    are ever split, so a property far from the forest's decision boundaries is proved after a few checks.
 
     Parameters
     ----------
@@ -351,7 +471,7 @@ def check_property(forest, prop: ActionProperty, *, feature_names=None, action_n
         The box every feature ranges over (the region cuts it further); default the forest's training range
         ``[lo, lo + scale]``. ``±inf`` leaves a side open.
     timeout : float, default 60
-        Seconds for the whole call (shared by the regions and the margin retries); then ``"unknown"``.
+        Seconds for the whole call (all of the property's regions); then ``"unknown"``.
 
     Returns
     -------
@@ -374,7 +494,7 @@ def check_property(forest, prop: ActionProperty, *, feature_names=None, action_n
         raise ImportError('check_property needs z3: pip install "qbsp-rl[verify]".') from exc
     if not isinstance(prop, ActionProperty):
         raise TypeError(f"prop must be an ActionProperty. Got {type(prop).__name__} instead.")
-    if not (isinstance(timeout, (int, float)) and timeout > 0):
+    if isinstance(timeout, bool) or not (isinstance(timeout, (int, float)) and timeout > 0):
         raise ValueError(f"timeout must be a positive number of seconds. Got {timeout!r} instead.")
     t0 = time.perf_counter()
     flat = _as_flat(forest)
@@ -389,37 +509,22 @@ def check_property(forest, prop: ActionProperty, *, feature_names=None, action_n
     lo, hi = _domain(flat, domain)
     ef = _ExactForest(flat)
     X = [z3.Real(f"x_{j}") for j in range(flat.n_features)]
-    reasons = []
+    cache = {}
+    search = _Search(flat, ef, X, forbidden, t0 + timeout, cache)
     for ri, region in enumerate(regions):
-        for margin in _MARGINS:
-            left = timeout - (time.perf_counter() - t0)
-            if left <= 0:
-                return PropertyResult(prop.name, "unknown", seconds=time.perf_counter() - t0,
-                                      reason=f"timeout after {timeout:g} s")
-            solver = z3.Solver()
-            solver.set("timeout", max(1, int(left * 1000)))
-            solver.add(_encode(ef, X, lo, hi, region, forbidden, margin, {}))
-            res = solver.check()
-            if res == z3.unsat:
-                if margin == 0.0:
-                    break  # this region is proved; the next one
-                # unsat only with a margin: every violating state sits on a float boundary
-                reasons.append(f"region {ri}: violating states only within rounding of a cut or tie")
-                break
-            if res != z3.sat:
-                return PropertyResult(prop.name, "unknown", seconds=time.perf_counter() - t0,
-                                      reason=f"z3: {solver.reason_unknown()}")
-            model = solver.model()
-            x = np.array([_model_value(model, v) for v in X], dtype=np.float64)
-            a = int(flat.act(x))
-            if a in forbidden:
-                return PropertyResult(prop.name, "refuted", counterexample=x, action=a, region_index=ri,
-                                      margin=margin, seconds=time.perf_counter() - t0)
-        else:
+        solver = z3.Solver()
+        solver.set("timeout", max(1, int((timeout - (time.perf_counter() - t0)) * 1000)))
+        solver.add(_base(X, lo, hi, region, cache))
+        status, val = search.run(solver)
+        stats = f"{search.checks} solver checks, {search.cells} cells closed"
+        if status == "refuted":
+            return PropertyResult(prop.name, "refuted", counterexample=val, action=int(flat.act(val)),
+                                  region_index=ri, seconds=time.perf_counter() - t0, reason=stats)
+        if status == "unknown":
             return PropertyResult(prop.name, "unknown", seconds=time.perf_counter() - t0,
-                                  reason=f"region {ri}: no model replayed in float64 even with margin "
-                                         f"{_MARGINS[-1]:g}")
-    return PropertyResult(prop.name, "proved", seconds=time.perf_counter() - t0, reason="; ".join(reasons))
+                                  reason=f"{val} after {timeout:g} s ({stats})" if val == "timeout" else val)
+    return PropertyResult(prop.name, "proved", seconds=time.perf_counter() - t0,
+                          reason=f"{search.checks} solver checks, {search.cells} cells closed")
 
 
 def _model_value(model, v) -> float:
