@@ -31,6 +31,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--checkpoint-every", type=int, default=None,
                    help="also save the network every N steps to OUT-partial (a cut-off run leaves a teacher)")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop after N steps of the --steps schedule (default: the recipe's, if any)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
     return p
@@ -52,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         eval_episodes=args.eval_episodes,
         checkpoint_every=args.checkpoint_every,
+        stop_after=args.stop_after,
     )
     print(f"trained in {meta['training']['wall_time_s']:.1f} s")
     ev = meta["evaluation"]

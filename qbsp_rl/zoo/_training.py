@@ -141,6 +141,20 @@ def _checkpoint_callback(every: int, out, env_id: str, rec: dict, seed: int, ste
     return _Checkpoint()
 
 
+def _stop_callback(stop_after: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _Stop(BaseCallback):
+        """End training after ``stop_after`` steps of a longer run's schedule. SB3 asks the callbacks right
+        after each environment step, before that step's transition is stored and trained on, so the weights
+        are exactly those a ``checkpoint_every`` save of the full run records at that step."""
+
+        def _on_step(self) -> bool:
+            return self.num_timesteps < stop_after
+
+    return _Stop()
+
+
 def _train(
     env_id: str,
     *,
@@ -151,6 +165,7 @@ def _train(
     eval_episodes: int | None = None,
     overrides: dict | None = None,
     checkpoint_every: int | None = None,
+    stop_after: int | None = None,
 ):
     """:func:`train_teacher`, also returning the metadata it records (used by the CLI)."""
     rec = recipe(env_id)
@@ -161,6 +176,14 @@ def _train(
     eval_episodes = (
         rec["evaluation"]["n_episodes"] if eval_episodes is None else _check_int("eval_episodes", eval_episodes, 0)
     )
+    # A recipe may train on the schedule of `steps` and stop earlier (highway-fast-v0: the run that fitted
+    # the machine's hour); an explicit stop_after wins, and steps= without it trains to the end.
+    if stop_after is None and steps == rec["steps"]:
+        stop_after = rec.get("stop_after")
+    if stop_after is not None:
+        _check_int("stop_after", stop_after, 1)
+        if stop_after > steps:
+            raise ValueError(f"stop_after must be <= steps ({steps}). Got {stop_after} instead.")
     if checkpoint_every is not None:
         _check_int("checkpoint_every", checkpoint_every, 1)
         if out is None:
@@ -194,6 +217,8 @@ def _train(
         callbacks = [_progress_callback(steps)] if progress else []
         if checkpoint_every is not None:
             callbacks.append(_checkpoint_callback(checkpoint_every, out, env_id, copy.deepcopy(rec), seed, steps))
+        if stop_after is not None and stop_after < steps:
+            callbacks.append(_stop_callback(stop_after))
         t0 = time.perf_counter()
         model.learn(total_timesteps=steps, callback=callbacks or None)
         wall = time.perf_counter() - t0
@@ -212,8 +237,11 @@ def _train(
         "torch_num_threads": 1,
         "device": "cpu",
         "env": f"make_vec_env({env_id!r}, n_envs=1, seed={seed})",
-        "matches_recipe": steps == recipe(env_id)["steps"] and seed == recipe(env_id)["seed"] and not overrides,
+        "matches_recipe": steps == recipe(env_id)["steps"] and seed == recipe(env_id)["seed"] and not overrides
+        and stop_after == recipe(env_id).get("stop_after"),
     }
+    if stop_after is not None:
+        training["stop_after"] = stop_after
     rec["steps"], rec["seed"] = steps, seed
     meta = {"recipe": rec, "seed": seed, "training": training, "evaluation": evaluation}
     if out is not None:
@@ -231,6 +259,7 @@ def train_teacher(
     eval_episodes: int | None = None,
     overrides: dict | None = None,
     checkpoint_every: int | None = None,
+    stop_after: int | None = None,
 ):
     """Train a DQN teacher from the zoo recipe of ``env_id``.
 
@@ -260,6 +289,10 @@ def train_teacher(
     checkpoint_every : int, optional
         Also save the Q-network every this many steps to ``<out>-partial`` (needs ``out``; no evaluation), so
         a long run that is cut off still leaves a teacher. The run itself is unchanged.
+    stop_after : int, optional
+        Stop after this many steps of the ``steps``-long schedule (exploration decays over a fraction of
+        ``steps``): the weights are those ``checkpoint_every`` records at that step of the full run. Default the
+        recipe's ``stop_after`` when ``steps`` is the recipe's, else none.
 
     Returns
     -------
@@ -280,6 +313,6 @@ def train_teacher(
     """
     model, _ = _train(
         env_id, steps=steps, seed=seed, out=out, progress=progress, eval_episodes=eval_episodes, overrides=overrides,
-        checkpoint_every=checkpoint_every,
+        checkpoint_every=checkpoint_every, stop_after=stop_after,
     )
     return model

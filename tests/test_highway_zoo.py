@@ -1,0 +1,54 @@
+"""The highway-fast-v0 recipe and teacher: highway-env's own hyper-parameters, checkpoints during training, a run
+stopped on a longer schedule, and crash rates in the evaluation (qbsp_rl/zoo/README.md)."""
+import json
+
+import numpy as np
+import pytest
+
+from qbsp_rl import zoo
+
+HIGHWAY = "highway-fast-v0"
+
+
+def test_highway_recipe_is_highway_envs_own_example():
+    r = zoo.recipe(HIGHWAY)
+    assert r["source"]["repository"].endswith("Farama-Foundation/HighwayEnv")
+    assert r["source"]["file"] == "scripts/sb3_highway_dqn.py"
+    h = r["hyperparams"]
+    assert (h["learning_rate"], h["buffer_size"], h["learning_starts"], h["batch_size"], h["gamma"],
+            h["train_freq"], h["gradient_steps"], h["target_update_interval"]) == (5e-4, 15000, 200, 32, 0.8, 1, 1, 50)
+    assert h["policy_kwargs"] == {"net_arch": [256, 256]}
+    assert r["zoo_n_timesteps"] == 20_000 and r["steps"] > 20_000  # longer than the published 2e4
+    # the rl-zoo recipes keep their own source
+    assert zoo.recipe("CartPole-v1")["source"]["repository"].endswith("rl-baselines3-zoo")
+
+
+def test_bad_training_options_name_what_was_expected(tmp_path):
+    pytest.importorskip("highway_env")
+    with pytest.raises(ValueError, match=r"checkpoint_every needs out="):
+        zoo.train_teacher(HIGHWAY, steps=10, checkpoint_every=5, eval_episodes=0, progress=False)
+    with pytest.raises(ValueError, match=r"stop_after must be <= steps \(10\)\. Got 20"):
+        zoo.train_teacher(HIGHWAY, steps=10, stop_after=20, eval_episodes=0, progress=False)
+
+
+@pytest.mark.slow
+def test_stopped_run_equals_the_full_runs_checkpoint_and_records_crashes(tmp_path):
+    """A run stopped after 40 of 60 steps has exactly the weights a checkpoint of the 60-step run saved at step
+    40; its evaluation records one crash flag per episode."""
+    pytest.importorskip("highway_env")
+    over = {"learning_starts": 10, "buffer_size": 100}
+    full_stem = tmp_path / "full"
+    zoo.train_teacher(HIGHWAY, steps=60, out=full_stem, checkpoint_every=40, eval_episodes=0, progress=False,
+                      overrides=over)
+    partial = json.loads((tmp_path / "full-partial.json").read_text())
+    assert partial["steps"] == 40 and partial["training"]["completed"] is False
+    stopped, meta = zoo._train(HIGHWAY, steps=60, stop_after=40, out=tmp_path / "stopped", eval_episodes=2,
+                               progress=False, overrides=over)
+    assert stopped.num_timesteps == 40 and meta["training"]["stop_after"] == 40
+    a = np.load(tmp_path / "full-partial.npz", allow_pickle=False)
+    b = np.load(tmp_path / "stopped.npz", allow_pickle=False)
+    assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k]) for k in a.files)
+    ev = meta["evaluation"]
+    assert len(ev["crashed"]) == 2 and ev["crash_rate"] == np.mean(ev["crashed"])
+    assert all(isinstance(c, bool) for c in ev["crashed"])
+    assert meta["training"]["matches_recipe"] is False
