@@ -13,7 +13,7 @@ HIGHWAY = "highway-fast-v0"
 def test_highway_recipe_is_highway_envs_own_example():
     r = zoo.recipe(HIGHWAY)
     assert r["source"]["repository"].endswith("Farama-Foundation/HighwayEnv")
-    assert r["source"]["file"] == "scripts/sb3_highway_dqn.py"
+    assert r["source"]["file"] == "scripts/sb3_highway_dqn.py" and len(r["source"]["commit"]) == 40
     h = r["hyperparams"]
     assert (h["learning_rate"], h["buffer_size"], h["learning_starts"], h["batch_size"], h["gamma"],
             h["train_freq"], h["gradient_steps"], h["target_update_interval"]) == (5e-4, 15000, 200, 32, 0.8, 1, 1, 50)
