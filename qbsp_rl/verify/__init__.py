@@ -15,6 +15,8 @@ from ._common import VerificationResult, simulate_linear
 from ._linear import cartpole_linearization, verify_cartpole, verify_horizons, verify_linear
 from .certificate import CertificateCheck, check_certificate, forest_hash, make_certificate
 from .linearize import LinearizationError, env_step, linearization_error, linearize_env
+from .properties import (ActionProperty, PropertyResult, Region, check_property, highway_properties,
+                         property_in_simulation)
 from .regions import PolicyRegion, export_policy_text, plot_policy_regions, policy_regions
 from .robustness import AttackResult, RobustnessResult, certify_ball, pgd_attack, robustness
 
@@ -42,4 +44,10 @@ __all__ = [
     "export_policy_text",
     "PolicyRegion",
     "plot_policy_regions",
+    "ActionProperty",
+    "Region",
+    "PropertyResult",
+    "check_property",
+    "highway_properties",
+    "property_in_simulation",
 ]
