@@ -78,8 +78,7 @@ class Region:
         ``({feature: coefficient}, op, bound)`` with op one of ``<=``, ``>=``, ``<``, ``>``, ``==``.
     one_of : dict, optional
         ``{feature: values}``: the feature takes one of these values only (e.g. a presence flag ``(0, 1)``).
-
-    Features are names (resolved against the forest's ``feature_names``) or column indices.
+        Everywhere, features are names (resolved against the forest's ``feature_names``) or column indices.
 
     Examples
     --------
@@ -547,9 +546,10 @@ def highway_properties(*, n_vehicles: int = 5, ahead_m: float = 15.0, alongside_
     4 m; vx, vy over ±80 m/s). Every property is a union over vehicles 1 .. n-1 of a region where that
     vehicle is present:
 
-    * ``close ahead, closing => never FASTER``: 0 < x <= ``ahead_m``, |y| <= 2 m (the ego lane), vx < 0;
-    * ``alongside left => never LANE_LEFT``: |x| <= ``alongside_m``, y in [-6, -2] m (the lane to the left);
-    * ``alongside right => never LANE_RIGHT``: |x| <= ``alongside_m``, y in [2, 6] m.
+    * ``close ahead, closing => never FASTER``: 0 <= x <= ``ahead_m``, -2 m <= y <= 2 m (the ego lane), vx < 0;
+    * ``alongside left => never LANE_LEFT``: -``alongside_m`` <= x <= ``alongside_m``, y in [-6, -2] m (the lane to
+      the left);
+    * ``alongside right => never LANE_RIGHT``: -``alongside_m`` <= x <= ``alongside_m``, y in [2, 6] m.
 
     Parameters
     ----------
@@ -597,7 +597,7 @@ def highway_properties(*, n_vehicles: int = 5, ahead_m: float = 15.0, alongside_
             [region(i, x=(0.0, ahead_m * x), y=(-2.0 * y, 2.0 * y), linear=[({"vx": 1.0}, "<", 0.0)])
              for i in others],
             ["FASTER"],
-            f"a vehicle in the ego lane (|y| <= 2 m) less than {ahead_m:g} m ahead and slower than the ego "
+            f"a vehicle in the ego lane (within 2 m laterally) at most {ahead_m:g} m ahead and slower than the ego "
             "vehicle: accelerating closes the gap faster"),
         ActionProperty(
             "alongside left => never LANE_LEFT",
