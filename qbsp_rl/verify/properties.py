@@ -620,7 +620,7 @@ def property_in_simulation(forest, env, prop: ActionProperty, *, n_episodes: int
 
     Episode ``k`` is reset with ``seed + k`` and driven greedily by ``forest.act`` on the flattened observation.
     With a ``counterexample`` (a state, e.g. from :func:`check_property`), the visited state nearest to it is
-    found and **replayed**: its episode is re-run from its seed to that step (the observation must come back
+    found (Euclidean distance over all features) and **replayed**: its episode is re-run from its seed to that step (the observation must come back
     bit for bit, since highway-env and the forest are deterministic), then the counterexample's forbidden
     action is forced there and the forest drives on; the result says whether that ends in a crash.
 
@@ -644,7 +644,8 @@ def property_in_simulation(forest, env, prop: ActionProperty, *, n_episodes: int
         ``episodes``, ``episodes_in_region``, ``episodes_forbidden``, ``crashed_episodes``,
         ``forbidden_then_crash`` (episodes crashing within ``crash_window`` steps of a forbidden action), and
         with a counterexample ``nearest`` (the replay: episode, step, distance, state, forest action, whether
-        the replay reproduced the state, and the forced action's outcome).
+        the replay reproduced the state, and the forced action's outcome). The nearest state is taken among
+        the visited states of the region when there are any (``in_region`` says which), else among all.
     """
     import gymnasium as gym
 
@@ -688,7 +689,9 @@ def property_in_simulation(forest, env, prop: ActionProperty, *, n_episodes: int
     }
     if counterexample is not None:
         cx = np.asarray(counterexample, dtype=np.float64).reshape(-1)
-        i = int(np.argmin(np.linalg.norm(S - cx, axis=1)))
+        # the nearest visited state of the region if the forest drove through it, else the nearest of all
+        pool = np.flatnonzero(inside) if inside.any() else np.arange(len(S))
+        i = int(pool[np.argmin(np.linalg.norm(S[pool] - cx, axis=1))])
         forced = int(flat.act(cx))
         out["nearest"] = _replay(make, flat, int(seed) + int(E[i]), int(T[i]), S[i], forced)
         out["nearest"].update(episode=int(E[i]), step=int(T[i]), distance=float(np.linalg.norm(S[i] - cx)),
