@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     p.add_argument("--n-transitions", type=int, default=None, help="distill's n_transitions (default: its own)")
     p.add_argument("--max-leaves", default=None, help="forest max_leaves (default: the forest's own)")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--holdout", type=int, default=2000)
+    p.add_argument("--holdout", type=int, default=2000, help="teacher-played states scoring agreement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--viper-iterations", type=int, default=5)
     p.add_argument("--peers", nargs="*", default=["cart", "viper", "hoeffding"])
@@ -182,9 +182,11 @@ def main(argv=None) -> int:
         r = check_property(forest, prop, domain=domain, timeout=60)
         v = {"property": prop.name, "description": prop.description, "status": r.status, "seconds": r.seconds,
              "reason": r.reason}
-        line = r.describe(forest.env_info.feature_names, forest.env_info.action_names)
+        fnames = forest.env_info.feature_names
+        shown = None if r.region_index is None else [n for n in fnames if n.startswith(("vehicle 0 ", f"vehicle {r.region_index + 1} "))]
+        line = r.describe(fnames, forest.env_info.action_names, only=shown)
         if r.status == "refuted":
-            v["counterexample"] = r.counterexample.tolist()
+            v["counterexample"] = dict(zip(fnames, r.counterexample.tolist()))
             v["action"] = forest.env_info.action_names[r.action]
             v["simulation"] = property_in_simulation(forest, ENV, prop, n_episodes=args.sim_episodes,
                                                      seed=ep_seed, counterexample=r.counterexample)
@@ -193,7 +195,8 @@ def main(argv=None) -> int:
                      f"states in the region, {sim['forbidden']} with a forbidden action, in "
                      f"{sim['episodes_forbidden']} episodes, {sim['forbidden_then_crash']} of them crashing within "
                      f"3 steps; nearest visited state to the counterexample: episode {sim['nearest']['episode']} "
-                     f"step {sim['nearest']['step']} (distance {sim['nearest']['distance']:.3f}), replay "
+                     f"step {sim['nearest']['step']} (distance {sim['nearest']['distance']:.3f}, "
+                     f"{'in' if sim['nearest']['in_region'] else 'outside'} the region), replay "
                      f"{'reproduced' if sim['nearest']['replay_matches'] else 'DID NOT reproduce'} it; forcing "
                      f"{v['action']} there {'crashed' if sim['nearest']['forced_crashed'] else 'did not crash'}")
         print(line, flush=True)
