@@ -64,6 +64,8 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
     """Add the batch to ``window``, calibrate the budget and re-cut every tree of ``slots`` (in place); returns
     the state ``partial_fit`` commits (budget, insertions, the calibration's split times)."""
     entropy = forest._entropy
+    # thinned stored trees extend against the window they were fitted on (rows in the same order)
+    DX_prev = forest._scale_x(window.states) if (not first and forest._resolve_thinned(len(forest._lo))) else None
     window.add(X, Q)
     Xn = forest._scale_x(X)
     DX = forest._scale_x(window.states)
@@ -98,6 +100,7 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
 
     def grow_times(streams, in_pool):
         return _smc.prior_split_times(DX, pairs, min_leaf=forest.min_leaf_samples, cap=ccap, streams=streams,
+                                      thinned=forest._resolve_thinned(DX.shape[1]),
                                       pool=pool if in_pool else None)
 
     try:
@@ -111,7 +114,7 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
             times, n_stages=int(forest.n_stages), target_leaves=target,
             budget=None if forest.budget is None else float(forest.budget))
         state = fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-                           background=fresh)
+                           background=fresh, DX_prev=DX_prev)
         fresh_times = state.pop("background")
         state["calibration"] = np.concatenate(fresh_times + [times])[:_CALIBRATION_REPLICATES] if lagged else times
         return state
@@ -121,7 +124,7 @@ def fit_batch(forest, X, Q, slots, window, first, max_leaves_cap):
 
 
 def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_leaves, first, pool,
-               background=()):
+               background=(), DX_prev=None):
     """Extend every tree with the batch, then re-cut the window: the action trees Gauss-Seidel, the value
     trees beside them, and the ``background`` callables (results independent of the fits) in the pool
     while the action trees grow; returns their results under "background"."""
@@ -136,12 +139,13 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
         s = slots[t]
         ss = np.random.SeedSequence(entropy, spawn_key=forest._seed_key(t, 1 << 22))
         order = np.random.default_rng(ss).permutation(Xn.shape[0]).astype(np.int64)
-        return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]))
+        return s.tree.extend(Xn, order, budget, pairs, make_state(ss.spawn(1)[0]), Xold=DX_prev)
 
     todo = range(len(slots)) if not first else ()  # the first batch has no tree to extend
     extending = [(pool.submit(extend, t), t) for t in todo] if pool is not None else []
     # the window's hulls for every tree's root (the same points in the same order), here while the pool extends
-    hulls = _smc.window_hulls(DX, pairs) if forest.proposal == "posterior" else None
+    thinned = forest._resolve_thinned(DX.shape[1])
+    hulls = _smc.window_hulls(DX, pairs) if forest.proposal == "posterior" and not thinned else None
     if pool is not None:
         n_inserted = int(sum(_smc.result_or_run(f, lambda t=t: extend(t)) for f, t in extending))
     else:
@@ -176,7 +180,7 @@ def fit_window(forest, Xn, DX, DQ, slots, contrib, total, budget, bounds, max_le
             n_candidates=n_cand, min_child=int(forest.min_child_samples),
             rank_tilt=(_RANK_TILT * float(forest.ranking_temperature) / _ranking.worst_term(forest.ranking_loss, m)
                        if use_rank else 0.0),
-            rank_mode=rank_mode, hulls=hulls)
+            rank_mode=rank_mode, hulls=hulls, thinned=thinned, screen=forest.candidate_pairs == "screened")
         winner = _smc.ordered_smc(
             data, s.tree, budget=budget, bounds=bounds, n_particles=n_particles,
             n_stages=forest.n_stages, weighting=_WEIGHTING, prior_share=_PRIOR_SHARE,
