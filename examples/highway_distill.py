@@ -56,8 +56,7 @@ def main(argv=None) -> int:
     from qbsp_rl.verify.properties import check_property, highway_properties, property_in_simulation
 
     model = zoo.resolve_teacher(args.teacher, "highway-fast-v0")
-    forest = qbsp_rl.distill(model, "highway-fast-v0", n_transitions=args.n_transitions, seed=args.seed,
-                             forest_params={"max_leaves": 64})
+    forest = qbsp_rl.distill(model, "highway-fast-v0", n_transitions=args.n_transitions, seed=args.seed)
     forest.save(os.path.join(args.out, "highway.qbsp"))
     names, actions = forest.env_info.feature_names, forest.env_info.action_names
     print(f"forest: {forest.n_leaves.tolist()} leaves per action; features {names[5:10]} ...; actions {actions}")
