@@ -52,3 +52,29 @@ def test_stopped_run_equals_the_full_runs_checkpoint_and_records_crashes(tmp_pat
     assert len(ev["crashed"]) == 2 and ev["crash_rate"] == np.mean(ev["crashed"])
     assert all(isinstance(c, bool) for c in ev["crashed"])
     assert meta["training"]["matches_recipe"] is False
+
+
+@pytest.mark.slow
+def test_cli_distills_highway_with_highway_names(tmp_path):
+    """``qbsp-rl distill highway-fast-v0`` with a teacher checkpoint, no ``--env-module``: the id resolves and the
+    saved forest carries highway-env's names."""
+    pytest.importorskip("highway_env")
+    import subprocess
+    import sys
+
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import qbsp_rl
+
+    model = DQN("MlpPolicy", make_vec_env(HIGHWAY, n_envs=1), policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
+    zoo.save_teacher(model, tmp_path / "t", env_id=HIGHWAY)
+    out = tmp_path / "hw.qbsp"
+    cmd = [sys.executable, "-m", "qbsp_rl.cli", "distill", HIGHWAY, "--teacher", str(tmp_path / "t"), "--out", str(out),
+           "--n-transitions", "60", "--batch-size", "30", "--eval-every", "0", "--eval-holdout", "0", "--episodes", "1",
+           "--holdout", "30", "--max-leaves", "4", "--n-particles", "2", "--n-stages", "2", "--no-progress"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    forest = qbsp_rl.load(out)
+    assert forest.env_info.env_id == HIGHWAY
+    assert forest.env_info.feature_names[6] == "vehicle 1 x" and forest.env_info.action_names[3] == "FASTER"
