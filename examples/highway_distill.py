@@ -78,7 +78,8 @@ def main(argv=None) -> int:
     fixed[[0, 1, 2, 3]] = [1.0, 1.0, 0.33, 0.31]  # ego present, far along, middle lane, ~25 m/s
     fixed[5] = 1.0  # vehicle 1 present, same lane (y = 0)
     plot_partition(forest, (names.index("vehicle 1 x"), names.index("vehicle 1 vx")), fixed,
-                   bounds=[(0.0, 0.3), (-0.2, 0.1)], path=os.path.join(args.out, "slice.png"))
+                   bounds=[(0.0, 0.3), (-0.2, 0.1)], path=os.path.join(args.out, "slice.png"),
+                   title="vehicle 1 ahead in the ego lane: distance (x) against relative speed (vx)")
 
     props, domain = highway_properties()
     for prop in props:

@@ -23,6 +23,20 @@ def test_highway_recipe_is_highway_envs_own_example():
     assert zoo.recipe("CartPole-v1")["source"]["repository"].endswith("rl-baselines3-zoo")
 
 
+def test_bundled_highway_teacher_records_return_and_crash_rate():
+    meta = zoo.info(HIGHWAY)
+    r = zoo.recipe(HIGHWAY)
+    assert meta["training"]["matches_recipe"] is True and meta["steps"] == r["steps"] > r["zoo_n_timesteps"]
+    for key in ("hyperparams", "steps", "seed", "source", "policy"):
+        assert meta["recipe"][key] == r[key], key
+    ev = meta["evaluation"]
+    assert ev["n_episodes"] == 100 == len(ev["episode_rewards"]) == len(ev["crashed"])
+    assert ev["crash_rate"] == sum(ev["crashed"]) / 100
+    assert ev["mean_reward"] == pytest.approx(float(np.mean(ev["episode_rewards"])))
+    assert meta["observation_shape"] == [5, 5] and meta["n_actions"] == 5
+    assert (zoo._ZOO_DIR / f"{HIGHWAY}.npz").stat().st_size < 1_000_000
+
+
 def test_bad_training_options_name_what_was_expected(tmp_path):
     pytest.importorskip("highway_env")
     with pytest.raises(ValueError, match=r"checkpoint_every needs out="):

@@ -96,7 +96,7 @@ def test_import_needs_no_torch():
 
 
 def test_all_teachers_are_bundled():
-    assert zoo.available() == ENVS
+    assert zoo.available() == sorted(ENVS + ["highway-fast-v0"])  # highway: tests/test_highway_zoo.py
 
 
 @pytest.mark.parametrize("env_id", ENVS)

@@ -83,7 +83,7 @@ def available() -> list[str]:
     --------
     >>> from qbsp_rl import zoo
     >>> zoo.available()
-    ['Acrobot-v1', 'CartPole-v1', 'LunarLander-v3', 'MountainCar-v0']
+    ['Acrobot-v1', 'CartPole-v1', 'LunarLander-v3', 'MountainCar-v0', 'highway-fast-v0']
     """
     return sorted(
         env_id
@@ -210,7 +210,7 @@ def resolve_teacher(spec: str | os.PathLike | None, env_id: str | None = None, *
     >>> zoo.resolve_teacher("no/such/teacher.zip")
     Traceback (most recent call last):
     ...
-    FileNotFoundError: Expected a bundled env id (Acrobot-v1, CartPole-v1, LunarLander-v3, MountainCar-v0), 'zoo', an SB3 DQN .zip or a qbsp-rl teacher checkpoint. Got 'no/such/teacher.zip', which is none of them (no such file).
+    FileNotFoundError: Expected a bundled env id (Acrobot-v1, CartPole-v1, LunarLander-v3, MountainCar-v0, highway-fast-v0), 'zoo', an SB3 DQN .zip or a qbsp-rl teacher checkpoint. Got 'no/such/teacher.zip', which is none of them (no such file).
     """
     model = _resolve_model(spec, env_id, vec_normalize)
     if vec_normalize is None or vec_normalize is False:
