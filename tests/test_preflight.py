@@ -131,12 +131,12 @@ def test_image_observations_are_a_hard_error_naming_the_way_out():
 
 
 def test_wide_observations_are_a_hard_error():
-    env = Probe(spaces.Box(-1, 1, (100,)), spaces.Discrete(2))
-    with pytest.raises(PreflightError, match=rf"100 features \(4,950 feature pairs\); at most {MAX_FEATURES} are "
+    env = Probe(spaces.Box(-1, 1, (300,)), spaces.Discrete(2))
+    with pytest.raises(PreflightError, match=rf"300 features \(44,850 feature pairs\); at most {MAX_FEATURES} are "
                                              r"accepted \(qbsp_rl\.online\.preflight\.MAX_FEATURES\)"):
         _distill(_teacher(2), env)
     _untouched(env)
-    check_width(spaces.Box(-1, 1, (100,)), max_features=100)  # the limit is the only thing that refused it
+    check_width(spaces.Box(-1, 1, (300,)), max_features=300)  # the limit is the only thing that refused it
     check_width(spaces.Box(-1, 1, (MAX_FEATURES,)))
 
 

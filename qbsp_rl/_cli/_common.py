@@ -17,7 +17,7 @@ from .._validation import InvalidParameterError
 #: Forest constructor options exposed on the command line; unset ones keep QBSPForest's own defaults.
 FOREST_OPTIONS = (
     ("--target", str, "regression target: advantage, shared or q"),
-    ("--max-leaves", int, "leaf cap per tree (default: max(32, 8 x features); leaf control aims the prior at it)"),
+    ("--max-leaves", int, "leaf cap per tree (default: min(64, max(32, 8 x features)); leaf control aims the prior at it)"),
     ("--trees-per-action", int, "trees per role (averaged)"),
     ("--budget", float, "fixed budget B instead of per-window calibration"),
     ("--n-particles", int, "SMC particles R"),

@@ -42,9 +42,10 @@ __all__ = ["MAX_FEATURES", "PreflightError", "PreflightTypeError", "preflight", 
            "check_env_kind", "check_spaces", "check_width", "env_spaces", "env_id_of", "env_info_for",
            "fill_env_info", "highway_names"]
 
-#: Widest flat observation accepted (64 features are 2,016 feature pairs, about 4 minutes per batch of 1,000 on
-#: one core at a window of 3,000; ``docs/own-dqn.md``). Raise it deliberately if you accept that cost.
-MAX_FEATURES = 64
+#: Widest flat observation accepted. Past 11 cut features the forest uses thinned rates (docs/algorithm.md §8), whose
+#: cost does not follow the number of feature pairs: about 2 s per batch of 1,000 at 128 features and a window of
+#: 10,000 (measured up to 128; ``docs/own-dqn.md``). Raise it deliberately for wider states.
+MAX_FEATURES = 256
 
 #: Policy-gradient algorithms of SB3 and sb3-contrib, named in the message for them.
 _POLICY_GRADIENT = ("PPO", "A2C", "SAC", "TD3", "DDPG", "TRPO", "ARS", "RecurrentPPO", "MaskablePPO", "CrossQ", "TQC")
@@ -217,9 +218,9 @@ def check_width(observation_space, owner: str = "distill", *, max_features: int 
     if d > limit:
         raise PreflightError(
             f"{owner}: the observations have {d} features ({pairs:,} feature pairs); at most {limit} are accepted "
-            f"(qbsp_rl.online.preflight.MAX_FEATURES). The cost of a batch grows with the number of pairs (about 0.13 s "
-            f"per pair per 1,000 states at a window of 3,000). {way_out} Raise qbsp_rl.online.preflight.MAX_FEATURES "
-            "only if you accept that cost.")
+            f"(qbsp_rl.online.preflight.MAX_FEATURES). The learner's cost and memory were measured up to 128 features "
+            f"(thinned rates, docs/algorithm.md §8.6), and rules over this many features are hard to read. {way_out} "
+            "Raise qbsp_rl.online.preflight.MAX_FEATURES only if you accept that.")
 
 
 def check_spaces(teacher, observation_space, action_space, owner: str = "distill", *, env_name: str = "") -> None:
