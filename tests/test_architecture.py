@@ -26,12 +26,14 @@ def _is_package(path: Path) -> bool:
     return path.name == "__init__.py"
 
 
-def _import_edges(modules: dict) -> dict:
-    """module -> set of qbsp_rl modules it imports, at module level *or* inside functions (lazy imports count).
+def _import_edges(modules: dict, *, lazy_root: bool = False, lines: bool = False) -> dict:
+    """module -> set of qbsp_rl modules it imports, at module level *or* inside functions (lazy imports count);
+    with ``lines``, (module, line) pairs.
 
-    One kind of edge is left out on purpose: a lazy (function-level) import of the root package ``qbsp_rl``
-    itself, e.g. ``from . import __version__`` inside a function. The root package is always initialised before
-    any function of one of its submodules can run, so such an import can never take part in an import cycle.
+    One kind of edge is left out unless ``lazy_root``: a lazy (function-level) import of the root package
+    ``qbsp_rl`` itself, e.g. ``from . import __version__`` inside a function. The root package is always initialised
+    before any function of one of its submodules can run, so such an import can never take part in an import cycle
+    (the layer contract, tests/test_layers.py, counts it all the same: nothing below the face may import it).
     """
     edges = {}
     for name, path in modules.items():
@@ -57,10 +59,10 @@ def _import_edges(modules: dict) -> dict:
                     continue
                 sub = f"{mod}.{attr}" if attr else None
                 target = sub if sub in modules else mod
-                if target == "qbsp_rl" and id(node) not in module_level:
+                if target == "qbsp_rl" and id(node) not in module_level and not lazy_root:
                     continue  # a lazy import of the root package (see the docstring)
                 if target in modules and target != name:
-                    targets.add(target)
+                    targets.add((target, node.lineno) if lines else target)
         edges[name] = targets
     return edges
 

@@ -3,13 +3,12 @@
 A new upward import fails here with a message that names the importing module, the imported one and both
 layers. The old public module paths of 0.1 still resolve, with a DeprecationWarning.
 """
-import ast
 import importlib
 import warnings
 
 import pytest
 
-from tests.test_architecture import _is_package, _modules
+from tests.test_architecture import _import_edges, _modules
 
 # The layers, bottom to top, and what each may import besides itself. A module belongs to the first layer one of
 # whose prefixes it matches (longest prefix first). ``qbsp_rl`` alone is the face's ``__init__``.
@@ -56,33 +55,7 @@ def layer_of(module: str) -> str:
 def all_imports(modules: dict) -> dict:
     """module -> {(imported qbsp_rl module, line)}: module-level, lazy and TYPE_CHECKING imports alike, the root
     package included (``from .. import __version__`` inside a function is an import of ``qbsp_rl/__init__``)."""
-    out = {}
-    for name, path in modules.items():
-        tree = ast.parse(path.read_text(), filename=str(path))
-        package = name if _is_package(path) else name.rsplit(".", 1)[0]
-        found = set()
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                pairs = [(a.name, None) for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                if node.level:
-                    base = package.split(".")
-                    base = base[: len(base) - node.level + 1]
-                    mod = ".".join(base + ([node.module] if node.module else []))
-                else:
-                    mod = node.module or ""
-                pairs = [(mod, a.name) for a in node.names]
-            else:
-                continue
-            for mod, attr in pairs:
-                if not (mod == "qbsp_rl" or mod.startswith("qbsp_rl.")):
-                    continue
-                sub = f"{mod}.{attr}" if attr else None
-                target = sub if sub in modules else mod
-                if target != name:
-                    found.add((target, node.lineno))
-        out[name] = found
-    return out
+    return _import_edges(modules, lazy_root=True, lines=True)
 
 
 def violations(imports: dict) -> list:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..model._reading import _as_flat
-from .properties import ActionProperty, Region
+from ._property_types import ActionProperty, Region
 
 __all__ = ["highway_properties", "property_in_simulation"]
 
