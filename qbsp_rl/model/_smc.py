@@ -304,7 +304,7 @@ class StoredTree:
         """Online expansion with the new (scaled) points; returns how many cuts were inserted. A thinned tree
         also reads ``Xold``, the (scaled) window it was fitted on, rows in the same order."""
         if self.thinned:
-            return self._extend_thinned(Xnew, order, budget, rng_state, Xold)
+            return self._extend_thinned(Xnew, order, budget, pairs, rng_state, Xold)
         n_ins = 0
         done = 0
         while done < len(order):
@@ -317,7 +317,7 @@ class StoredTree:
         self.compact()
         return int(n_ins)
 
-    def _extend_thinned(self, Xnew, order, budget, rng_state, Xold) -> int:
+    def _extend_thinned(self, Xnew, order, budget, pairs, rng_state, Xold) -> int:
         if Xold is None or Xold.ndim != 2 or Xold.shape[0] != self.pperm.shape[0] or Xold.shape[1] != Xnew.shape[1]:
             found = None if Xold is None else Xold.shape
             raise ValueError(f"a thinned stored tree extends against the {self.pperm.shape[0]} rows it was fitted on. "
@@ -341,7 +341,7 @@ class StoredTree:
                 enext = np.concatenate([enext, np.empty(size - enext.shape[0], np.int64)])
                 epoint = np.concatenate([epoint, np.empty(size - epoint.shape[0], np.int64)])
             ins, done = _etk.extend_batch_thinned(
-                np.ascontiguousarray(Xold, np.float64), Xnew, order, done, float(budget), rng_state, self.left,
+                np.ascontiguousarray(Xold, np.float64), Xnew, order, done, float(budget), pairs, rng_state, self.left,
                 self.right, self.parent, self.pair, self.cc, self.ss, self.uu, self.tsplit, self.blo, self.bhi,
                 self.pstart, self.pend, self.pperm, ehead, enext, epoint, est, self.tst, lo_s, hi_s)
             n_ins += ins
@@ -429,8 +429,8 @@ class StoredTree:
 
 
 def window_hulls(X: np.ndarray, pairs: np.ndarray) -> tuple:
-    """(pool_x, pool_y, off): the hull of all the rows of X for every pair (:func:`qbsp_rl.model._kernels.grow.window_hulls`),
-    computed once per batch for the roots of all its trees."""
+    """(pool_x, pool_y, off): the hull of all the rows of X for every pair
+    (:func:`qbsp_rl.model._kernels.grow.window_hulls`), computed once per batch for the roots of all its trees."""
     N, d = X.shape
     return _gk.window_hulls(X, pairs, np.empty((d, N)), np.zeros(d, np.int64), np.zeros(d, np.int64),
                             np.empty(N + 1), np.empty(N + 1), np.empty(N, np.int64))

@@ -143,6 +143,45 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
     tst[0] = n_nodes
 
 
+@njit(cache=True, nogil=True, inline="always")
+def move_down(k, k2, left, right, parent, pair, cc, ss, uu, tsplit):
+    """Node k's cut, time and children move to the free slot k2, which becomes k's child (ExtendBSP inserts a
+    cut above k: §4.3); the caller moves what else the node stores (hulls, or boxes and ranges)."""
+    left[k2] = left[k]
+    right[k2] = right[k]
+    parent[k2] = k
+    pair[k2] = pair[k]
+    cc[k2] = cc[k]
+    ss[k2] = ss[k]
+    uu[k2] = uu[k]
+    tsplit[k2] = tsplit[k]
+    if left[k2] >= 0:
+        parent[left[k2]] = k2
+        parent[right[k2]] = k2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def cut_above(k, k2, lf, q, c, s, u, t, point_left, left, right, parent, pair, cc, ss, uu, tsplit):
+    """Node k becomes the inserted cut (pair q, c x + s y < u, time t) over the moved node k2 and the new leaf lf,
+    which holds the point (on the left iff ``point_left``)."""
+    left[lf] = -1
+    right[lf] = -1
+    parent[lf] = k
+    pair[lf] = -1
+    tsplit[lf] = np.inf
+    pair[k] = q
+    cc[k] = c
+    ss[k] = s
+    uu[k] = u
+    tsplit[k] = t
+    if point_left:
+        left[k] = lf
+        right[k] = k2
+    else:
+        left[k] = k2
+        right[k] = lf
+
+
 @njit(cache=True, nogil=True)
 def extend_batch(Xnew, order, start, budget, pairs, rng,
                  left, right, parent, pair, cc, ss, uu, tsplit, hx, hy, hlen, tst):
@@ -212,43 +251,19 @@ def extend_batch(Xnew, order, start, budget, pairs, rng,
                         nn = tst[0]
                         k2 = nn          # the old node k moves here, keeping its subtree
                         lf = nn + 1      # the new leaf holding the point
-                        left[k2] = left[k]
-                        right[k2] = right[k]
-                        parent[k2] = k
-                        pair[k2] = pair[k]
-                        cc[k2] = cc[k]
-                        ss[k2] = ss[k]
-                        uu[k2] = uu[k]
-                        tsplit[k2] = tsplit[k]
+                        move_down(k, k2, left, right, parent, pair, cc, ss, uu, tsplit)
                         for p in range(P):
                             hl = hlen[k, p]
                             hlen[k2, p] = hl
                             for i in range(hl):
                                 hx[k2, p, i] = hx[k, p, i]
                                 hy[k2, p, i] = hy[k, p, i]
-                        if left[k2] >= 0:
-                            parent[left[k2]] = k2
-                            parent[right[k2]] = k2
                         for p in range(P):
                             hx[lf, p, 0] = x[pairs[p, 0]]
                             hy[lf, p, 0] = x[pairs[p, 1]]
                             hlen[lf, p] = 1
-                        left[lf] = -1
-                        right[lf] = -1
-                        parent[lf] = k
-                        pair[lf] = -1
-                        tsplit[lf] = np.inf
-                        pair[k] = q
-                        cc[k] = c
-                        ss[k] = s
-                        uu[k] = u
-                        tsplit[k] = t_new
-                        if c * x[pairs[q, 0]] + s * x[pairs[q, 1]] < u:
-                            left[k] = lf
-                            right[k] = k2
-                        else:
-                            left[k] = k2
-                            right[k] = lf
+                        cut_above(k, k2, lf, q, c, s, u, t_new, c * x[pairs[q, 0]] + s * x[pairs[q, 1]] < u,
+                                  left, right, parent, pair, cc, ss, uu, tsplit)
                         tst[0] = nn + 2
                         n_inserted += 1
             # the node (the new parent when a cut was inserted) now covers the point: grow its hulls

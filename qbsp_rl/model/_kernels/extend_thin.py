@@ -16,6 +16,7 @@ line within the node's time window (t_parent, t_k) is the inserted cut, at its t
 import numpy as np
 from numba import njit
 
+from .extend import cut_above, move_down
 from .rng import exponential
 from .thin import box_rate, pair_index, propose_line
 
@@ -83,7 +84,7 @@ def _push(k, q, ehead, enext, epoint, est):
 
 
 @njit(cache=True, nogil=True)
-def extend_batch_thinned(Xold, Xnew, order, start, budget, rng, left, right, parent, pair, cc, ss, uu, tsplit,
+def extend_batch_thinned(Xold, Xnew, order, start, budget, pairs, rng, left, right, parent, pair, cc, ss, uu, tsplit,
                          blo, bhi, pstart, pend, pperm, ehead, enext, epoint, est, tst, lo_s, hi_s):
     """ExtendBSP by thinning for the rows Xnew[order[start:]], one point at a time.
 
@@ -130,34 +131,19 @@ def extend_batch_thinned(Xold, Xnew, order, start, budget, rng, left, right, par
                         nn = tst[0]
                         k2 = nn          # the old node k moves here, keeping its subtree, points and box
                         lf = nn + 1      # the new leaf holding the point
-                        left[k2] = left[k]
-                        right[k2] = right[k]
-                        parent[k2] = k
-                        pair[k2] = pair[k]
-                        cc[k2] = cc[k]
-                        ss[k2] = ss[k]
-                        uu[k2] = uu[k]
-                        tsplit[k2] = tsplit[k]
+                        move_down(k, k2, left, right, parent, pair, cc, ss, uu, tsplit)
                         pstart[k2] = pstart[k]
                         pend[k2] = pend[k]
                         ehead[k2] = ehead[k]
                         for f in range(d):
                             blo[k2, f] = blo[k, f]
                             bhi[k2, f] = bhi[k, f]
-                        if left[k2] >= 0:
-                            parent[left[k2]] = k2
-                            parent[right[k2]] = k2
                         # k (now the new parent) holds k2's points and x: a copy of k2's entry list, x added below
                         ehead[k] = -1
                         e = ehead[k2]
                         while e >= 0:
                             _push(k, epoint[e], ehead, enext, epoint, est)
                             e = enext[e]
-                        left[lf] = -1
-                        right[lf] = -1
-                        parent[lf] = k
-                        pair[lf] = -1
-                        tsplit[lf] = np.inf
                         pstart[lf] = 0
                         pend[lf] = 0
                         ehead[lf] = -1
@@ -165,17 +151,8 @@ def extend_batch_thinned(Xold, Xnew, order, start, budget, rng, left, right, par
                         for f in range(d):
                             blo[lf, f] = x[f]
                             bhi[lf, f] = x[f]
-                        pair[k] = pair_index(i, j, d)
-                        cc[k] = c
-                        ss[k] = s
-                        uu[k] = u
-                        tsplit[k] = t
-                        if c * x[i] + s * x[j] < u:
-                            left[k] = lf
-                            right[k] = k2
-                        else:
-                            left[k] = k2
-                            right[k] = lf
+                        cut_above(k, k2, lf, pair_index(i, j, d), c, s, u, t, c * x[i] + s * x[j] < u,
+                                  left, right, parent, pair, cc, ss, uu, tsplit)
                         tst[0] = nn + 2
                         n_inserted += 1
                         break
@@ -189,20 +166,8 @@ def extend_batch_thinned(Xold, Xnew, order, start, budget, rng, left, right, par
                 break
             t_par = tsplit[k]
             pp = pair[k]
-            i2, j2 = _pair_of(pp, d)
-            if cc[k] * x[i2] + ss[k] * x[j2] < uu[k]:
+            if cc[k] * x[pairs[pp, 0]] + ss[k] * x[pairs[pp, 1]] < uu[k]:
                 k = left[k]
             else:
                 k = right[k]
     return n_inserted, order.shape[0]
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _pair_of(pp, d):
-    """(i, j) of the lexicographic pair index pp (the inverse of :func:`.thin.pair_index`)."""
-    i = 0
-    base = 0
-    while base + (d - 1 - i) <= pp:
-        base += d - 1 - i
-        i += 1
-    return i, i + 1 + (pp - base)
