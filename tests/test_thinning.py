@@ -279,6 +279,44 @@ def test_a_thinned_stored_tree_needs_the_rows_it_was_fitted_on():
                  Xold=X[:30])
 
 
+def test_a_thinned_expansion_that_restarts_stays_inside_its_entry_lists(monkeypatch):
+    """Many insertions in one batch make the kernel stop and restart with more room; the room it asks for counts
+    the batch's points routed in earlier calls too (a restart once sized a copied list by the points of the
+    current call only and wrote past the entry arrays: this case did). The kernel and its list push run as
+    Python here, so a write out of range is an IndexError."""
+    from qbsp_rl.model._kernels import extend_thin
+
+    rng = np.random.default_rng(2)
+    n0, d, budget = 34, 2, 1.5447190019494315
+    rng.integers(5, 40), rng.integers(2, 4), rng.uniform(0.5, 4)  # (the draws that chose them)
+    X = rng.uniform(0.4, 0.6, size=(n0, d))
+    nin, nfar = int(rng.integers(100, 600)), int(rng.integers(20, 200))
+    # points inside the fitted cluster first (long entry lists near the root), then points far around it (cut
+    # after cut inserted near the root, restarts for room, lists copied)
+    Xnew = np.vstack([rng.uniform(0.4, 0.6, size=(nin, d)), rng.uniform(-2, 3, size=(nfar, d))])
+    data = _data(X, np.zeros(n0), K=0, min_leaf=1)
+    p = _smc.Particle.root(data, 16)
+    p.grow(data, budget, make_state(np.random.SeedSequence(2)))
+    t = _smc.StoredTree.from_particle(p, data)
+    leaves_before = t.n_leaves
+    calls = []
+    kernel = extend_thin.extend_batch_thinned.py_func
+
+    def counted(*args):
+        out = kernel(*args)
+        calls.append(out)
+        return out
+
+    monkeypatch.setattr(_smc._etk, "extend_batch_thinned", counted)
+    monkeypatch.setattr(extend_thin, "_push", extend_thin._push.py_func)
+    n_ins = t.extend(Xnew, np.arange(len(Xnew), dtype=np.int64), budget, data.pairs,
+                     make_state(np.random.SeedSequence(3)), Xold=X)
+    assert len(calls) >= 2 and calls[0][1] < len(Xnew)  # it did restart
+    assert n_ins == sum(c[0] for c in calls) > 0
+    assert t.n_leaves == leaves_before + n_ins  # each inserted cut adds one leaf
+    assert len(np.unique(t.leaves_of(np.vstack([X, Xnew]), data.pairs))) == t.n_leaves  # every leaf holds a point
+
+
 def test_a_thinned_forest_round_trips_and_both_copies_keep_learning_identically(tmp_path):
     rng = np.random.default_rng(6)
     X = rng.uniform(-1, 1, (900, 10))

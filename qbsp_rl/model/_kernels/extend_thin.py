@@ -89,8 +89,9 @@ def extend_batch_thinned(Xold, Xnew, order, start, budget, pairs, rng, left, rig
     """ExtendBSP by thinning for the rows Xnew[order[start:]], one point at a time.
 
     A point adds at most 2 nodes and at most (depth + 1) + (entries of the node it is inserted above) list
-    entries; the kernel stops before a point when fewer than 2 nodes, or fewer entries than the current tree
-    could need, are free. Returns (insertions, index into ``order`` of the first point not processed): the caller
+    entries, the latter at most the batch's points before it (``order[:oi]``, whichever call routed them); the
+    kernel stops before a point when fewer than 2 nodes, or fewer entries than the current tree could need, are
+    free. Returns (insertions, index into ``order`` of the first point not processed): the caller
     enlarges the arrays and calls again from there (the random state carries over). ``lo_s, hi_s`` (d,) are
     scratch.
     """
@@ -101,8 +102,9 @@ def extend_batch_thinned(Xold, Xnew, order, start, budget, pairs, rng, left, rig
     for oi in range(start, order.shape[0]):
         if tst[0] + 2 > node_cap:
             return n_inserted, oi
-        # entries: one per node on the path (at most the node count) plus a copied list on insertion
-        if est[0] + 2 * tst[0] + (oi - start) + 2 > ent_cap:
+        # entries: one per node on the path (at most the node count) plus, on insertion, a copy of a node's list
+        # of this batch's points (at most the oi points before this one, in this call or an earlier one)
+        if est[0] + 2 * tst[0] + oi + 2 > ent_cap:
             return n_inserted, oi
         qx = order[oi]
         x = Xnew[qx]

@@ -18,9 +18,11 @@ from .rng import categorical, node_stream, uniform
 from .thin import (box_rate, first_hit, first_hit_given_hit, hits, leaf_box, pair_index, pilot_rate, propose_line,
                    split_weight_estimate, survival_estimate)
 
-SCREEN_UNIFORM = 0.25  # share of the screened candidates whose pair is drawn uniformly (q covers every pair)
-SCREEN_FLOOR = 0.05    # every varying feature's screening weight is at least this share of the best one's
-SCREEN_AXIS = 0.25     # share of screened angles drawn near each feature's axis (two windows: 0.5 in all)
+SCREEN_UNIFORM = 0.1  # share of the screened candidates whose pair is drawn uniformly (q covers every pair)
+SCREEN_BASE_Q = 0.25   # noise baseline of the screening scores: this quantile of the varying features' scores
+SCREEN_POWER = 2.0     # screening weight = (score - baseline)_+ ** SCREEN_POWER
+SCREEN_FLOOR = 0.05    # share of the screening mass spread evenly over the varying features
+SCREEN_AXIS = 0.5      # share of screened angles drawn near an axis, the axis of x_i or x_j by their weights
 SCREEN_AXIS_HALF = 0.1  # half-width (radians) of an axis window
 
 
@@ -137,6 +139,47 @@ def feature_scores(m, d, sc, out):
 
 
 @njit(cache=True, nogil=True)
+def screen_weights(d, blo, bhi, pi):
+    """Turn the features' screening scores ``pi`` into the screened proposal's feature law, in place: a feature
+    constant in the box (``bhi <= blo``) gets 0; the others (score − baseline)_+ ** SCREEN_POWER, the baseline the
+    SCREEN_BASE_Q quantile of their scores (the best split a feature that does not matter finds by chance), plus
+    an even share SCREEN_FLOOR of the mass, so that every varying feature keeps weight; normalised to sum 1
+    (uniform over the varying features when no score stands out)."""
+    n_live = 0
+    for f in range(d):
+        if bhi[f] > blo[f]:
+            n_live += 1
+    if n_live == 0:
+        for f in range(d):
+            pi[f] = 1.0 / d
+        return
+    live = np.empty(n_live)
+    k = 0
+    for f in range(d):
+        if bhi[f] > blo[f]:
+            live[k] = pi[f]
+            k += 1
+    live.sort()
+    base = live[min(int(SCREEN_BASE_Q * n_live), n_live - 1)]
+    tot = 0.0
+    for f in range(d):
+        if bhi[f] > blo[f]:
+            v = pi[f] - base
+            pi[f] = v ** SCREEN_POWER if v > 0.0 else 0.0
+            tot += pi[f]
+        else:
+            pi[f] = 0.0
+    even = SCREEN_FLOOR * tot / n_live if tot > 0.0 else 1.0
+    tot2 = 0.0
+    for f in range(d):
+        if bhi[f] > blo[f]:
+            pi[f] += even
+            tot2 += pi[f]
+    for f in range(d):
+        pi[f] /= tot2
+
+
+@njit(cache=True, nogil=True)
 def _screened_candidates(w, cfg, perm, a, b, m, fixed_p, fixed_c, fixed_s, r_pilot, rng, sc):
     """The thinned rate's data-aware candidates (docs/algorithm.md §8.2): M = ``cfg.n_candidates`` (pair, θ) from
     q = (1 − ε) q_screen + ε q_uniform, ε = SCREEN_UNIFORM: q_screen draws i, then j ≠ i, ∝ the features'
@@ -150,16 +193,7 @@ def _screened_candidates(w, cfg, perm, a, b, m, fixed_p, fixed_c, fixed_s, r_pil
     P = w.pairs.shape[0]
     pi = sc.fscore
     feature_scores(m, d, sc, pi)
-    top = 0.0
-    for f in range(d):
-        top = max(top, pi[f])
-    tot = 0.0
-    for f in range(d):
-        live = sc.bhi[f] > sc.blo[f]
-        pi[f] = (pi[f] + SCREEN_FLOOR * top + 1e-300) if live else 0.0
-        tot += pi[f]
-    for f in range(d):
-        pi[f] /= tot
+    screen_weights(d, sc.blo, sc.bhi, pi)
     for j in range(M):
         if j == 0 and fixed_p >= 0:
             pp = fixed_p
@@ -193,11 +227,11 @@ def _screened_candidates(w, cfg, perm, a, b, m, fixed_p, fixed_c, fixed_s, r_pil
                 sc.cand_s[j] = 0.0
                 sc.cand_w[j] = -np.inf  # a pair on which the points do not vary: no line cuts them
                 continue
-            v = uniform(rng)
-            if v < SCREEN_AXIS and wa > 0.0:    # near the axis of x_i1: θ within SCREEN_AXIS_HALF of 0 (≡ π)
-                theta = (SCREEN_AXIS_HALF * (2.0 * uniform(rng) - 1.0)) % np.pi
-            elif v < 2.0 * SCREEN_AXIS and wb > 0.0:  # near the axis of x_i2: θ within it of π / 2
-                theta = 0.5 * np.pi + SCREEN_AXIS_HALF * (2.0 * uniform(rng) - 1.0)
+            if uniform(rng) < SCREEN_AXIS:  # near an axis: x_i1's (θ near 0 ≡ π) or x_i2's (θ near π / 2)
+                if uniform(rng) * (pi[i1] + pi[i2]) < pi[i1]:
+                    theta = (SCREEN_AXIS_HALF * (2.0 * uniform(rng) - 1.0)) % np.pi
+                else:
+                    theta = 0.5 * np.pi + SCREEN_AXIS_HALF * (2.0 * uniform(rng) - 1.0)
             else:
                 phi = np.arccos(1.0 - 2.0 * uniform(rng))
                 if uniform(rng) * (wa + wb) < wa:
@@ -213,14 +247,15 @@ def _screened_candidates(w, cfg, perm, a, b, m, fixed_p, fixed_c, fixed_s, r_pil
         q_scr = 0.0
         if pi[i1] < 1.0 and pi[i2] < 1.0:
             q_scr = pi[i1] * pi[i2] * (1.0 / (1.0 - pi[i1]) + 1.0 / (1.0 - pi[i2]))
-        # θ's proposal density given the pair: the box's width law, mixed with the two axis windows (each taken
-        # only by a varying feature; otherwise its share falls to the width law)
+        # θ's proposal density given the pair: the box's width law, mixed with the two axis windows in proportion
+        # to the features' weights (a constant feature has weight 0: its window is never taken)
         th = np.arctan2(s, c) % np.pi
         if th <= 0.0:
             th = np.pi
-        ga = SCREEN_AXIS if wa > 0.0 else 0.0
-        gb = SCREEN_AXIS if wb > 0.0 else 0.0
-        g = (1.0 - ga - gb) * (wa * abs(c) + wb * abs(s)) / (2.0 * (wa + wb)) if wa + wb > 0.0 else 0.0
+        pab = pi[i1] + pi[i2]
+        ga = SCREEN_AXIS * pi[i1] / pab if pab > 0.0 else 0.0
+        gb = SCREEN_AXIS * pi[i2] / pab if pab > 0.0 else 0.0
+        g = (1.0 - SCREEN_AXIS) * (wa * abs(c) + wb * abs(s)) / (2.0 * (wa + wb)) if wa + wb > 0.0 else 0.0
         if ga > 0.0 and (th <= SCREEN_AXIS_HALF or th > np.pi - SCREEN_AXIS_HALF):
             g += ga / (2.0 * SCREEN_AXIS_HALF)
         if gb > 0.0 and abs(th - 0.5 * np.pi) <= SCREEN_AXIS_HALF:
