@@ -23,6 +23,25 @@ DISTILL = {
     "select_best": True,
 }
 
+#: ``distill()``'s default ``n_transitions`` per environment, where it is not ``DISTILL["n_transitions"]``: env id ->
+#: transitions. highway-env's simulator steps about 35 times a second on one core (gymnasium's classic control
+#: tens of thousands), so 30,000 labelled transitions plus the evaluations take about 20 minutes there; 20,000
+#: (highway-env's own DQN recipe trains for 20,000 steps) fit a quarter hour (docs/highway.md §4).
+ENV_N_TRANSITIONS = {env_id: 20_000 for env_id in ("highway-fast-v0", "highway-v0")}
+
+
+def n_transitions_for(env_id: str | None) -> int:
+    """``distill()``'s default ``n_transitions`` for ``env_id`` (``None`` or an unlisted id: 30,000).
+
+    Examples
+    --------
+    >>> n_transitions_for("CartPole-v1"), n_transitions_for("highway-fast-v0"), n_transitions_for(None)
+    (30000, 20000, 30000)
+    """
+    return ENV_N_TRANSITIONS.get(env_id, DISTILL["n_transitions"]) if isinstance(env_id, str) else \
+        DISTILL["n_transitions"]
+
+
 #: Best-iterate selection: the iterates with the top evaluation rewards kept as finalists, and how many times
 #: ``eval_episodes`` fresh episodes each finalist plays before the best of them is returned (a single
 #: 10-episode evaluation rewards luck: docs/distillation.md).

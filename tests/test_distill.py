@@ -381,3 +381,19 @@ def test_every_logger_kind_writes_the_same_tags(kind, tmp_path):
     assert [e.step for e in acc.Scalars("distill/n_leaves")] == [300, 600]
     assert [e.step for e in acc.Scalars("distill/mae")] == [600]
     assert "hparams/text_summary" in acc.Tags()["tensors"]
+
+
+def test_the_default_budget_follows_the_environment(monkeypatch):
+    """``n_transitions=None`` (the default) is the env id's budget: 30,000, or the slow simulators' own
+    (``_defaults.ENV_N_TRANSITIONS``, highway-env's 20,000); an explicit budget wins."""
+    from qbsp_rl import _defaults
+
+    assert _defaults.n_transitions_for("highway-fast-v0") == 20_000
+    assert _defaults.n_transitions_for("CartPole-v1") == _defaults.DISTILL["n_transitions"] == 30_000
+    monkeypatch.setitem(_defaults.ENV_N_TRANSITIONS, "CartPole-v1", 600)
+    kw = dict(batch_size=300, eval_every=None, progress=False)
+    f = distill(CallableTeacher(_pd, n_actions=2), "CartPole-v1", SpyForest(2, seed=0, **TINY), **kw)
+    assert sum(len(b[0]) for b in f.batches) == 600
+    f = distill(CallableTeacher(_pd, n_actions=2), "CartPole-v1", SpyForest(2, seed=0, **TINY), n_transitions=300,
+                **kw)
+    assert sum(len(b[0]) for b in f.batches) == 300

@@ -212,7 +212,9 @@ def add_distill_args(parser: argparse.ArgumentParser, *, modes: bool = True) -> 
         g.add_argument("--beta", type=float, default=None,
                        help="dagger: probability that the forest acts at a step (default: 1)")
         g.add_argument("--epsilon", type=float, default=d["epsilon"], help="random-action probability while collecting")
-    g.add_argument("--n-transitions", type=int, default=d["n_transitions"], help="labelled transitions")
+    g.add_argument("--n-transitions", type=int, default=None,
+                   help=f"labelled transitions (default: {d['n_transitions']:,}; "
+                        f"{min(_defaults.ENV_N_TRANSITIONS.values()):,} on highway-env)")
     g.add_argument("--batch-size", type=int, default=d["batch_size"], help="transitions per partial_fit")
     g.add_argument("--eval-every", type=int, default=d["eval_every"],
                    help="evaluate the forest every N transitions (0: never)")

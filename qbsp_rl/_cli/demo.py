@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import time
 
+from .. import _defaults
 from ._common import (HelpFormatter, add_distill_args, add_teacher_arg, compare, comparison_table, distill_kwargs,
                       resolve_teacher, selects_best, write_json, write_text)
 
@@ -43,6 +44,8 @@ def run(args) -> int:
     rules_path = os.path.join(args.out, "rules.txt")
     json_path = os.path.join(args.out, "results.json")
     bundled = args.teacher in (None, "zoo")
+    if args.n_transitions is None:
+        args.n_transitions = _defaults.n_transitions_for(ENV_ID)
     teacher = resolve_teacher(args.teacher, ENV_ID)
     os.makedirs(args.out, exist_ok=True)
     print(f"qbsp-rl demo: distilling the {'bundled ' if bundled else ''}{ENV_ID} DQN teacher into a Q-BSP forest, "

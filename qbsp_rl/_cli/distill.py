@@ -4,6 +4,7 @@ from __future__ import annotations
 import time
 import warnings
 
+from .. import _defaults
 from ._common import (HelpFormatter, add_distill_args, add_env_args, add_teacher_arg, add_vec_normalize_arg, compare,
                       comparison_table, distill_kwargs, format_table, resolve_env, resolve_teacher, selects_best,
                       write_json)
@@ -49,6 +50,8 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     env = resolve_env(args, args.env)
+    if args.n_transitions is None:
+        args.n_transitions = _defaults.n_transitions_for(args.env)  # what distill would pick for this env id
     teacher = resolve_teacher(args.teacher, args.env, args.vec_normalize)
     t0 = time.perf_counter()
     # with --env-kwargs the envs are made here (a separate one for the evaluations, as an id would give)

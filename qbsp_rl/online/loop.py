@@ -381,7 +381,7 @@ def _seed_int(ss: np.random.SeedSequence) -> int:
     return int(ss.generate_state(1)[0] % (2**31 - 1))
 
 
-def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL["n_transitions"],
+def distill(teacher, env, forest=None, *, n_transitions: int | None = None,
             batch_size: int = _defaults.DISTILL["batch_size"], mode: str = _defaults.DISTILL["mode"], beta=None,
             epsilon: float = _defaults.DISTILL["epsilon"], eval_every: int | None = _defaults.DISTILL["eval_every"],
             eval_episodes: int = _defaults.DISTILL["eval_episodes"], eval_env=None,
@@ -393,7 +393,8 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     The env is played, every visited state is labelled with the teacher's full Q-vector, and every
     ``batch_size`` states go through the :class:`OnlineStep` (score, ``partial_fit``, log). The defaults are
     what measured best (``docs/distillation.md``) and are the ones ``qbsp-rl distill`` uses: DAgger, 30,000
-    transitions, an evaluation every 2,000, and the best evaluated forest returned.
+    transitions (20,000 on highway-env's slow simulator), an evaluation every 2,000, and the best evaluated
+    forest returned.
 
     Parameters
     ----------
@@ -405,8 +406,10 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     forest : QBSPForest, optional
         Trained further if given. Otherwise ``QBSPForest(n_actions, seed=<derived from seed>,
         **forest_params)``: the forest's own defaults and only the overrides you pass.
-    n_transitions : int, default=30_000
-        Labelled states to collect (the paper trains on 30,000 consecutive transitions).
+    n_transitions : int, optional
+        Labelled states to collect. Default: 30,000 (the paper trains on 30,000 consecutive transitions);
+        20,000 for ``highway-fast-v0`` and ``highway-v0``, whose simulator steps about 35 times a second
+        (``qbsp_rl._defaults.ENV_N_TRANSITIONS``; docs/highway.md).
     batch_size : int, default=1_000
         States per ``partial_fit``.
     mode : {"dagger", "teacher"}, default="dagger"
@@ -480,6 +483,8 @@ def distill(teacher, env, forest=None, *, n_transitions: int = _defaults.DISTILL
     owner = "distill"
     teacher = as_teacher(teacher, n_actions)
     env_info = preflight(teacher, env, owner, eval_env=eval_env)  # before anything is collected
+    if n_transitions is None:
+        n_transitions = _defaults.n_transitions_for(env_info.env_id)
     n_transitions = check_int(n_transitions, "n_transitions", owner, low=1)
     batch_size = check_int(batch_size, "batch_size", owner, low=1)
     mode = check_option(mode, "mode", owner, _MODES)
