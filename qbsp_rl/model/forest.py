@@ -82,7 +82,11 @@ class QBSPForest:
         on A(s, a) = Q(s, a) - mean_b Q(s, b), plus a value tree on mean_b Q(s, b) so that ``predict``
         returns Q-values (the value tree adds the same number to every action, so it never changes
         ``act``). ``"shared"``: one partition for all actions with an m-vector of advantages per leaf
-        (Gaussian likelihood summed over the outputs), plus the value tree.
+        (Gaussian likelihood summed over the outputs), plus the value tree. The advantage target suits a
+        teacher, whose actions' values share a state value; when they are unrelated functions of the state,
+        each A(s, a) reads every action's features and ``"q"`` regresses better (a synthetic stream whose three
+        actions share nothing, 4 to 128 features: 0.61-0.79x CART's RMSE with ``"q"``, 1.38-1.49x with
+        ``"advantage"``; docs/algorithm.md §8.6).
     trees_per_action : int, default 1
         M trees per role; a role's prediction is the average of its M trees, each grown independently
         on the same targets with full-scale priors (the paper's forest, docs/bsp-process.md §6 averaging mode).
