@@ -165,6 +165,63 @@ def test_the_thinned_decision_weight_is_unbiased_for_the_exact_normaliser():
         assert abs(w.mean() - exact) < 4 * se + 2e-3 * exact, (dt, w.mean(), exact, se)
 
 
+def test_screened_candidates_weigh_the_prior_exactly_whatever_their_proposal():
+    """The screened proposal q(p, θ) (pairs by screening weights, θ by the width law or an axis window) is
+    corrected by each candidate's factor a = l_p(θ) / (r̂ q(p, θ)), so for every pair p and angle set A,
+    E_q[r̂ a 1{p, θ ∈ A}] = ∫_A l_p(θ) dθ, and summed over all, Σ_p PE_p (Cauchy's formula): the exact rate.
+    Checked on a leaf where 2 of 9 features matter, one is binary and one constant: the total, and per pair and
+    per axis window for the pairs the screening proposes most, where a wrong density shows (checked: a pair law
+    with one of its two draw orders left out fails, and so do axis windows weighed evenly while drawn by the
+    features' weights)."""
+    from qbsp_rl.model._kernels import posterior as pk
+
+    rng = np.random.default_rng(11)
+    n, d = 300, 9
+    X = rng.uniform(size=(n, d))
+    X[:, 2] = 0.4  # constant: no line cuts it
+    X[:, 5] = rng.integers(0, 2, n)  # binary
+    y = 2.0 * (X[:, 0] > 0.5) + X[:, 7] ** 2 + 0.1 * rng.normal(size=n)
+    pe = _exact_pe(X)
+    data = _smc.TreeData(X=X, Y=y.reshape(n, 1), pairs=_pairs(d), m0=np.zeros(1), tau2=np.array([0.5]),
+                         sigma2=np.array([0.2]), min_leaf=2, max_leaves=10_000, use_rank=False, base=np.zeros((n, 2)),
+                         amapw=np.array([[1.0, 0.0]]), trank=np.ones((n, 2)), n_candidates=64, thinned=True,
+                         screen=True)
+    assert data.cfg.screen
+    sc = data.scratch(16)
+    perm = np.arange(n, dtype=np.int64)
+    S_row = np.array([y.sum()])
+    M = data.cfg.n_candidates
+    pairs, thetas, vals = [], [], []
+    for seed in range(400):
+        st = make_state(np.random.SeedSequence(seed))
+        tk.leaf_box(data.win.X, perm, 0, n, sc.blo, sc.bhi)
+        m, _ = pk._subsample(data.win, data.cfg, perm, 0, n, S_row, 0.0, st, sc)
+        pk._screened_candidates(data.win, data.cfg, perm, 0, n, m, -1, 0.0, 0.0, 1.0, st, sc)  # r̂ = 1
+        pairs.append(sc.cand_p[:M].copy())
+        thetas.append(np.arctan2(sc.cand_s[:M], sc.cand_c[:M]) % np.pi)
+        vals.append(np.exp(sc.cand_w[:M]))
+    pairs, thetas, vals = np.concatenate(pairs), np.concatenate(thetas), np.concatenate(vals)
+    N = vals.size
+
+    def check(mask, exact):
+        v = np.where(mask, vals, 0.0)
+        se = v.std(ddof=1) / np.sqrt(N)
+        assert abs(v.mean() - exact) < 4 * se + 1e-3 * exact, (v.mean(), exact, se)
+        return se / exact
+
+    check(np.ones(N, bool), pe.sum())
+    grid = (np.arange(4000) + 0.5) * np.pi / 4000
+    for p in np.argsort(np.bincount(pairs, minlength=len(pe)))[-3:]:  # the three pairs proposed most
+        i, j = _pairs(d)[p]
+        assert check(pairs == p, pe[p]) < 0.05  # power: a 5 % error in the pair law is 2 standard errors
+        for centre in (np.pi / 2, 0.0):  # the axis windows of x_j and of x_i
+            off = np.abs((grid - centre + np.pi / 2) % np.pi - np.pi / 2)
+            win = off <= pk.SCREEN_AXIS_HALF
+            exact = np.sum([np.ptp(np.cos(t) * X[:, i] + np.sin(t) * X[:, j]) for t in grid[win]]) * np.pi / 4000
+            in_win = np.abs((thetas - centre + np.pi / 2) % np.pi - np.pi / 2) <= pk.SCREEN_AXIS_HALF
+            check((pairs == p) & in_win, exact)
+
+
 @pytest.fixture(scope="module")
 def dense_square():
     return np.random.default_rng(0).uniform(size=(3000, 2))
