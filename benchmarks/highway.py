@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     _register_flat()
     import qbsp_rl
     from benchmarks.peers import CARTPerAction, RiverPerAction, viper
-    from qbsp_rl import zoo
+    from qbsp_rl import _defaults, zoo
     from qbsp_rl.online.rollout import collect_states
     from qbsp_rl.online.teachers import as_teacher
     from qbsp_rl.verify.properties import check_property, highway_properties, property_in_simulation
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     leaves = [float(v) for v in forest.n_leaves]
     row("Q-BSP", forest.act, leaves, secs, sim, agreement(forest.act))
     L = max(2, int(round(float(np.mean(leaves)))))
-    n_peer = int(kwargs.get("n_transitions", 30_000))
+    n_peer = int(kwargs.get("n_transitions", _defaults.n_transitions_for(ENV)))  # what distill collected
 
     if args.peers:
         s0, t0 = clock.seconds, time.perf_counter()

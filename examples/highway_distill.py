@@ -9,10 +9,10 @@
 5. The natural safety properties decided exactly on the forest's regions, with a counterexample state when
    one fails, how often such states occur when the forest drives, and a replay of the nearest visited state.
 
-Run:  python examples/highway_distill.py [--teacher zoo] [--n-transitions 30000] [--episodes 20] [--out DIR]
+Run:  python examples/highway_distill.py [--teacher zoo] [--n-transitions N] [--episodes 20] [--out DIR]
 
-With the defaults it takes a quarter of an hour to an hour on a shared 2-core machine (docs/highway.md
-measures it; the simulator is a large part). ``--n-transitions 2000 --episodes 5`` is a quick look.
+With the defaults (``distill``'s: 20,000 transitions on highway-env) the distillation takes about 12 minutes on
+a 2-core machine, 97 % of it highway-env's simulator (docs/highway.md §4). ``--n-transitions 2000 --episodes 5`` is a quick look.
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def drive(act, n, seed):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="highway-env's DQN as a readable, checkable forest")
     p.add_argument("--teacher", default="zoo")
-    p.add_argument("--n-transitions", type=int, default=30_000)
+    p.add_argument("--n-transitions", type=int, default=None, help="default: distill's (20,000 on highway-env)")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="highway_out")
