@@ -174,6 +174,7 @@ def test_screened_candidates_weigh_the_prior_exactly_whatever_their_proposal():
     with one of its two draw orders left out fails, and so do axis windows weighed evenly while drawn by the
     features' weights)."""
     from qbsp_rl.model._kernels import posterior as pk
+    from qbsp_rl.model._kernels import screen
 
     rng = np.random.default_rng(11)
     n, d = 300, 9
@@ -196,7 +197,7 @@ def test_screened_candidates_weigh_the_prior_exactly_whatever_their_proposal():
         st = make_state(np.random.SeedSequence(seed))
         tk.leaf_box(data.win.X, perm, 0, n, sc.blo, sc.bhi)
         m, _ = pk._subsample(data.win, data.cfg, perm, 0, n, S_row, 0.0, st, sc)
-        pk._screened_candidates(data.win, data.cfg, perm, 0, n, m, -1, 0.0, 0.0, 1.0, st, sc)  # r̂ = 1
+        screen._screened_candidates(data.win, data.cfg, perm, 0, n, m, -1, 0.0, 0.0, 1.0, st, sc)  # r̂ = 1
         pairs.append(sc.cand_p[:M].copy())
         thetas.append(np.arctan2(sc.cand_s[:M], sc.cand_c[:M]) % np.pi)
         vals.append(np.exp(sc.cand_w[:M]))
@@ -216,9 +217,9 @@ def test_screened_candidates_weigh_the_prior_exactly_whatever_their_proposal():
         assert check(pairs == p, pe[p]) < 0.05  # power: a 5 % error in the pair law is 2 standard errors
         for centre in (np.pi / 2, 0.0):  # the axis windows of x_j and of x_i
             off = np.abs((grid - centre + np.pi / 2) % np.pi - np.pi / 2)
-            win = off <= pk.SCREEN_AXIS_HALF
+            win = off <= screen.SCREEN_AXIS_HALF
             exact = np.sum([np.ptp(np.cos(t) * X[:, i] + np.sin(t) * X[:, j]) for t in grid[win]]) * np.pi / 4000
-            in_win = np.abs((thetas - centre + np.pi / 2) % np.pi - np.pi / 2) <= pk.SCREEN_AXIS_HALF
+            in_win = np.abs((thetas - centre + np.pi / 2) % np.pi - np.pi / 2) <= screen.SCREEN_AXIS_HALF
             check((pairs == p) & in_win, exact)
 
 

@@ -144,6 +144,15 @@ def persist(X, pairs, m0, tau2, sigma2, Y,
 
 
 @njit(cache=True, nogil=True, inline="always")
+def child_of(k, x, pairs, pair, cc, ss, uu, left, right):
+    """The child of internal node k that point x goes to (left when c x_i + s x_j < u)."""
+    pp = pair[k]
+    if cc[k] * x[pairs[pp, 0]] + ss[k] * x[pairs[pp, 1]] < uu[k]:
+        return left[k]
+    return right[k]
+
+
+@njit(cache=True, nogil=True, inline="always")
 def move_down(k, k2, left, right, parent, pair, cc, ss, uu, tsplit):
     """Node k's cut, time and children move to the free slot k2, which becomes k's child (ExtendBSP inserts a
     cut above k: §4.3); the caller moves what else the node stores (hulls, or boxes and ranges)."""
@@ -281,9 +290,5 @@ def extend_batch(Xnew, order, start, budget, pairs, rng,
             if inserted or left[k] < 0:
                 break
             t_par = tsplit[k]
-            pp = pair[k]
-            if cc[k] * x[pairs[pp, 0]] + ss[k] * x[pairs[pp, 1]] < uu[k]:
-                k = left[k]
-            else:
-                k = right[k]
+            k = child_of(k, x, pairs, pair, cc, ss, uu, left, right)
     return n_inserted, order.shape[0]

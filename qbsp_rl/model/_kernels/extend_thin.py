@@ -16,7 +16,7 @@ line within the node's time window (t_parent, t_k) is the inserted cut, at its t
 import numpy as np
 from numba import njit
 
-from .extend import cut_above, move_down
+from .extend import child_of, cut_above, move_down
 from .rng import exponential
 from .thin import box_rate, pair_index, propose_line
 
@@ -167,9 +167,5 @@ def extend_batch_thinned(Xold, Xnew, order, start, budget, pairs, rng, left, rig
             if inserted or left[k] < 0:
                 break
             t_par = tsplit[k]
-            pp = pair[k]
-            if cc[k] * x[pairs[pp, 0]] + ss[k] * x[pairs[pp, 1]] < uu[k]:
-                k = left[k]
-            else:
-                k = right[k]
+            k = child_of(k, x, pairs, pair, cc, ss, uu, left, right)
     return n_inserted, order.shape[0]
