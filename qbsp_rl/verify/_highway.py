@@ -12,7 +12,7 @@ __all__ = ["highway_properties", "property_in_simulation"]
 
 # ------------------------------------------------------------------------------------- highway-env
 def highway_properties(*, n_vehicles: int = 5, ahead_m: float = 15.0, alongside_m: float = 10.0,
-                       x_range_m: float = 200.0, y_range_m: float = 12.0, vx_range: float = 80.0):
+                       x_range_m: float = 200.0, y_range_m: float = 12.0):
     """The natural safety properties of highway-env's default Kinematics observation, and its domain.
 
     The observation (highway-env's defaults: ``normalize=True``, ``clip=True``, ``absolute=False``) holds per
@@ -31,8 +31,9 @@ def highway_properties(*, n_vehicles: int = 5, ahead_m: float = 15.0, alongside_
     n_vehicles : int, default 5
     ahead_m, alongside_m : float
         Distances in metres.
-    x_range_m, y_range_m, vx_range : float
-        The observation's normalisation ranges (half-widths), highway-env's defaults for ``highway-fast-v0``.
+    x_range_m, y_range_m : float
+        The observation's normalisation ranges (half-widths) of x and y, highway-env's defaults for
+        ``highway-fast-v0``. No speed range is needed: "closing" is vx < 0, the same in any scaling.
 
     Returns
     -------
@@ -64,7 +65,7 @@ def highway_properties(*, n_vehicles: int = 5, ahead_m: float = 15.0, alongside_
                               for coef, op, bd in bounds.get("linear", ())],
                       one_of=one)
 
-    x, y, vx = 1.0 / x_range_m, 1.0 / y_range_m, 1.0 / vx_range
+    x, y = 1.0 / x_range_m, 1.0 / y_range_m
     others = range(1, n_vehicles)
     props = [
         ActionProperty(
